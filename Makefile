@@ -1,0 +1,26 @@
+# One command to set up and run the demo, one to set up and run the tests.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+# The official WOMD protos, without the package's own pins (see docs/install.md).
+WAYMO := waymo-open-dataset-tf-2-12-0==1.6.7
+
+.PHONY: setup demo test lint
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	$(BIN)/python -m pip install --quiet --no-deps $(WAYMO)
+	touch $@
+
+demo: setup
+	$(BIN)/occsim demo --out demo
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+lint: setup
+	$(BIN)/ruff check .

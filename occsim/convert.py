@@ -1,0 +1,345 @@
+"""``occsim convert``: WOMD Scenario TFRecords into a scenes dataset.
+
+The work is split into shards of ``shard_size`` consecutive records of one
+input file. A shard's rows depend only on its records, so the dataset is the
+same whatever the number of workers, and a stopped run resumes by redoing only
+the shards that are not yet on disk.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from occsim.config import STORAGE
+from occsim.datasets.manifest import Manifest
+from occsim.datasets.output import ShardWriter, finish, prepare_output
+from occsim.datasets.scenes import (
+    MM_COLUMNS,
+    SCENES_SCHEMA,
+    SCENES_SCHEMA_VERSION,
+    PositionRangeError,
+    check_positions,
+    scenes_to_table,
+)
+from occsim.errors import OccsimError, RecordError
+from occsim.executor import default_workers, report, run_tasks
+from occsim.scene import Scene
+from occsim.types import MapKind, ObjectType
+from occsim.womd.scenario import decode_scenario, describe_bad_record
+from occsim.womd.tfrecord import count_records, read_records
+from occsim.womd.wire import WireError
+
+ON_ERROR = ("fail", "skip")
+POLYLINE_KINDS = np.array([MapKind.LANE, MapKind.ROAD_LINE, MapKind.ROAD_EDGE])
+
+
+@dataclass
+class Tally:
+    """What a shard (or a whole run) holds, and what it skipped."""
+
+    scenarios: int = 0
+    tracks: int = 0
+    tracks_by_type: dict = field(default_factory=lambda: {t.name.lower(): 0 for t in ObjectType})
+    map_features: int = 0
+    map_features_by_kind: dict = field(
+        default_factory=lambda: {k.name.lower(): 0 for k in MapKind if k != MapKind.NONE}
+    )
+    no_map: int = 0
+    track_gaps: int = 0
+    single_point_polylines: int = 0
+    sdc_invalid_at_current: int = 0
+    bytes_in: int = 0
+    skipped: list = field(default_factory=list)
+
+    def add_scene(self, scene: Scene) -> None:
+        t, m = scene.tracks, scene.map
+        self.scenarios += 1
+        self.tracks += len(t)
+        for code, count in zip(*np.unique(t.type, return_counts=True)):
+            self.tracks_by_type[ObjectType(int(code)).name.lower()] += int(count)
+        self.map_features += len(m)
+        for code, count in zip(*np.unique(m.kind, return_counts=True)):
+            if code != MapKind.NONE:
+                self.map_features_by_kind[MapKind(int(code)).name.lower()] += int(count)
+        self.no_map += len(m) == 0
+        if len(t):
+            # a gap: an invalid step between the first and last valid ones
+            valid = t.valid
+            first = np.argmax(valid, axis=1)
+            last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
+            spans = np.where(valid.any(axis=1), last - first + 1, 0)
+            self.track_gaps += bool((valid.sum(axis=1) < spans).any())
+        self.single_point_polylines += int(((m.points.lengths() == 1) & np.isin(m.kind, POLYLINE_KINDS)).sum())
+        current = scene.current_time_index
+        sdc_ok = 0 <= scene.sdc_index < len(t) and 0 <= current < t.valid.shape[1] and t.valid[scene.sdc_index, current]
+        self.sdc_invalid_at_current += not sdc_ok
+
+    def merge(self, other: Tally) -> None:
+        for name, value in asdict(other).items():
+            mine = getattr(self, name)
+            if isinstance(value, dict):
+                for key, count in value.items():
+                    mine[key] += count
+            elif isinstance(value, list):
+                mine.extend(value)
+            else:
+                setattr(self, name, mine + value)
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """Records ``start <= index < stop`` of one input file, into one shard."""
+
+    path: str
+    start: int
+    stop: int
+    shard: str
+    out: str
+    on_error: str
+
+
+@dataclass
+class ShardResult:
+    task: ShardTask
+    rows: int
+    bytes_out: int
+    tally: Tally
+
+
+@dataclass
+class ConvertSummary:
+    """What ``convert`` did: the dataset's counts, bytes in and out, and what it skipped."""
+
+    out: str
+    tally: Tally
+    bytes_out: int
+    shards: int
+    shards_resumed: int
+    seconds: float
+
+
+def resolve_inputs(inputs: list[str]) -> list[Path]:
+    """Files, globs and folders, expanded to a list of files in a stable order.
+
+    Raises:
+        OccsimError: a path does not exist, a glob matches nothing, or a folder holds no files.
+    """
+    files: list[Path] = []
+    for text in inputs:
+        path = Path(text)
+        if any(c in text for c in "*?["):
+            matches = sorted(Path(p) for p in glob.glob(text, recursive=True) if Path(p).is_file())
+            if not matches:
+                raise OccsimError(f"{text}: the pattern matches no file")
+            files.extend(matches)
+        elif path.is_dir():
+            found = sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith("."))
+            if not found:
+                raise OccsimError(f"{text}: the folder holds no files")
+            files.extend(found)
+        elif path.exists():
+            files.append(path)
+        else:
+            raise OccsimError(f"{text}: no such file or folder")
+    unique = list(dict.fromkeys(p.resolve() for p in files))
+    return unique
+
+
+def _convert_shard(task: ShardTask) -> ShardResult:
+    """Decode one shard's records and write them; the unit of work of ``convert``."""
+    tally = Tally()
+    writer = ShardWriter(Path(task.out) / task.shard, SCENES_SCHEMA, MM_COLUMNS)
+    # Parquet encoding and compression run in a thread (pyarrow releases the GIL)
+    # while the next row group decodes.
+    pool = ThreadPoolExecutor(1)
+    pending = None
+    batch: list[Scene] = []
+
+    def flush():
+        nonlocal pending, batch
+        table = scenes_to_table(batch)
+        if pending is not None:
+            pending.result()
+        pending = pool.submit(writer.write, table)
+        report(len(batch))
+        batch = []
+
+    def skip(error: RecordError):
+        if task.on_error == "fail":
+            raise error
+        tally.skipped.append({"path": error.path, "record": error.index, "reason": error.reason})
+
+    try:
+        try:
+            for index, data in read_records(task.path, task.start, task.stop, recover=task.on_error == "skip"):
+                if isinstance(data, RecordError):
+                    skip(data)
+                    continue
+                tally.bytes_in += len(data) + 16
+                try:
+                    scene = decode_scenario(data)
+                    check_positions(scene)
+                except WireError as exc:
+                    skip(RecordError(task.path, index, describe_bad_record(data, exc)))
+                    continue
+                except PositionRangeError as exc:
+                    skip(RecordError(task.path, index, str(exc)))
+                    continue
+                tally.add_scene(scene)
+                batch.append(scene)
+                if len(batch) == STORAGE.rows_per_group:
+                    flush()
+        except RecordError as error:
+            if task.on_error == "fail" or error.index < task.start:
+                raise
+            # the file cannot be read past this record: count it, keep what came before
+            tally.skipped.append({"path": error.path, "record": error.index, "reason": error.reason})
+        if batch:
+            flush()
+        if pending is not None:
+            pending.result()
+        rows = writer.rows
+        bytes_out = writer.close({"occsim.tally": json.dumps(asdict(tally))})
+    except BaseException:
+        if pending is not None:
+            pending.cancel()
+        pool.shutdown(wait=True)
+        writer.abort()
+        raise
+    pool.shutdown()
+    return ShardResult(task, rows, bytes_out, tally)
+
+
+def plan_convert(
+    inputs: list[str], out: Path, shard_size: int, limit: int | None, on_error: str
+) -> tuple[list[ShardTask], list[dict], list[dict]]:
+    """Split the inputs into shard tasks: ``(tasks, inputs, skipped)``.
+
+    Under ``on_error="skip"`` a file that cannot be read at all (empty, not a
+    TFRecord) is listed as skipped instead of stopping the run.
+    """
+    if shard_size < 1:
+        raise OccsimError(f"--shard-size must be at least 1 (got {shard_size})")
+    if limit is not None and limit < 1:
+        raise OccsimError(f"--limit must be at least 1 (got {limit})")
+    if on_error not in ON_ERROR:
+        raise OccsimError(f"--on-error must be one of {', '.join(ON_ERROR)} (got {on_error!r})")
+    tasks, described, skipped = [], [], []
+    remaining = limit
+    for i, path in enumerate(resolve_inputs(inputs)):
+        if remaining is not None and remaining <= 0:
+            break
+        try:
+            records = count_records(path)
+        except RecordError as error:
+            if on_error == "fail":
+                raise
+            skipped.append({"path": error.path, "record": error.index, "reason": error.reason})
+            continue
+        take = records if remaining is None else min(records, remaining)
+        if remaining is not None:
+            remaining -= take
+        described.append({"path": str(path), "bytes": path.stat().st_size, "records": records, "used": take})
+        for part, start in enumerate(range(0, take, shard_size)):
+            stop = min(start + shard_size, take)
+            tasks.append(ShardTask(str(path), start, stop, f"scenes-{i:05d}-{part:05d}.parquet", str(out), on_error))
+    return tasks, described, skipped
+
+
+def _digest_inputs(described: list[dict]) -> None:
+    for entry in described:
+        h = hashlib.sha256()
+        with open(entry["path"], "rb") as f:
+            while block := f.read(1 << 22):
+                h.update(block)
+        entry["sha256"] = h.hexdigest()
+
+
+def convert(
+    inputs: list[str],
+    out: str | os.PathLike,
+    shard_size: int = STORAGE.scenes_per_shard,
+    workers: int | None = None,
+    limit: int | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    on_error: str = "fail",
+    progress: bool = True,
+) -> ConvertSummary:
+    """Convert WOMD Scenario TFRecords into a scenes dataset at ``out``.
+
+    Args:
+        inputs: files, globs or folders of TFRecords (plain or GZIP).
+        out: the dataset folder; it must be new or empty unless ``resume`` or ``overwrite``.
+        shard_size: scenarios per Parquet shard.
+        workers: local processes (default: all cores).
+        limit: convert at most this many scenarios, taken in input order.
+        resume: keep the shards an interrupted run with the same inputs and options finished.
+        overwrite: replace the dataset already at ``out``.
+        on_error: ``"fail"`` stops at the first bad record; ``"skip"`` counts it and goes on.
+
+    Raises:
+        RecordError: a bad record under ``on_error="fail"``, naming its file and index.
+        OccsimError: bad arguments, or an output folder that is not safe to write.
+    """
+    import time
+
+    started = time.perf_counter()
+    out = Path(out)
+    workers = default_workers() if workers is None else workers
+    if workers < 1:
+        raise OccsimError(f"--workers must be at least 1 (got {workers})")
+    tasks, described, skipped = plan_convert(inputs, out, shard_size, limit, on_error)
+    config = {"shard_size": shard_size, "limit": limit, "on_error": on_error,
+              "rows_per_group": STORAGE.rows_per_group, "compression": STORAGE.compression,
+              "position_scale": STORAGE.position_scale}
+    plan = {"config": config, "inputs": [{k: e[k] for k in ("path", "bytes", "records", "used")} for e in described]}
+    done = prepare_output(out, plan, [t.shard for t in tasks], resume, overwrite)
+    todo = [t for t in tasks if t.shard not in done]
+    digests = threading.Thread(target=_digest_inputs, args=(described,), daemon=True)
+    digests.start()
+    results = run_tasks(_convert_shard, todo, workers, sum(t.stop - t.start for t in todo),
+                        "convert", " scenarios", progress)
+    by_shard = {r.task.shard: r for r in results}
+    tally = Tally(skipped=list(skipped))
+    shards = []
+    for task in tasks:
+        if task.shard in by_shard:
+            result = by_shard[task.shard]
+            tally.merge(result.tally)
+            entry = {"file": task.shard, "rows": result.rows, "bytes": result.bytes_out,
+                     "input": task.path, "first_record": task.start, "records": task.stop - task.start,
+                     "tally": asdict(result.tally)}
+        else:
+            entry = _resumed_entry(out, task)
+            tally.merge(Tally(**entry["tally"]))
+        shards.append(entry)
+    digests.join()
+    counts = asdict(tally)
+    manifest = Manifest(kind="scenes", schema_version=SCENES_SCHEMA_VERSION, config=config, inputs=described,
+                        shards=shards, counts=counts)
+    finish(out, manifest)
+    return ConvertSummary(str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done),
+                          time.perf_counter() - started)
+
+
+def _resumed_entry(out: Path, task: ShardTask) -> dict:
+    """The manifest entry of a shard a previous run finished, from its own footer."""
+    import pyarrow.parquet as pq
+
+    path = out / task.shard
+    meta = pq.read_metadata(path)
+    tally = json.loads(meta.metadata[b"occsim.tally"]) if meta.metadata and b"occsim.tally" in meta.metadata else None
+    if tally is None:
+        raise OccsimError(f"{path} was not written by this version of occsim; pass --overwrite to start again")
+    return {"file": task.shard, "rows": meta.num_rows, "bytes": path.stat().st_size, "input": task.path,
+            "first_record": task.start, "records": task.stop - task.start, "tally": tally}

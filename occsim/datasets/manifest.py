@@ -1,0 +1,82 @@
+"""Every dataset's manifest: what made it, from what, and what it holds.
+
+``manifest.json`` is written last, when every shard is complete, so a folder
+with a manifest is a finished dataset. While a run is under way, the plan it
+follows sits in ``.occsim-run.json`` so that ``--resume`` can check it is
+continuing the same run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+MANIFEST = "manifest.json"
+RUN_FILE = ".occsim-run.json"
+
+
+def occsim_version() -> str:
+    from occsim import __version__
+
+    return __version__
+
+
+def file_digest(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
+    """sha256 of a file, streamed."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass
+class Manifest:
+    """The provenance and counts of a dataset.
+
+    Attributes:
+        kind: ``"scenes"`` or ``"samples"``.
+        schema_version: version of the dataset's Arrow schema.
+        config: every option that made the dataset (seed included).
+        inputs: for each input file, its path, size and sha256 (and record count for TFRecords).
+        shards: for each Parquet shard, its file name, rows and bytes.
+        counts: row counts and the kind's own tallies, skipped records with reasons included.
+    """
+
+    kind: str
+    schema_version: int
+    config: dict
+    inputs: list[dict]
+    shards: list[dict]
+    counts: dict
+    occsim_version: str = field(default_factory=occsim_version)
+    created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    python: str = field(default_factory=platform.python_version)
+
+    def write(self, folder: str | os.PathLike) -> Path:
+        path = Path(folder) / MANIFEST
+        tmp = path.with_name(f".{MANIFEST}.tmp")
+        tmp.write_text(json.dumps(asdict(self), indent=2, sort_keys=False) + "\n")
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def read(cls, folder: str | os.PathLike) -> Manifest:
+        from occsim.errors import OccsimError
+
+        path = Path(folder) / MANIFEST
+        if not path.exists():
+            if (Path(folder) / RUN_FILE).exists():
+                raise OccsimError(f"{folder} is an unfinished dataset (a run stopped before it ended); "
+                                  "finish it with the same command and --resume")
+            raise OccsimError(f"{folder} is not an occsim dataset: it has no {MANIFEST}")
+        try:
+            data = json.loads(path.read_text())
+            return cls(**data)
+        except (json.JSONDecodeError, TypeError) as exc:
+            raise OccsimError(f"{path} is damaged: {exc}") from None

@@ -1,0 +1,457 @@
+"""The scenes dataset: one Parquet row per WOMD scenario, and its reader.
+
+World positions are stored as integer millimetres (``*_mm`` columns), which
+keeps them to within 0.5 mm and lets Parquet's delta encoding and zstd shrink
+them well below the TFRecords' size. Everything else is stored as WOMD holds
+it. :data:`SCENES_SCHEMA` is the one definition of the layout: ``schemas/`` and
+``docs/format.md`` are generated from it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from occsim.config import STORAGE
+from occsim.datasets.arrow import flat, flat_numpy, list_array, nested_list_array, numpy_of
+from occsim.errors import OccsimError
+from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Ragged, Scene, Signals, Tracks
+
+SCENES_SCHEMA_VERSION = 1
+
+
+def _field(name: str, type_: pa.DataType, doc: str) -> pa.Field:
+    return pa.field(name, type_, nullable=False, metadata={"doc": doc})
+
+
+def _lists(type_: pa.DataType, depth: int) -> pa.DataType:
+    for _ in range(depth):
+        type_ = pa.list_(type_)
+    return type_
+
+
+BOUNDARY_TYPE = pa.struct(
+    [
+        ("lane_start_index", pa.int32()),
+        ("lane_end_index", pa.int32()),
+        ("boundary_feature_id", pa.int64()),
+        ("boundary_type", pa.int8()),
+    ]
+)
+LANE_BOUNDARY_TYPE = pa.struct([("feature", pa.int32()), ("side", pa.int8()), *BOUNDARY_TYPE])
+LANE_NEIGHBOR_TYPE = pa.struct(
+    [
+        ("feature", pa.int32()),
+        ("side", pa.int8()),
+        ("feature_id", pa.int64()),
+        ("self_start_index", pa.int32()),
+        ("self_end_index", pa.int32()),
+        ("neighbor_start_index", pa.int32()),
+        ("neighbor_end_index", pa.int32()),
+        ("boundaries", pa.list_(BOUNDARY_TYPE)),
+    ]
+)
+
+_STATE_FLOATS = ("length", "width", "height", "heading", "velocity_x", "velocity_y")
+
+SCENES_SCHEMA = pa.schema(
+    [
+        _field("scenario_id", pa.string(), "WOMD's 16-hex-digit scenario id."),
+        _field("timestamps", pa.list_(pa.float64()), "(T,) seconds of each step; T is 91 in WOMD."),
+        _field("current_time_index", pa.int32(), "WOMD's current step (10)."),
+        _field("sdc_index", pa.int32(), "Index into the tracks of the self-driving car."),
+        _field("predict_index", pa.list_(pa.int32()), "(Q,) track indices of tracks_to_predict."),
+        _field("predict_difficulty", pa.list_(pa.int8()), "(Q,) their difficulty: 0 none, 1 level 1, 2 level 2."),
+        _field("objects_of_interest", pa.list_(pa.int64()), "(I,) track ids of WOMD's objects of interest."),
+        _field("track_id", pa.list_(pa.int64()), "(A,) WOMD track ids."),
+        _field("track_type", pa.list_(pa.int8()), "(A,) object type: 0 unset, 1 vehicle, 2 pedestrian, 3 cyclist, 4 other."),
+        *[
+            _field(f"{axis}_mm", _lists(pa.int32(), 2), f"(A, T) box centre {axis}, world frame, millimetres.")
+            for axis in "xyz"
+        ],
+        _field("length", _lists(pa.float32(), 2), "(A, T) box length, metres."),
+        _field("width", _lists(pa.float32(), 2), "(A, T) box width, metres."),
+        _field("height", _lists(pa.float32(), 2), "(A, T) box height, metres."),
+        _field("heading", _lists(pa.float32(), 2), "(A, T) yaw, radians, world frame."),
+        _field("velocity_x", _lists(pa.float32(), 2), "(A, T) velocity x, m/s, world frame."),
+        _field("velocity_y", _lists(pa.float32(), 2), "(A, T) velocity y, m/s, world frame."),
+        _field("valid", _lists(pa.bool_(), 2), "(A, T) whether the state was observed."),
+        _field("map_id", pa.list_(pa.int64()), "(F,) WOMD map feature ids."),
+        _field(
+            "map_kind",
+            pa.list_(pa.int8()),
+            "(F,) 1 lane, 2 road_line, 3 road_edge, 4 stop_sign, 5 crosswalk, 6 speed_bump, 7 driveway (0: none).",
+        ),
+        _field("map_subtype", pa.list_(pa.int8()), "(F,) lane, road line or road edge type code (WOMD's); 0 otherwise."),
+        *[
+            _field(
+                f"map_{axis}_mm",
+                _lists(pa.int32(), 2),
+                f"(F, P) {axis} of each feature's polyline, polygon or stop-sign position, world frame, millimetres.",
+            )
+            for axis in "xyz"
+        ],
+        _field("lane_speed_limit_mph", pa.list_(pa.float64()), "(F,) a lane's speed limit in mph; 0 for other kinds."),
+        _field("lane_interpolating", pa.list_(pa.bool_()), "(F,) whether a lane is interpolated."),
+        _field("lane_entry_lanes", _lists(pa.int64(), 2), "(F, n) ids of the lanes that lead into a lane."),
+        _field("lane_exit_lanes", _lists(pa.int64(), 2), "(F, n) ids of the lanes a lane leads into."),
+        _field("stop_sign_lanes", _lists(pa.int64(), 2), "(F, n) ids of the lanes a stop sign controls."),
+        _field(
+            "lane_boundaries",
+            pa.list_(LANE_BOUNDARY_TYPE),
+            "Boundary segments of every lane: the lane's feature index, side (0 left, 1 right), "
+            "the point range along the lane, the bounding feature's id and its road line type.",
+        ),
+        _field(
+            "lane_neighbors",
+            pa.list_(LANE_NEIGHBOR_TYPE),
+            "Neighbours of every lane: the lane's feature index, side (0 left, 1 right), "
+            "the neighbour's id, the overlapping point ranges, and the boundaries between them.",
+        ),
+        _field("signal_lane", _lists(pa.int64(), 2), "(T, n) ids of the lanes with a signal state at each step."),
+        _field("signal_state", _lists(pa.int8(), 2), "(T, n) their signal state (WOMD's TrafficSignalLaneState codes)."),
+        *[
+            _field(f"signal_stop_{axis}_mm", _lists(pa.int32(), 2), f"(T, n) stop point {axis}, world frame, millimetres.")
+            for axis in "xyz"
+        ],
+    ],
+    metadata={"occsim.kind": "scenes", "occsim.schema_version": str(SCENES_SCHEMA_VERSION)},
+)
+
+MM_COLUMNS = [f.name for f in SCENES_SCHEMA if f.name.endswith("_mm")]
+"""Columns stored with Parquet's delta encoding."""
+
+
+class PositionRangeError(ValueError):
+    """A position too far from the origin for the millimetre columns."""
+
+
+_MAX_M = np.iinfo(np.int32).max / STORAGE.position_scale
+
+
+def check_positions(scene: Scene) -> None:
+    """Raise :class:`PositionRangeError` when a position cannot be stored in millimetres."""
+    for name, values in (
+        ("a track position", np.stack([scene.tracks.x, scene.tracks.y, scene.tracks.z])),
+        ("a map point", scene.map.points.values),
+        ("a signal stop point", scene.signals.stop_point),
+    ):
+        if values.size and not (np.abs(values) < _MAX_M).all():
+            worst = np.nanmax(np.abs(values)) if not np.isnan(values).all() else float("nan")
+            raise PositionRangeError(
+                f"{name} lies {worst:.0f} m from the origin (or is not a number); occsim stores positions "
+                f"in millimetres within {_MAX_M:.0f} m"
+            )
+
+
+def _to_mm(values: np.ndarray) -> np.ndarray:
+    return np.rint(values * STORAGE.position_scale).astype(np.int32)
+
+
+def _from_mm(values: np.ndarray) -> np.ndarray:
+    return values.astype(np.float64) / STORAGE.position_scale
+
+
+def scenes_to_table(scenes: list[Scene]) -> pa.Table:
+    """One row per scene, in :data:`SCENES_SCHEMA`, built from whole arrays."""
+    tracks = [s.tracks for s in scenes]
+    maps = [s.map for s in scenes]
+    sig = [s.signals for s in scenes]
+    num_tracks = np.array([len(t) for t in tracks])
+    num_steps = np.array([len(s.timestamps) for s in scenes])
+    per_track_steps = np.repeat(num_steps, num_tracks)
+    num_features = np.array([len(m) for m in maps])
+    points = np.concatenate([m.points.values for m in maps]) if scenes else np.zeros((0, 3))
+    point_lengths = np.concatenate([m.points.lengths() for m in maps]) if scenes else np.zeros(0, int)
+    signal_points = np.concatenate([g.stop_point for g in sig]) if scenes else np.zeros((0, 3))
+    signal_lengths = np.concatenate([g.lane.lengths() for g in sig]) if scenes else np.zeros(0, int)
+    signal_steps = np.array([len(g.lane) for g in sig])
+
+    def cat(arrays, dtype):
+        return np.concatenate([np.asarray(a, dtype).ravel() for a in arrays]) if arrays else np.zeros(0, dtype)
+
+    def state(name, dtype, type_):
+        return nested_list_array(cat([getattr(t, name) for t in tracks], dtype), per_track_steps, num_tracks, type_)
+
+    def ragged(name, dtype, type_, source=maps):
+        rows = [getattr(m, name) for m in source]
+        return nested_list_array(
+            cat([r.values for r in rows], dtype), cat([r.lengths() for r in rows], np.int64),
+            np.array([len(r) for r in rows]), type_,
+        )
+
+    def per_scene(values, lengths, type_):
+        return list_array(values, lengths, type_)
+
+    columns = {
+        "scenario_id": pa.array([s.scenario_id for s in scenes], pa.string()),
+        "timestamps": per_scene(cat([s.timestamps for s in scenes], np.float64), num_steps, pa.float64()),
+        "current_time_index": pa.array([s.current_time_index for s in scenes], pa.int32()),
+        "sdc_index": pa.array([s.sdc_index for s in scenes], pa.int32()),
+        "predict_index": per_scene(cat([s.predict_index for s in scenes], np.int32),
+                                   np.array([len(s.predict_index) for s in scenes]), pa.int32()),
+        "predict_difficulty": per_scene(cat([s.predict_difficulty for s in scenes], np.int8),
+                                        np.array([len(s.predict_index) for s in scenes]), pa.int8()),
+        "objects_of_interest": per_scene(cat([s.objects_of_interest for s in scenes], np.int64),
+                                         np.array([len(s.objects_of_interest) for s in scenes]), pa.int64()),
+        "track_id": per_scene(cat([t.id for t in tracks], np.int64), num_tracks, pa.int64()),
+        "track_type": per_scene(cat([t.type for t in tracks], np.int8), num_tracks, pa.int8()),
+    }
+    for axis in "xyz":
+        columns[f"{axis}_mm"] = nested_list_array(
+            _to_mm(cat([getattr(t, axis) for t in tracks], np.float64)), per_track_steps, num_tracks, pa.int32()
+        )
+    for name in _STATE_FLOATS:
+        columns[name] = state(name, np.float32, pa.float32())
+    columns["valid"] = state("valid", bool, pa.bool_())
+    columns["map_id"] = per_scene(cat([m.id for m in maps], np.int64), num_features, pa.int64())
+    columns["map_kind"] = per_scene(cat([m.kind for m in maps], np.int8), num_features, pa.int8())
+    columns["map_subtype"] = per_scene(cat([m.subtype for m in maps], np.int8), num_features, pa.int8())
+    for i, axis in enumerate("xyz"):
+        columns[f"map_{axis}_mm"] = nested_list_array(_to_mm(points[:, i]), point_lengths, num_features, pa.int32())
+    columns["lane_speed_limit_mph"] = per_scene(cat([m.speed_limit_mph for m in maps], np.float64), num_features,
+                                                pa.float64())
+    columns["lane_interpolating"] = per_scene(cat([m.interpolating for m in maps], bool), num_features, pa.bool_())
+    columns["lane_entry_lanes"] = ragged("entry_lanes", np.int64, pa.int64())
+    columns["lane_exit_lanes"] = ragged("exit_lanes", np.int64, pa.int64())
+    columns["stop_sign_lanes"] = ragged("stop_sign_lanes", np.int64, pa.int64())
+    b = [m.boundaries for m in maps]
+    columns["lane_boundaries"] = per_scene(
+        pa.StructArray.from_arrays(
+            [pa.array(cat([getattr(x, f.name) for x in b], f.type.to_pandas_dtype()), f.type) for f in LANE_BOUNDARY_TYPE],
+            fields=list(LANE_BOUNDARY_TYPE),
+        ),
+        np.array([len(x.feature) for x in b]), None,
+    )
+    n = [m.neighbors for m in maps]
+    nb_rows = np.concatenate([x.boundaries.values for x in n]) if n else np.zeros((0, 4), np.int64)
+    nb_struct = pa.StructArray.from_arrays(
+        [pa.array(nb_rows[:, i].astype(f.type.to_pandas_dtype()), f.type) for i, f in enumerate(BOUNDARY_TYPE)],
+        fields=list(BOUNDARY_TYPE),
+    )
+    neighbor_fields = list(LANE_NEIGHBOR_TYPE)
+    columns["lane_neighbors"] = per_scene(
+        pa.StructArray.from_arrays(
+            [pa.array(cat([getattr(x, f.name) for x in n], f.type.to_pandas_dtype()), f.type) for f in neighbor_fields[:-1]]
+            + [list_array(nb_struct, cat([x.boundaries.lengths() for x in n], np.int64))],
+            fields=neighbor_fields,
+        ),
+        np.array([len(x.feature) for x in n]), None,
+    )
+    columns["signal_lane"] = nested_list_array(cat([g.lane.values for g in sig], np.int64), signal_lengths,
+                                               signal_steps, pa.int64())
+    columns["signal_state"] = nested_list_array(cat([g.state for g in sig], np.int8), signal_lengths, signal_steps,
+                                                pa.int8())
+    for i, axis in enumerate("xyz"):
+        columns[f"signal_stop_{axis}_mm"] = nested_list_array(_to_mm(signal_points[:, i]), signal_lengths,
+                                                              signal_steps, pa.int32())
+    return pa.Table.from_pydict(columns, schema=SCENES_SCHEMA)
+
+
+def _split(values: np.ndarray, lengths: np.ndarray) -> list[np.ndarray]:
+    return np.split(values, np.cumsum(lengths)[:-1]) if len(lengths) else []
+
+
+def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
+    """The scenes of a table in :data:`SCENES_SCHEMA`, decoded column by column."""
+    col = {name: table.column(name) for name in table.schema.names}
+    rows = table.num_rows
+    ids = col["scenario_id"].to_pylist()
+    timestamps, (num_steps,) = flat_numpy(col["timestamps"])
+    num_tracks = flat_numpy(col["track_id"])[1][0]
+
+    def per_scene(name):
+        values, (lengths,) = flat_numpy(col[name])
+        return _split(values, lengths)
+
+    def nested(name, transform=None):
+        values, (outer, inner) = flat_numpy(col[name], 2)
+        if transform is not None:
+            values = transform(values)
+        return values, outer, inner
+
+    track_arrays = {}
+    for name, key in [("x", "x_mm"), ("y", "y_mm"), ("z", "z_mm")]:
+        track_arrays[name] = nested(key, _from_mm)[0]
+    for name in (*_STATE_FLOATS, "valid"):
+        track_arrays[name] = nested(name)[0]
+    track_ids, track_types = per_scene("track_id"), per_scene("track_type")
+    map_ids, map_kinds, map_subtypes = per_scene("map_id"), per_scene("map_kind"), per_scene("map_subtype")
+    speed, interp = per_scene("lane_speed_limit_mph"), per_scene("lane_interpolating")
+    px, features_per_scene, point_lengths = nested("map_x_mm", _from_mm)
+    py, pz = nested("map_y_mm", _from_mm)[0], nested("map_z_mm", _from_mm)[0]
+    points_all = np.stack([px, py, pz], axis=1)
+    ragged_cols = {name: nested(name) for name in ("lane_entry_lanes", "lane_exit_lanes", "stop_sign_lanes")}
+    sig_lane, sig_steps, sig_lengths = nested("signal_lane")
+    sig_state = nested("signal_state")[0]
+    sig_points = np.stack([nested(f"signal_stop_{a}_mm", _from_mm)[0] for a in "xyz"], axis=1)
+    boundaries = _StructRows(col["lane_boundaries"])
+    neighbors = _StructRows(col["lane_neighbors"])
+
+    scenes = []
+    offs = {"track": 0, "step": 0, "feature": 0, "point": 0, "sig_step": 0, "sig": 0}
+    cursor = {name: 0 for name in ragged_cols}
+    cursor_rows = {name: 0 for name in ragged_cols}
+    step_offsets = np.concatenate([[0], np.cumsum(num_steps)])
+    predict_index, predict_difficulty = per_scene("predict_index"), per_scene("predict_difficulty")
+    interest = per_scene("objects_of_interest")
+    for r in range(rows):
+        a, steps = int(num_tracks[r]), int(num_steps[r])
+        n_states = a * steps
+        s0 = offs["step"]
+        tracks = Tracks(
+            id=track_ids[r].astype(np.int64),
+            type=track_types[r].astype(np.int8),
+            **{name: values[s0 : s0 + n_states].reshape(a, steps) for name, values in track_arrays.items()},
+        )
+        offs["track"] += a
+        offs["step"] += n_states
+        f = int(features_per_scene[r])
+        f0 = offs["feature"]
+        lengths = point_lengths[f0 : f0 + f]
+        p0 = offs["point"]
+        npts = int(lengths.sum())
+        raggeds = {}
+        for name, (values, outer, inner) in ragged_cols.items():
+            count = int(outer[r])
+            row_lengths = inner[cursor_rows[name] : cursor_rows[name] + count]
+            total = int(row_lengths.sum())
+            raggeds[name] = Ragged.from_lengths(values[cursor[name] : cursor[name] + total].astype(np.int64),
+                                                row_lengths.astype(np.int64))
+            cursor[name] += total
+            cursor_rows[name] += count
+        map_features = MapFeatures(
+            id=map_ids[r].astype(np.int64),
+            kind=map_kinds[r].astype(np.int8),
+            subtype=map_subtypes[r].astype(np.int8),
+            points=Ragged.from_lengths(points_all[p0 : p0 + npts], lengths.astype(np.int64)),
+            speed_limit_mph=speed[r].astype(np.float64),
+            interpolating=interp[r].astype(bool),
+            entry_lanes=raggeds["lane_entry_lanes"],
+            exit_lanes=raggeds["lane_exit_lanes"],
+            stop_sign_lanes=raggeds["stop_sign_lanes"],
+            boundaries=LaneLinks(**boundaries.row(r)),
+            neighbors=LaneNeighbors(**neighbors.row(r)),
+        )
+        offs["feature"] += f
+        offs["point"] += npts
+        g_steps = int(sig_steps[r])
+        g_lengths = sig_lengths[offs["sig_step"] : offs["sig_step"] + g_steps]
+        g0, g_total = offs["sig"], int(g_lengths.sum())
+        signals = Signals(
+            lane=Ragged.from_lengths(sig_lane[g0 : g0 + g_total].astype(np.int64), g_lengths.astype(np.int64)),
+            state=sig_state[g0 : g0 + g_total].astype(np.int8),
+            stop_point=sig_points[g0 : g0 + g_total],
+        )
+        offs["sig_step"] += g_steps
+        offs["sig"] += g_total
+        scenes.append(
+            Scene(
+                scenario_id=ids[r],
+                timestamps=timestamps[step_offsets[r] : step_offsets[r + 1]],
+                current_time_index=int(col["current_time_index"][r].as_py()),
+                sdc_index=int(col["sdc_index"][r].as_py()),
+                predict_index=predict_index[r].astype(np.int32),
+                predict_difficulty=predict_difficulty[r].astype(np.int8),
+                objects_of_interest=interest[r].astype(np.int64),
+                tracks=tracks,
+                map=map_features,
+                signals=signals,
+            )
+        )
+    return scenes
+
+
+class _StructRows:
+    """A list<struct> column, split by scene into the keyword arrays of a dataclass.
+
+    A nested list<struct> field (a neighbour's boundaries) becomes a
+    :class:`Ragged` of (m, k) int64 rows.
+    """
+
+    def __init__(self, column):
+        values, lengths = flat(column)
+        self.offsets = np.concatenate([[0], np.cumsum(lengths)])
+        self.fields = {}
+        for field, child in zip(values.type, values.flatten()):
+            if pa.types.is_list(field.type):
+                rows, inner = flat(child)
+                table = np.stack([numpy_of(c).astype(np.int64) for c in rows.flatten()], axis=1)
+                self.fields[field.name] = (table.reshape(len(rows), -1), np.concatenate([[0], np.cumsum(inner)]))
+            else:
+                self.fields[field.name] = numpy_of(child).astype(field.type.to_pandas_dtype())
+
+    def row(self, r: int) -> dict:
+        a, b = self.offsets[r], self.offsets[r + 1]
+        out = {}
+        for name, values in self.fields.items():
+            if isinstance(values, tuple):
+                table, offsets = values
+                sub = offsets[a : b + 1]
+                out[name] = Ragged(table[sub[0] : sub[-1]], (sub - sub[0]).astype(np.int64))
+            else:
+                out[name] = values[a:b]
+        return out
+
+
+class ScenesDataset:
+    """A scenes dataset on disk: iterate its :class:`Scene` objects, or fetch one by id.
+
+    Iteration streams row group by row group, so memory stays flat however
+    large the dataset is. ``dataset["637f20cafde22ff8"]`` reads only the row
+    group that holds that scenario.
+    """
+
+    def __init__(self, path: str | Path):
+        from occsim.datasets.output import shard_files
+
+        self.path = Path(path)
+        self.files = shard_files(self.path)
+        self._index: dict[str, tuple[int, int, int]] | None = None
+
+    def __iter__(self) -> Iterator[Scene]:
+        for file in self.files:
+            parquet = pq.ParquetFile(file)
+            for group in range(parquet.num_row_groups):
+                yield from table_to_scenes(parquet.read_row_group(group))
+
+    def __len__(self) -> int:
+        return sum(pq.read_metadata(f).num_rows for f in self.files)
+
+    def ids(self) -> list[str]:
+        """Every scenario id, in dataset order."""
+        return list(self._locations())
+
+    def _locations(self) -> dict[str, tuple[int, int, int]]:
+        if self._index is None:
+            index = {}
+            for f, file in enumerate(self.files):
+                parquet = pq.ParquetFile(file)
+                for group in range(parquet.num_row_groups):
+                    ids = parquet.read_row_group(group, columns=["scenario_id"]).column(0).to_pylist()
+                    for row, scenario_id in enumerate(ids):
+                        index[scenario_id] = (f, group, row)
+            self._index = index
+        return self._index
+
+    def __contains__(self, scenario_id: str) -> bool:
+        return scenario_id in self._locations()
+
+    def __getitem__(self, scenario_id: str) -> Scene:
+        try:
+            f, group, row = self._locations()[scenario_id]
+        except KeyError:
+            raise OccsimError(
+                f"no scenario {scenario_id!r} in {self.path}; `occsim info {self.path} --ids` lists them"
+            ) from None
+        table = pq.ParquetFile(self.files[f]).read_row_group(group).slice(row, 1)
+        return table_to_scenes(table)[0]
+
+
+def read_scenes(path: str | Path) -> ScenesDataset:
+    """Open a scenes dataset written by ``occsim convert``."""
+    return ScenesDataset(path)

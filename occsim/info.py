@@ -1,0 +1,86 @@
+"""``occsim info``: what a dataset holds, counted from its data, and where it came from."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from occsim.datasets.arrow import flat_numpy
+from occsim.datasets.manifest import Manifest
+from occsim.datasets.output import shard_files
+from occsim.errors import OccsimError
+from occsim.types import MapKind, ObjectType
+
+
+def _tally_codes(files: list[Path], column: str, names: dict[int, str]) -> tuple[int, dict[str, int]]:
+    counts = np.zeros(max(names) + 1, np.int64)
+    for file in files:
+        parquet = pq.ParquetFile(file)
+        for group in range(parquet.num_row_groups):
+            codes, _ = flat_numpy(parquet.read_row_group(group, columns=[column]).column(0))
+            counts += np.bincount(codes.astype(np.int64), minlength=len(counts))[: len(counts)]
+    return int(counts.sum()), {name: int(counts[code]) for code, name in names.items()}
+
+
+def dataset_info(path: str | Path) -> dict:
+    """Facts about a dataset: its kind, schema version, counts (from the data) and provenance."""
+    path = Path(path)
+    if not path.is_dir():
+        raise OccsimError(f"{path}: no such dataset folder")
+    manifest = Manifest.read(path)
+    files = shard_files(path)
+    facts = {
+        "kind": manifest.kind,
+        "schema_version": manifest.schema_version,
+        "occsim_version": manifest.occsim_version,
+        "created": manifest.created,
+        "shards": len(files),
+        "bytes": sum(f.stat().st_size for f in files),
+    }
+    if manifest.kind == "scenes":
+        facts["scenarios"] = sum(pq.read_metadata(f).num_rows for f in files)
+        facts["tracks"], facts["tracks_by_type"] = _tally_codes(
+            files, "track_type", {t.value: t.name.lower() for t in ObjectType}
+        )
+        facts["map_features"], by_kind = _tally_codes(
+            files, "map_kind", {k.value: k.name.lower() for k in MapKind}
+        )
+        by_kind.pop("none")
+        facts["map_features_by_kind"] = by_kind
+        facts["skipped"] = len(manifest.counts.get("skipped", []))
+        facts["bytes_in"] = manifest.counts.get("bytes_in")
+    else:
+        from occsim.samples_info import samples_counts
+
+        facts.update(samples_counts(files))
+    facts["config"] = manifest.config
+    facts["inputs"] = manifest.inputs
+    return facts
+
+
+def scenario_ids(path: str | Path) -> list[str]:
+    """Every scenario id in a dataset, in order."""
+    ids: list[str] = []
+    for file in shard_files(path):
+        ids.extend(pq.read_table(file, columns=["scenario_id"]).column(0).to_pylist())
+    return list(dict.fromkeys(ids))
+
+
+def format_info(facts: dict) -> str:
+    """A readable table of :func:`dataset_info`'s facts."""
+    skip = {"config", "inputs"}
+    width = max(len(k) for k in facts)
+    lines = []
+    for key, value in facts.items():
+        if key in skip:
+            continue
+        if isinstance(value, dict):
+            lines.append(f"{key:<{width}}  " + ", ".join(f"{k} {v}" for k, v in value.items()))
+        else:
+            lines.append(f"{key:<{width}}  {value}")
+    lines.append(f"{'config':<{width}}  " + ", ".join(f"{k}={v}" for k, v in facts["config"].items()))
+    for entry in facts["inputs"]:
+        lines.append(f"{'input':<{width}}  {entry['path']} ({entry.get('bytes', '?')} bytes)")
+    return "\n".join(lines)

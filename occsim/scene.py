@@ -1,0 +1,225 @@
+"""The scene model: one WOMD scenario as plain dataclasses of numpy arrays.
+
+Shapes use A for tracks, T for time steps (91 in WOMD), F for map features,
+P for map points, S for signal lane states over all steps. Positions are in
+the world frame of the scenario, in metres; angles in radians; speeds in m/s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from occsim.types import MapKind, ObjectType
+
+
+@dataclass
+class Ragged:
+    """A list of variable-length rows stored flat.
+
+    Attributes:
+        values: (V, ...) the rows' items, concatenated.
+        offsets: (R + 1,) int64; row r is ``values[offsets[r]:offsets[r + 1]]``.
+    """
+
+    values: np.ndarray
+    offsets: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def __getitem__(self, row: int) -> np.ndarray:
+        return self.values[self.offsets[row] : self.offsets[row + 1]]
+
+    def lengths(self) -> np.ndarray:
+        """(R,) int64 number of items in each row."""
+        return np.diff(self.offsets)
+
+    def rows(self) -> np.ndarray:
+        """(V,) int64 row index of each item."""
+        return np.repeat(np.arange(len(self)), self.lengths())
+
+    @classmethod
+    def from_lengths(cls, values: np.ndarray, lengths: np.ndarray) -> Ragged:
+        offsets = np.zeros(len(lengths) + 1, np.int64)
+        np.cumsum(lengths, out=offsets[1:])
+        return cls(values, offsets)
+
+
+@dataclass
+class Tracks:
+    """Every track's identity and its state at every step.
+
+    Attributes:
+        id: (A,) int64 WOMD track id.
+        type: (A,) int8 :class:`~occsim.types.ObjectType` code.
+        x, y, z: (A, T) float64 box centre, world frame, metres.
+        length, width, height: (A, T) float32 box size, metres.
+        heading: (A, T) float32 yaw, radians, world frame.
+        velocity_x, velocity_y: (A, T) float32 m/s, world frame.
+        valid: (A, T) bool, whether the state was observed by WOMD's labelling.
+    """
+
+    id: np.ndarray
+    type: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    heading: np.ndarray
+    velocity_x: np.ndarray
+    velocity_y: np.ndarray
+    valid: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.id)
+
+    def boxes(self) -> np.ndarray:
+        """(A, T, 5) float64 oriented boxes ``[x, y, heading, length, width]``."""
+        return np.stack([self.x, self.y, self.heading, self.length, self.width], axis=-1).astype(np.float64)
+
+
+@dataclass
+class LaneLinks:
+    """A lane's boundary segments (``BoundarySegment``), one row each.
+
+    Attributes:
+        feature: (n,) int32 index into the map features of the lane that holds it.
+        side: (n,) int8 0 for left, 1 for right.
+        lane_start_index, lane_end_index: (n,) int32 point range along the lane.
+        boundary_feature_id: (n,) int64 id of the bounding road line or edge.
+        boundary_type: (n,) int8 :class:`~occsim.types.RoadLineType` code.
+    """
+
+    feature: np.ndarray
+    side: np.ndarray
+    lane_start_index: np.ndarray
+    lane_end_index: np.ndarray
+    boundary_feature_id: np.ndarray
+    boundary_type: np.ndarray
+
+
+@dataclass
+class LaneNeighbors:
+    """A lane's left and right neighbours (``LaneNeighbor``), one row each.
+
+    Attributes:
+        feature: (n,) int32 index into the map features of the lane that holds it.
+        side: (n,) int8 0 for left, 1 for right.
+        feature_id: (n,) int64 id of the neighbouring lane.
+        self_start_index, self_end_index, neighbor_start_index, neighbor_end_index: (n,) int32.
+        boundaries: the ``BoundarySegment`` rows between the two lanes, ragged by neighbour,
+            as (m, 4) int64 ``[lane_start_index, lane_end_index, boundary_feature_id, boundary_type]``.
+    """
+
+    feature: np.ndarray
+    side: np.ndarray
+    feature_id: np.ndarray
+    self_start_index: np.ndarray
+    self_end_index: np.ndarray
+    neighbor_start_index: np.ndarray
+    neighbor_end_index: np.ndarray
+    boundaries: Ragged
+
+
+@dataclass
+class MapFeatures:
+    """The static map: lanes, road lines and edges, stop signs, crosswalks, speed bumps, driveways.
+
+    Attributes:
+        id: (F,) int64 WOMD feature id.
+        kind: (F,) int8 :class:`~occsim.types.MapKind` code.
+        subtype: (F,) int8 lane, road line or road edge type; 0 for other kinds.
+        points: ragged by feature, (P, 3) float64 world xyz in metres: the polyline of a
+            lane, road line or road edge, the polygon of a crosswalk, speed bump or
+            driveway, the position of a stop sign.
+        speed_limit_mph: (F,) float64 a lane's speed limit; 0 for other kinds.
+        interpolating: (F,) bool whether a lane is interpolated (across intersections).
+        entry_lanes, exit_lanes: ragged by feature, int64 lane ids.
+        stop_sign_lanes: ragged by feature, int64 ids of the lanes a stop sign controls.
+        boundaries: every lane's boundary segments.
+        neighbors: every lane's neighbours.
+    """
+
+    id: np.ndarray
+    kind: np.ndarray
+    subtype: np.ndarray
+    points: Ragged
+    speed_limit_mph: np.ndarray
+    interpolating: np.ndarray
+    entry_lanes: Ragged
+    exit_lanes: Ragged
+    stop_sign_lanes: Ragged
+    boundaries: LaneLinks
+    neighbors: LaneNeighbors
+
+    def __len__(self) -> int:
+        return len(self.id)
+
+
+@dataclass
+class Signals:
+    """Traffic signal states (``DynamicMapState``), ragged by step.
+
+    Attributes:
+        lane: ragged by step, int64 id of the controlled lane.
+        state: (S,) int8 :class:`~occsim.types.SignalState` code, aligned with ``lane.values``.
+        stop_point: (S, 3) float64 world xyz of the stop line, metres.
+    """
+
+    lane: Ragged
+    state: np.ndarray
+    stop_point: np.ndarray
+
+
+@dataclass
+class Scene:
+    """One WOMD scenario.
+
+    Attributes:
+        scenario_id: WOMD's 16-hex-digit id.
+        timestamps: (T,) float64 seconds.
+        current_time_index: WOMD's current step (10).
+        sdc_index: index into ``tracks`` of the self-driving car.
+        predict_index: (Q,) int32 indices into ``tracks`` of ``tracks_to_predict``.
+        predict_difficulty: (Q,) int8 :class:`~occsim.types.Difficulty` codes.
+        objects_of_interest: (I,) int64 track ids.
+        tracks, map, signals: see their classes.
+    """
+
+    scenario_id: str
+    timestamps: np.ndarray
+    current_time_index: int
+    sdc_index: int
+    predict_index: np.ndarray
+    predict_difficulty: np.ndarray
+    objects_of_interest: np.ndarray
+    tracks: Tracks
+    map: MapFeatures
+    signals: Signals
+
+    def validate(self) -> None:
+        """Check shapes and dtypes in one place; raise ``ValueError`` on the first mismatch."""
+        t = self.tracks
+        num_tracks, num_steps = len(t), len(self.timestamps)
+        for f in fields(Tracks):
+            array = getattr(t, f.name)
+            want = (num_tracks,) if f.name in ("id", "type") else (num_tracks, num_steps)
+            if array.shape != want:
+                raise ValueError(f"{self.scenario_id}: tracks.{f.name} has shape {array.shape}, expected {want}")
+        if len(t) and not np.isin(t.type, [c.value for c in ObjectType]).all():
+            raise ValueError(f"{self.scenario_id}: unknown object type code")
+        m = self.map
+        if len(m.points) != len(m) or m.points.values.shape[1:] != (3,):
+            raise ValueError(f"{self.scenario_id}: map points do not match the features")
+        if len(m) and not np.isin(m.kind, [c.value for c in MapKind]).all():
+            raise ValueError(f"{self.scenario_id}: unknown map kind code")
+        if len(self.signals.lane) != len(self.signals.lane.offsets) - 1 or len(self.signals.state) != len(
+            self.signals.lane.values
+        ):
+            raise ValueError(f"{self.scenario_id}: signal arrays do not line up")
+        if not (-1 <= self.sdc_index < max(num_tracks, 1)):
+            raise ValueError(f"{self.scenario_id}: sdc_index {self.sdc_index} is out of range")

@@ -1,0 +1,1 @@
+"""Reading WOMD's Scenario-format TFRecords."""

@@ -1,0 +1,162 @@
+"""TFRecord framing: reading and writing, plain or GZIP, with CRC checks.
+
+A TFRecord file is a sequence of records, each framed as::
+
+    uint64 length | uint32 masked_crc32c(length) | data | uint32 masked_crc32c(data)
+
+occsim reads the framing itself rather than through tf.data, so that a worker
+process does not import TensorFlow, and so that an error can name the record
+index and say whether the file is truncated, corrupted or not a TFRecord at all.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import os
+import struct
+from collections.abc import Iterator
+from pathlib import Path
+
+import google_crc32c
+
+from occsim.errors import RecordError
+
+_GZIP_MAGIC = b"\x1f\x8b"
+_MASK_DELTA = 0xA282EAD8
+_LENGTH = struct.Struct("<Q")
+_CRC = struct.Struct("<I")
+
+
+def masked_crc(data: bytes) -> int:
+    """TFRecord's masked CRC32C of ``data``."""
+    crc = google_crc32c.value(data)
+    return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
+
+
+def is_gzip(path: str | os.PathLike) -> bool:
+    """True when the file starts with the GZIP magic bytes."""
+    with open(path, "rb") as f:
+        return f.read(2) == _GZIP_MAGIC
+
+
+def _open(path: str | os.PathLike) -> io.BufferedIOBase:
+    if is_gzip(path):
+        return gzip.open(path, "rb")
+    return open(path, "rb", buffering=1 << 20)
+
+
+def read_records(
+    path: str | os.PathLike, start: int = 0, stop: int | None = None, recover: bool = False
+) -> Iterator[tuple[int, bytes | RecordError]]:
+    """Yield ``(index, data)`` for the records ``start <= index < stop`` of a file.
+
+    Each record's framing and CRCs are checked. A problem raises
+    :class:`RecordError` naming the file and record index: an empty file, a
+    truncated one, a corrupted record, or a file that is not a TFRecord. With
+    ``recover``, a record whose data CRC does not match is yielded as
+    ``(index, RecordError)`` and reading goes on, since its framing still
+    tells where the next record starts.
+    """
+    path = str(path)
+    if os.path.getsize(path) == 0:
+        raise RecordError(path, 0, "the file is empty; expected TFRecord records of WOMD Scenario protos")
+    with _open(path) as f:
+        index = 0
+        while stop is None or index < stop:
+            try:
+                header = f.read(12)
+            except (OSError, EOFError) as exc:  # a damaged GZIP stream
+                raise RecordError(path, index, f"the GZIP stream is damaged ({exc})") from None
+            if not header:
+                if index == 0:
+                    raise RecordError(path, 0, "the file holds no records")
+                return
+            length = _check_header(path, index, header)
+            if index < start and not isinstance(f, gzip.GzipFile):
+                f.seek(length + 4, io.SEEK_CUR)
+                index += 1
+                continue
+            try:
+                body = f.read(length + 4)
+            except (OSError, EOFError) as exc:
+                raise RecordError(path, index, f"the GZIP stream is damaged ({exc})") from None
+            if len(body) < length + 4:
+                raise RecordError(
+                    path, index,
+                    f"truncated record: {length} bytes announced, the file ends after {max(len(body) - 4, 0)}",
+                )
+            data = body[:length]
+            (data_crc,) = _CRC.unpack_from(body, length)
+            if index >= start:
+                if masked_crc(data) != data_crc:
+                    error = RecordError(path, index, "corrupted record: the data CRC does not match")
+                    if not recover:
+                        raise error
+                    yield index, error
+                else:
+                    yield index, data
+            index += 1
+
+
+def _check_header(path: str, index: int, header: bytes) -> int:
+    if len(header) < 12:
+        raise RecordError(path, index, "truncated record: the file ends inside a record header")
+    (length,) = _LENGTH.unpack_from(header)
+    (length_crc,) = _CRC.unpack_from(header, 8)
+    if masked_crc(header[:8]) != length_crc:
+        if index == 0:
+            raise RecordError(path, 0, "not a TFRecord file: its first bytes are not a TFRecord record header")
+        raise RecordError(path, index, "corrupted record: the length header's CRC does not match")
+    return length
+
+
+def count_records(path: str | os.PathLike) -> int:
+    """Number of records in a file, from their headers alone.
+
+    A last record cut short still counts, so that the task that reads it
+    reports the truncation at its index. Raises :class:`RecordError` for an
+    empty file, one that is not a TFRecord, or a damaged header.
+    """
+    path = str(path)
+    if os.path.getsize(path) == 0:
+        raise RecordError(path, 0, "the file is empty; expected TFRecord records of WOMD Scenario protos")
+    count = 0
+    with _open(path) as f:
+        while True:
+            header = f.read(12)
+            if not header:
+                break
+            if len(header) < 12:
+                return count + 1
+            length = _check_header(path, count, header)
+            count += 1
+            if isinstance(f, gzip.GzipFile):
+                if len(f.read(length + 4)) < length + 4:
+                    break
+            else:
+                f.seek(length + 4, io.SEEK_CUR)
+    if count == 0:
+        raise RecordError(path, 0, "the file holds no records")
+    return count
+
+
+def frame(data: bytes) -> bytes:
+    """One record, framed."""
+    length = _LENGTH.pack(len(data))
+    return length + _CRC.pack(masked_crc(length)) + data + _CRC.pack(masked_crc(data))
+
+
+def write_records(path: str | os.PathLike, records: Iterator[bytes] | list[bytes], compress: bool = False) -> int:
+    """Write records to ``path`` (GZIP when ``compress``); return the bytes written.
+
+    The file appears under its name only when complete.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    opener = gzip.open if compress else open
+    with opener(tmp, "wb") as f:
+        for data in records:
+            f.write(frame(data))
+    os.replace(tmp, path)
+    return path.stat().st_size

@@ -1,0 +1,183 @@
+"""The batched wire decoder against the official protos, value by value."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from occsim.womd.scenario import decode_scenario
+from occsim.womd.wire import WireError
+from tests.womd_reference import from_scene, reference
+
+scenario_pb2 = pytest.importorskip("waymo_open_dataset.protos.scenario_pb2")
+map_pb2 = pytest.importorskip("waymo_open_dataset.protos.map_pb2")
+
+
+def test_field_numbers_match_the_official_descriptors():
+    from occsim.womd import scenario as s
+
+    def number(message, name):
+        return message.DESCRIPTOR.fields_by_name[name].number
+
+    assert {f.name: n for n, f in s.STATE.items()} == {
+        "x": number(scenario_pb2.ObjectState, "center_x"),
+        "y": number(scenario_pb2.ObjectState, "center_y"),
+        "z": number(scenario_pb2.ObjectState, "center_z"),
+        **{k: number(scenario_pb2.ObjectState, k) for k in
+           ("length", "width", "height", "heading", "velocity_x", "velocity_y", "valid")},
+    }
+    assert {f.name: n for n, f in s.POINT.items()} == {k: number(map_pb2.MapPoint, k) for k in "xyz"}
+    assert {f.name: n for n, f in s.BOUNDARY.items()} == {
+        f.name: f.number for f in map_pb2.BoundarySegment.DESCRIPTOR.fields}
+    assert {f.name: n for n, f in s.NEIGHBOR.items()} == {
+        f.name: f.number for f in map_pb2.LaneNeighbor.DESCRIPTOR.fields}
+    assert {f.name: n for n, f in s.LANE_STATE.items()} == {
+        f.name: f.number for f in map_pb2.TrafficSignalLaneState.DESCRIPTOR.fields}
+    kinds = {f.number: f.name for f in map_pb2.MapFeature.DESCRIPTOR.oneofs_by_name["feature_data"].fields}
+    assert {n: k.name.lower() for n, k in s.FEATURE_KINDS.items()} == kinds
+    sc = scenario_pb2.Scenario
+    assert (s.S_TIMESTAMPS, s.S_TRACKS, s.S_INTEREST, s.S_ID, s.S_SDC, s.S_DYNAMIC, s.S_MAP, s.S_CURRENT,
+            s.S_PREDICT) == tuple(number(sc, k) for k in (
+                "timestamps_seconds", "tracks", "objects_of_interest", "scenario_id", "sdc_track_index",
+                "dynamic_map_states", "map_features", "current_time_index", "tracks_to_predict"))
+    lane = map_pb2.LaneCenter
+    assert (s.L_SPEED, s.L_TYPE, s.L_INTERP, s.L_POLYLINE, s.L_ENTRY, s.L_EXIT, s.L_LEFT_NEIGHBORS,
+            s.L_RIGHT_NEIGHBORS, s.L_LEFT_BOUNDARIES, s.L_RIGHT_BOUNDARIES) == tuple(number(lane, k) for k in (
+                "speed_limit_mph", "type", "interpolating", "polyline", "entry_lanes", "exit_lanes",
+                "left_neighbors", "right_neighbors", "left_boundaries", "right_boundaries"))
+
+
+def test_real_scene_decodes_to_exactly_what_the_official_protos_give(real_record):
+    proto = scenario_pb2.Scenario.FromString(real_record)
+    scene = decode_scenario(real_record)
+    scene.validate()
+    assert from_scene(scene) == reference(proto)
+    assert scene.scenario_id == "637f20cafde22ff8"
+    assert scene.tracks.x.shape == (83, 91)
+    assert len(scene.map) == 301
+
+
+points = st.lists(st.tuples(*[st.floats(-1e4, 1e4, allow_nan=False)] * 3), max_size=6)
+ints = st.integers(-(2**31), 2**31 - 1)
+
+
+@st.composite
+def scenarios(draw):
+    """Small random Scenarios, with fields left out at random so that odd layouts appear."""
+    s = scenario_pb2.Scenario()
+    s.scenario_id = draw(st.text("0123456789abcdef", min_size=1, max_size=16))
+    steps = draw(st.integers(1, 5))
+    s.timestamps_seconds.extend([0.1 * i for i in range(steps)])
+    s.current_time_index = draw(st.integers(0, steps - 1))
+    for _ in range(draw(st.integers(0, 4))):
+        t = s.tracks.add()
+        t.id = draw(st.integers(0, 10**6))
+        t.object_type = draw(st.integers(0, 4))
+        for _ in range(steps):
+            state = t.states.add()
+            for name in ("center_x", "center_y", "center_z", "length", "width", "height", "heading",
+                         "velocity_x", "velocity_y"):
+                if draw(st.booleans()):
+                    setattr(state, name, draw(st.floats(-1e3, 1e3, width=32, allow_nan=False)))
+            if draw(st.booleans()):
+                state.valid = draw(st.booleans())
+    s.sdc_track_index = draw(st.integers(-1, max(len(s.tracks) - 1, 0)))
+    for i in range(draw(st.integers(0, len(s.tracks)))):
+        p = s.tracks_to_predict.add()
+        p.track_index = i
+        p.difficulty = draw(st.integers(0, 2))
+    s.objects_of_interest.extend(draw(st.lists(ints, max_size=3)))
+    for _ in range(draw(st.integers(0, 5))):
+        f = s.map_features.add()
+        f.id = draw(st.integers(-5, 10**12))
+        kind = draw(st.sampled_from(["lane", "road_line", "road_edge", "stop_sign", "crosswalk", "speed_bump",
+                                     "driveway", None]))
+        if kind == "lane":
+            lane = f.lane
+            lane.speed_limit_mph = draw(st.floats(0, 80))
+            lane.type = draw(st.integers(0, 3))
+            lane.interpolating = draw(st.booleans())
+            for x, y, z in draw(points):
+                lane.polyline.add(x=x, y=y, z=z)
+            lane.entry_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
+            lane.exit_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
+            for group in (lane.left_boundaries, lane.right_boundaries):
+                for _ in range(draw(st.integers(0, 2))):
+                    group.add(lane_start_index=draw(ints), lane_end_index=draw(st.integers(0, 300)),
+                              boundary_feature_id=draw(st.integers(0, 10**9)), boundary_type=draw(st.integers(0, 8)))
+            for group in (lane.left_neighbors, lane.right_neighbors):
+                for _ in range(draw(st.integers(0, 2))):
+                    n = group.add(feature_id=draw(st.integers(0, 10**9)), self_start_index=draw(ints),
+                                  self_end_index=draw(st.integers(0, 500)), neighbor_start_index=0,
+                                  neighbor_end_index=draw(st.integers(0, 500)))
+                    for _ in range(draw(st.integers(0, 2))):
+                        n.boundaries.add(lane_start_index=1, lane_end_index=draw(st.integers(0, 300)),
+                                         boundary_feature_id=draw(st.integers(0, 10**9)), boundary_type=2)
+        elif kind in ("road_line", "road_edge"):
+            msg = getattr(f, kind)
+            msg.type = draw(st.integers(0, 2))
+            for x, y, z in draw(points):
+                msg.polyline.add(x=x, y=y, z=z)
+        elif kind == "stop_sign":
+            f.stop_sign.lane.extend(draw(st.lists(st.integers(0, 10**6), max_size=3)))
+            if draw(st.booleans()):
+                f.stop_sign.position.x = draw(st.floats(-1e4, 1e4))
+        elif kind is not None:
+            msg = getattr(f, kind)
+            for x, y, z in draw(points):
+                msg.polygon.add(x=x, y=y, z=z)
+    for _ in range(draw(st.integers(0, steps))):
+        d = s.dynamic_map_states.add()
+        for _ in range(draw(st.integers(0, 3))):
+            ls = d.lane_states.add(lane=draw(st.integers(0, 10**6)), state=draw(st.integers(0, 8)))
+            if draw(st.booleans()):
+                ls.stop_point.x, ls.stop_point.y = draw(st.floats(-1e4, 1e4)), 1.5
+    return s
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenarios())
+def test_random_scenarios_decode_like_the_official_protos(proto):
+    data = proto.SerializeToString()
+    scene = decode_scenario(data)
+    scene.validate()
+    assert from_scene(scene) == reference(scenario_pb2.Scenario.FromString(data))
+
+
+def test_many_equal_records_with_one_odd_layout_still_decode_exactly():
+    s = scenario_pb2.Scenario(scenario_id="odd", timestamps_seconds=[0.0, 0.1, 0.2, 0.3])
+    t = s.tracks.add(id=7, object_type=1)
+    for i in range(4):
+        t.states.add(center_x=float(i), center_y=2.0, center_z=3.0, length=4.0, width=2.0, height=1.5,
+                     heading=0.5, velocity_x=1.0, velocity_y=0.0, valid=True)
+    # same length as the others, different fields: the decoder must not take it for the common layout
+    t.states[2].ClearField("center_z")
+    t.states[2].velocity_y = 9.0
+    t.states[2].ClearField("heading")
+    t.states[2].height = 2.5
+    scene = decode_scenario(s.SerializeToString())
+    assert from_scene(scene) == reference(s)
+
+
+def test_bytes_that_are_not_a_scenario_are_refused():
+    with pytest.raises(WireError):
+        decode_scenario(b"\x0a\x05hello\xff\xff")
+    with pytest.raises(WireError, match="scenario_id"):
+        decode_scenario(b"")
+
+
+def test_a_track_with_too_few_states_is_refused():
+    s = scenario_pb2.Scenario(scenario_id="short", timestamps_seconds=[0.0, 0.1])
+    s.tracks.add(id=1).states.add(valid=True)
+    with pytest.raises(WireError, match="1 states but the scenario has 2 steps"):
+        decode_scenario(s.SerializeToString())
+
+
+def test_decoded_arrays_have_documented_dtypes(real_record):
+    scene = decode_scenario(real_record)
+    t = scene.tracks
+    assert t.x.dtype == np.float64 and t.length.dtype == np.float32 and t.valid.dtype == bool
+    assert t.id.dtype == np.int64 and t.type.dtype == np.int8
+    assert scene.map.points.values.dtype == np.float64 and scene.map.points.values.shape[1] == 3
