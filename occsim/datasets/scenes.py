@@ -381,7 +381,7 @@ class _StructRows:
             if pa.types.is_list(field.type):
                 rows, inner = flat(child)
                 table = np.stack([numpy_of(c).astype(np.int64) for c in rows.flatten()], axis=1)
-                self.fields[field.name] = (table.reshape(len(rows), -1), np.concatenate([[0], np.cumsum(inner)]))
+                self.fields[field.name] = (table.reshape(len(rows), rows.type.num_fields), np.concatenate([[0], np.cumsum(inner)]))
             else:
                 self.fields[field.name] = numpy_of(child).astype(field.type.to_pandas_dtype())
 
