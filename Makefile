@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # The official WOMD protos, without the package's own pins (see docs/install.md).
 WAYMO := waymo-open-dataset-tf-2-12-0==1.6.7
 
-.PHONY: setup demo test lint
+.PHONY: setup demo test lint docs
 
 setup: $(VENV)/.installed
 
@@ -24,3 +24,8 @@ test: setup
 
 lint: setup
 	$(BIN)/ruff check .
+
+# Regenerate the files made from the code: schemas/, docs/format.md's tables, docs/cli.md.
+docs: setup
+	$(BIN)/python -m occsim.datasets.schemas
+	$(BIN)/typer occsim.cli utils docs --name occsim --output docs/cli.md

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import sys
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -20,7 +20,8 @@ from occsim.config import STORAGE
 
 app = typer.Typer(
     name="occsim",
-    help="Occlusion-aware datasets from the Waymo Open Motion Dataset, and the Scene Informer model that learns from them.",
+    help="Occlusion-aware datasets from the Waymo Open Motion Dataset, "
+    "and the Scene Informer model that learns from them.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -28,13 +29,15 @@ app = typer.Typer(
 )
 
 
-class OnError(str, Enum):
+class OnError(StrEnum):
+    """What ``convert`` does at a bad record."""
+
     fail = "fail"
     skip = "skip"
 
 
 Workers = Annotated[
-    int | None, typer.Option("--workers", "-w", min=1, help="Local worker processes [default: all cores].")
+    int | None, typer.Option("--workers", "-w", min=1, help="Local worker processes (default: all cores).")
 ]
 Resume = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run with the same inputs and options.")]
 Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace the dataset already in the output folder.")]
@@ -81,8 +84,17 @@ def convert(
     """Convert WOMD Scenario TFRecords into a sharded Parquet scenes dataset, one row per scenario."""
     from occsim.convert import convert as run
 
-    summary = _run(run, inputs, out, shard_size=shard_size, workers=workers, limit=limit, resume=resume,
-                   overwrite=overwrite, on_error=on_error.value)
+    summary = _run(
+        run,
+        inputs,
+        out,
+        shard_size=shard_size,
+        workers=workers,
+        limit=limit,
+        resume=resume,
+        overwrite=overwrite,
+        on_error=on_error.value,
+    )
     t = summary.tally
     rate = t.scenarios / summary.seconds if summary.seconds else 0.0
     lines = [
@@ -90,13 +102,17 @@ def convert(
         + (f" ({summary.shards_resumed} kept from the interrupted run)" if summary.shards_resumed else ""),
         f"  tracks        {t.tracks} (" + ", ".join(f"{k} {v}" for k, v in t.tracks_by_type.items() if v) + ")",
         f"  map features  {t.map_features} ("
-        + ", ".join(f"{k} {v}" for k, v in t.map_features_by_kind.items() if v) + ")",
+        + ", ".join(f"{k} {v}" for k, v in t.map_features_by_kind.items() if v)
+        + ")",
         f"  bytes         {_size(t.bytes_in)} in, {_size(summary.bytes_out)} out"
         + (f" ({summary.bytes_out / t.bytes_in:.2f}x)" if t.bytes_in else ""),
         f"  time          {summary.seconds:.1f} s ({rate:.0f} scenarios/s)",
     ]
-    odd = {"without map features": t.no_map, "with track gaps": t.track_gaps,
-           "with the SDC invalid at the current step": t.sdc_invalid_at_current}
+    odd = {
+        "without map features": t.no_map,
+        "with track gaps": t.track_gaps,
+        "with the SDC invalid at the current step": t.sdc_invalid_at_current,
+    }
     notes = [f"{v} {k}" for k, v in odd.items() if v]
     if t.single_point_polylines:
         notes.append(f"{t.single_point_polylines} single-point polylines")

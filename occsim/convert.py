@@ -299,16 +299,22 @@ def convert(
     if workers < 1:
         raise OccsimError(f"--workers must be at least 1 (got {workers})")
     tasks, described, skipped = plan_convert(inputs, out, shard_size, limit, on_error)
-    config = {"shard_size": shard_size, "limit": limit, "on_error": on_error,
-              "rows_per_group": STORAGE.rows_per_group, "compression": STORAGE.compression,
-              "position_scale": STORAGE.position_scale}
+    config = {
+        "shard_size": shard_size,
+        "limit": limit,
+        "on_error": on_error,
+        "rows_per_group": STORAGE.rows_per_group,
+        "compression": STORAGE.compression,
+        "position_scale": STORAGE.position_scale,
+    }
     plan = {"config": config, "inputs": [{k: e[k] for k in ("path", "bytes", "records", "used")} for e in described]}
     done = prepare_output(out, plan, [t.shard for t in tasks], resume, overwrite)
     todo = [t for t in tasks if t.shard not in done]
     digests = threading.Thread(target=_digest_inputs, args=(described,), daemon=True)
     digests.start()
-    results = run_tasks(_convert_shard, todo, workers, sum(t.stop - t.start for t in todo),
-                        "convert", " scenarios", progress)
+    results = run_tasks(
+        _convert_shard, todo, workers, sum(t.stop - t.start for t in todo), "convert", " scenarios", progress
+    )
     by_shard = {r.task.shard: r for r in results}
     tally = Tally(skipped=list(skipped))
     shards = []
@@ -316,20 +322,33 @@ def convert(
         if task.shard in by_shard:
             result = by_shard[task.shard]
             tally.merge(result.tally)
-            entry = {"file": task.shard, "rows": result.rows, "bytes": result.bytes_out,
-                     "input": task.path, "first_record": task.start, "records": task.stop - task.start,
-                     "tally": asdict(result.tally)}
+            entry = {
+                "file": task.shard,
+                "rows": result.rows,
+                "bytes": result.bytes_out,
+                "input": task.path,
+                "first_record": task.start,
+                "records": task.stop - task.start,
+                "tally": asdict(result.tally),
+            }
         else:
             entry = _resumed_entry(out, task)
             tally.merge(Tally(**entry["tally"]))
         shards.append(entry)
     digests.join()
     counts = asdict(tally)
-    manifest = Manifest(kind="scenes", schema_version=SCENES_SCHEMA_VERSION, config=config, inputs=described,
-                        shards=shards, counts=counts)
+    manifest = Manifest(
+        kind="scenes",
+        schema_version=SCENES_SCHEMA_VERSION,
+        config=config,
+        inputs=described,
+        shards=shards,
+        counts=counts,
+    )
     finish(out, manifest)
-    return ConvertSummary(str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done),
-                          time.perf_counter() - started)
+    return ConvertSummary(
+        str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done), time.perf_counter() - started
+    )
 
 
 def _resumed_entry(out: Path, task: ShardTask) -> dict:
@@ -341,5 +360,12 @@ def _resumed_entry(out: Path, task: ShardTask) -> dict:
     tally = json.loads(meta.metadata[b"occsim.tally"]) if meta.metadata and b"occsim.tally" in meta.metadata else None
     if tally is None:
         raise OccsimError(f"{path} was not written by this version of occsim; pass --overwrite to start again")
-    return {"file": task.shard, "rows": meta.num_rows, "bytes": path.stat().st_size, "input": task.path,
-            "first_record": task.start, "records": task.stop - task.start, "tally": tally}
+    return {
+        "file": task.shard,
+        "rows": meta.num_rows,
+        "bytes": path.stat().st_size,
+        "input": task.path,
+        "first_record": task.start,
+        "records": task.stop - task.start,
+        "tally": tally,
+    }

@@ -66,8 +66,9 @@ def run_tasks(
         ctx = mp.get_context("spawn")
         q = ctx.Queue()
         results: list[Any] = [None] * len(tasks)
-        with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(q,)) as pool:
+        with ProcessPoolExecutor(
+            min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(q,)
+        ) as pool:
             pending = {pool.submit(fn, task): i for i, task in enumerate(tasks)}
             try:
                 while pending:

@@ -44,9 +44,7 @@ def dataset_info(path: str | Path) -> dict:
         facts["tracks"], facts["tracks_by_type"] = _tally_codes(
             files, "track_type", {t.value: t.name.lower() for t in ObjectType}
         )
-        facts["map_features"], by_kind = _tally_codes(
-            files, "map_kind", {k.value: k.name.lower() for k in MapKind}
-        )
+        facts["map_features"], by_kind = _tally_codes(files, "map_kind", {k.value: k.name.lower() for k in MapKind})
         by_kind.pop("none")
         facts["map_features_by_kind"] = by_kind
         facts["skipped"] = len(manifest.counts.get("skipped", []))

@@ -25,8 +25,18 @@ def small_scenario(i: int, steps: int = 91, tracks: int = 4, features: int = 3, 
         t = s.tracks.add(id=100 + k, object_type=int(rng.integers(1, 4)))
         x0, y0, v = rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(0, 10)
         for step in range(steps):
-            t.states.add(center_x=x0 + v * 0.1 * step, center_y=y0, center_z=0.5, length=4.5, width=2.0,
-                         height=1.6, heading=0.0, velocity_x=v, velocity_y=0.0, valid=True)
+            t.states.add(
+                center_x=x0 + v * 0.1 * step,
+                center_y=y0,
+                center_z=0.5,
+                length=4.5,
+                width=2.0,
+                height=1.6,
+                heading=0.0,
+                velocity_x=v,
+                velocity_y=0.0,
+                valid=True,
+            )
     s.tracks_to_predict.add(track_index=min(1, tracks - 1), difficulty=1)
     for k in range(features):
         f = s.map_features.add(id=1000 + k)
@@ -52,6 +62,7 @@ def write_scenarios(path: Path, scenarios, compress: bool = False) -> Path:
 
 def tf_example_record() -> bytes:
     """A serialized tf.train.Example with one float feature, built byte by byte."""
+
     def field(number: int, payload: bytes) -> bytes:
         return bytes([number << 3 | 2, len(payload)]) + payload
 

@@ -48,7 +48,8 @@ def test_real_scene_round_trips_within_a_millimetre(real_tfrecord, tmp_path):
     got = from_scene(scene)
     positions = ["center_x", "center_y", "center_z", "features", "signals"]
     assert {k: v for k, v in got.items() if k not in positions} == {
-        k: v for k, v in expected.items() if k not in positions}
+        k: v for k, v in expected.items() if k not in positions
+    }
     for name in ("center_x", "center_y", "center_z"):
         assert np.abs(np.array(got[name]) - np.array(expected[name])).max() <= HALF_MM
     for g, e in zip(got["features"], expected["features"]):
@@ -68,8 +69,13 @@ def test_output_is_at_most_half_the_input(real_tfrecord, tmp_path):
 
 def test_folders_globs_and_gzip_are_read(inputs, tmp_path):
     a = convert([str(inputs)], tmp_path / "folder", shard_size=3, workers=1, progress=False)
-    b = convert([str(inputs / "*.tfrecord"), str(inputs / "b.tfrecord.gz")], tmp_path / "glob", shard_size=3,
-                workers=1, progress=False)
+    b = convert(
+        [str(inputs / "*.tfrecord"), str(inputs / "b.tfrecord.gz")],
+        tmp_path / "glob",
+        shard_size=3,
+        workers=1,
+        progress=False,
+    )
     assert a.tally.scenarios == b.tally.scenarios == 12
     assert rows_of(tmp_path / "folder") == rows_of(tmp_path / "glob")
     scenes = list(read_scenes(tmp_path / "folder"))
@@ -152,15 +158,20 @@ def test_bad_input_fails_naming_file_and_record(tmp_path, case):
 @pytest.mark.parametrize("case", ["crc", "truncated", "not-tfrecord", "tf-example", "empty"])
 def test_bad_input_exits_non_zero_from_the_command_line(tmp_path, case):
     path, index, message = bad_inputs(tmp_path)[case]
-    run = subprocess.run([*OCCSIM, "convert", str(path), "--out", str(tmp_path / "out")], capture_output=True, text=True)
+    run = subprocess.run(
+        [*OCCSIM, "convert", str(path), "--out", str(tmp_path / "out")], capture_output=True, text=True
+    )
     assert run.returncode != 0
     assert f"{path.name}, record {index}" in run.stderr and message in run.stderr
     assert "Traceback" not in run.stderr
 
 
 def test_missing_path_is_refused(tmp_path):
-    run = subprocess.run([*OCCSIM, "convert", str(tmp_path / "nope.tfrecord"), "--out", str(tmp_path / "o")],
-                         capture_output=True, text=True)
+    run = subprocess.run(
+        [*OCCSIM, "convert", str(tmp_path / "nope.tfrecord"), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 1 and "no such file or folder" in run.stderr
 
 
@@ -174,8 +185,11 @@ def test_skip_goes_on_and_counts_what_it_skipped(tmp_path):
     assert summary.tally.scenarios == 2 + 1 + 1
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert len(manifest["counts"]["skipped"]) == 5
-    run = subprocess.run([*OCCSIM, "convert", *paths, "--out", str(tmp_path / "cli"), "--on-error", "skip"],
-                         capture_output=True, text=True)
+    run = subprocess.run(
+        [*OCCSIM, "convert", *paths, "--out", str(tmp_path / "cli"), "--on-error", "skip"],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0 and "skipped       5 records" in run.stdout
 
 
@@ -247,8 +261,10 @@ def test_an_interrupted_run_resumes_to_the_same_rows(inputs, tmp_path, monkeypat
     summary = convert([str(inputs)], tmp_path / "out", shard_size=3, workers=1, resume=True, progress=False)
     assert summary.shards_resumed == 3 and summary.tally.scenarios == 12
     assert rows_of(tmp_path / "out") == rows_of(tmp_path / "clean")
-    assert json.loads((tmp_path / "out" / "manifest.json").read_text())["counts"] == json.loads(
-        (tmp_path / "clean" / "manifest.json").read_text())["counts"]
+    assert (
+        json.loads((tmp_path / "out" / "manifest.json").read_text())["counts"]
+        == json.loads((tmp_path / "clean" / "manifest.json").read_text())["counts"]
+    )
 
 
 def test_a_killed_process_leaves_no_partial_shard_and_resumes(real_tfrecord, tmp_path):

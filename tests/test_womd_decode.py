@@ -25,28 +25,75 @@ def test_field_numbers_match_the_official_descriptors():
         "x": number(scenario_pb2.ObjectState, "center_x"),
         "y": number(scenario_pb2.ObjectState, "center_y"),
         "z": number(scenario_pb2.ObjectState, "center_z"),
-        **{k: number(scenario_pb2.ObjectState, k) for k in
-           ("length", "width", "height", "heading", "velocity_x", "velocity_y", "valid")},
+        **{
+            k: number(scenario_pb2.ObjectState, k)
+            for k in ("length", "width", "height", "heading", "velocity_x", "velocity_y", "valid")
+        },
     }
     assert {f.name: n for n, f in s.POINT.items()} == {k: number(map_pb2.MapPoint, k) for k in "xyz"}
     assert {f.name: n for n, f in s.BOUNDARY.items()} == {
-        f.name: f.number for f in map_pb2.BoundarySegment.DESCRIPTOR.fields}
+        f.name: f.number for f in map_pb2.BoundarySegment.DESCRIPTOR.fields
+    }
     assert {f.name: n for n, f in s.NEIGHBOR.items()} == {
-        f.name: f.number for f in map_pb2.LaneNeighbor.DESCRIPTOR.fields}
+        f.name: f.number for f in map_pb2.LaneNeighbor.DESCRIPTOR.fields
+    }
     assert {f.name: n for n, f in s.LANE_STATE.items()} == {
-        f.name: f.number for f in map_pb2.TrafficSignalLaneState.DESCRIPTOR.fields}
+        f.name: f.number for f in map_pb2.TrafficSignalLaneState.DESCRIPTOR.fields
+    }
     kinds = {f.number: f.name for f in map_pb2.MapFeature.DESCRIPTOR.oneofs_by_name["feature_data"].fields}
     assert {n: k.name.lower() for n, k in s.FEATURE_KINDS.items()} == kinds
     sc = scenario_pb2.Scenario
-    assert (s.S_TIMESTAMPS, s.S_TRACKS, s.S_INTEREST, s.S_ID, s.S_SDC, s.S_DYNAMIC, s.S_MAP, s.S_CURRENT,
-            s.S_PREDICT) == tuple(number(sc, k) for k in (
-                "timestamps_seconds", "tracks", "objects_of_interest", "scenario_id", "sdc_track_index",
-                "dynamic_map_states", "map_features", "current_time_index", "tracks_to_predict"))
+    assert (
+        s.S_TIMESTAMPS,
+        s.S_TRACKS,
+        s.S_INTEREST,
+        s.S_ID,
+        s.S_SDC,
+        s.S_DYNAMIC,
+        s.S_MAP,
+        s.S_CURRENT,
+        s.S_PREDICT,
+    ) == tuple(
+        number(sc, k)
+        for k in (
+            "timestamps_seconds",
+            "tracks",
+            "objects_of_interest",
+            "scenario_id",
+            "sdc_track_index",
+            "dynamic_map_states",
+            "map_features",
+            "current_time_index",
+            "tracks_to_predict",
+        )
+    )
     lane = map_pb2.LaneCenter
-    assert (s.L_SPEED, s.L_TYPE, s.L_INTERP, s.L_POLYLINE, s.L_ENTRY, s.L_EXIT, s.L_LEFT_NEIGHBORS,
-            s.L_RIGHT_NEIGHBORS, s.L_LEFT_BOUNDARIES, s.L_RIGHT_BOUNDARIES) == tuple(number(lane, k) for k in (
-                "speed_limit_mph", "type", "interpolating", "polyline", "entry_lanes", "exit_lanes",
-                "left_neighbors", "right_neighbors", "left_boundaries", "right_boundaries"))
+    assert (
+        s.L_SPEED,
+        s.L_TYPE,
+        s.L_INTERP,
+        s.L_POLYLINE,
+        s.L_ENTRY,
+        s.L_EXIT,
+        s.L_LEFT_NEIGHBORS,
+        s.L_RIGHT_NEIGHBORS,
+        s.L_LEFT_BOUNDARIES,
+        s.L_RIGHT_BOUNDARIES,
+    ) == tuple(
+        number(lane, k)
+        for k in (
+            "speed_limit_mph",
+            "type",
+            "interpolating",
+            "polyline",
+            "entry_lanes",
+            "exit_lanes",
+            "left_neighbors",
+            "right_neighbors",
+            "left_boundaries",
+            "right_boundaries",
+        )
+    )
 
 
 def test_real_scene_decodes_to_exactly_what_the_official_protos_give(real_record):
@@ -77,8 +124,17 @@ def scenarios(draw):
         t.object_type = draw(st.integers(0, 4))
         for _ in range(steps):
             state = t.states.add()
-            for name in ("center_x", "center_y", "center_z", "length", "width", "height", "heading",
-                         "velocity_x", "velocity_y"):
+            for name in (
+                "center_x",
+                "center_y",
+                "center_z",
+                "length",
+                "width",
+                "height",
+                "heading",
+                "velocity_x",
+                "velocity_y",
+            ):
                 if draw(st.booleans()):
                     setattr(state, name, draw(st.floats(-1e3, 1e3, width=32, allow_nan=False)))
             if draw(st.booleans()):
@@ -92,8 +148,11 @@ def scenarios(draw):
     for _ in range(draw(st.integers(0, 5))):
         f = s.map_features.add()
         f.id = draw(st.integers(-5, 10**12))
-        kind = draw(st.sampled_from(["lane", "road_line", "road_edge", "stop_sign", "crosswalk", "speed_bump",
-                                     "driveway", None]))
+        kind = draw(
+            st.sampled_from(
+                ["lane", "road_line", "road_edge", "stop_sign", "crosswalk", "speed_bump", "driveway", None]
+            )
+        )
         if kind == "lane":
             lane = f.lane
             lane.speed_limit_mph = draw(st.floats(0, 80))
@@ -105,16 +164,28 @@ def scenarios(draw):
             lane.exit_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
             for group in (lane.left_boundaries, lane.right_boundaries):
                 for _ in range(draw(st.integers(0, 2))):
-                    group.add(lane_start_index=draw(ints), lane_end_index=draw(st.integers(0, 300)),
-                              boundary_feature_id=draw(st.integers(0, 10**9)), boundary_type=draw(st.integers(0, 8)))
+                    group.add(
+                        lane_start_index=draw(ints),
+                        lane_end_index=draw(st.integers(0, 300)),
+                        boundary_feature_id=draw(st.integers(0, 10**9)),
+                        boundary_type=draw(st.integers(0, 8)),
+                    )
             for group in (lane.left_neighbors, lane.right_neighbors):
                 for _ in range(draw(st.integers(0, 2))):
-                    n = group.add(feature_id=draw(st.integers(0, 10**9)), self_start_index=draw(ints),
-                                  self_end_index=draw(st.integers(0, 500)), neighbor_start_index=0,
-                                  neighbor_end_index=draw(st.integers(0, 500)))
+                    n = group.add(
+                        feature_id=draw(st.integers(0, 10**9)),
+                        self_start_index=draw(ints),
+                        self_end_index=draw(st.integers(0, 500)),
+                        neighbor_start_index=0,
+                        neighbor_end_index=draw(st.integers(0, 500)),
+                    )
                     for _ in range(draw(st.integers(0, 2))):
-                        n.boundaries.add(lane_start_index=1, lane_end_index=draw(st.integers(0, 300)),
-                                         boundary_feature_id=draw(st.integers(0, 10**9)), boundary_type=2)
+                        n.boundaries.add(
+                            lane_start_index=1,
+                            lane_end_index=draw(st.integers(0, 300)),
+                            boundary_feature_id=draw(st.integers(0, 10**9)),
+                            boundary_type=2,
+                        )
         elif kind in ("road_line", "road_edge"):
             msg = getattr(f, kind)
             msg.type = draw(st.integers(0, 2))
@@ -150,8 +221,18 @@ def test_many_equal_records_with_one_odd_layout_still_decode_exactly():
     s = scenario_pb2.Scenario(scenario_id="odd", timestamps_seconds=[0.0, 0.1, 0.2, 0.3])
     t = s.tracks.add(id=7, object_type=1)
     for i in range(4):
-        t.states.add(center_x=float(i), center_y=2.0, center_z=3.0, length=4.0, width=2.0, height=1.5,
-                     heading=0.5, velocity_x=1.0, velocity_y=0.0, valid=True)
+        t.states.add(
+            center_x=float(i),
+            center_y=2.0,
+            center_z=3.0,
+            length=4.0,
+            width=2.0,
+            height=1.5,
+            heading=0.5,
+            velocity_x=1.0,
+            velocity_y=0.0,
+            valid=True,
+        )
     # same length as the others, different fields: the decoder must not take it for the common layout
     t.states[2].ClearField("center_z")
     t.states[2].velocity_y = 9.0

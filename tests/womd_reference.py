@@ -36,31 +36,68 @@ def reference(proto) -> dict:
         "track_id": [t.id for t in proto.tracks],
         "track_type": [t.object_type for t in proto.tracks],
     }
-    for name in ("center_x", "center_y", "center_z", "length", "width", "height", "heading",
-                 "velocity_x", "velocity_y", "valid"):
+    for name in (
+        "center_x",
+        "center_y",
+        "center_z",
+        "length",
+        "width",
+        "height",
+        "heading",
+        "velocity_x",
+        "velocity_y",
+        "valid",
+    ):
         out[name] = [[getattr(s, name) for s in row] for row in states]
     feats = []
     for f in proto.map_features:
         which = f.WhichOneof("feature_data")
-        d = {"id": f.id, "kind": KINDS[which] if which else MapKind.NONE, "subtype": 0, "points": [],
-             "speed": 0.0, "interp": False, "entry": [], "exit": [], "stop_lanes": [],
-             "boundaries": [], "neighbors": []}
+        d = {
+            "id": f.id,
+            "kind": KINDS[which] if which else MapKind.NONE,
+            "subtype": 0,
+            "points": [],
+            "speed": 0.0,
+            "interp": False,
+            "entry": [],
+            "exit": [],
+            "stop_lanes": [],
+            "boundaries": [],
+            "neighbors": [],
+        }
         if which is None:
             feats.append(d)
             continue
         msg = getattr(f, which)
         if which == "lane":
-            d.update(subtype=msg.type, speed=msg.speed_limit_mph, interp=msg.interpolating,
-                     entry=list(msg.entry_lanes), exit=list(msg.exit_lanes))
+            d.update(
+                subtype=msg.type,
+                speed=msg.speed_limit_mph,
+                interp=msg.interpolating,
+                entry=list(msg.entry_lanes),
+                exit=list(msg.exit_lanes),
+            )
             d["points"] = [(p.x, p.y, p.z) for p in msg.polyline]
             for side, bs in ((0, msg.left_boundaries), (1, msg.right_boundaries)):
-                d["boundaries"] += [(side, b.lane_start_index, b.lane_end_index, b.boundary_feature_id,
-                                     b.boundary_type) for b in bs]
+                d["boundaries"] += [
+                    (side, b.lane_start_index, b.lane_end_index, b.boundary_feature_id, b.boundary_type) for b in bs
+                ]
             for side, ns in ((0, msg.left_neighbors), (1, msg.right_neighbors)):
-                d["neighbors"] += [(side, n.feature_id, n.self_start_index, n.self_end_index,
-                                    n.neighbor_start_index, n.neighbor_end_index,
-                                    [(b.lane_start_index, b.lane_end_index, b.boundary_feature_id,
-                                      b.boundary_type) for b in n.boundaries]) for n in ns]
+                d["neighbors"] += [
+                    (
+                        side,
+                        n.feature_id,
+                        n.self_start_index,
+                        n.self_end_index,
+                        n.neighbor_start_index,
+                        n.neighbor_end_index,
+                        [
+                            (b.lane_start_index, b.lane_end_index, b.boundary_feature_id, b.boundary_type)
+                            for b in n.boundaries
+                        ],
+                    )
+                    for n in ns
+                ]
         elif which in ("road_line", "road_edge"):
             d["subtype"] = msg.type
             d["points"] = [(p.x, p.y, p.z) for p in msg.polyline]
@@ -72,8 +109,10 @@ def reference(proto) -> dict:
             d["points"] = [(p.x, p.y, p.z) for p in msg.polygon]
         feats.append(d)
     out["features"] = feats
-    out["signals"] = [[(s.lane, s.state, s.stop_point.x, s.stop_point.y, s.stop_point.z) for s in d.lane_states]
-                      for d in proto.dynamic_map_states]
+    out["signals"] = [
+        [(s.lane, s.state, s.stop_point.x, s.stop_point.y, s.stop_point.z) for s in d.lane_states]
+        for d in proto.dynamic_map_states
+    ]
     return out
 
 
@@ -91,32 +130,69 @@ def from_scene(scene) -> dict:
         "track_type": t.type.tolist(),
     }
     names = {"center_x": "x", "center_y": "y", "center_z": "z"}
-    for name in ("center_x", "center_y", "center_z", "length", "width", "height", "heading",
-                 "velocity_x", "velocity_y", "valid"):
+    for name in (
+        "center_x",
+        "center_y",
+        "center_z",
+        "length",
+        "width",
+        "height",
+        "heading",
+        "velocity_x",
+        "velocity_y",
+        "valid",
+    ):
         out[name] = getattr(t, names.get(name, name)).tolist()
     feats = []
     for i in range(len(m)):
         sel_b = m.boundaries.feature == i
         sel_n = np.flatnonzero(m.neighbors.feature == i)
-        feats.append({
-            "id": int(m.id[i]), "kind": int(m.kind[i]), "subtype": int(m.subtype[i]),
-            "points": [tuple(p) for p in m.points[i].tolist()],
-            "speed": float(m.speed_limit_mph[i]), "interp": bool(m.interpolating[i]),
-            "entry": m.entry_lanes[i].tolist(), "exit": m.exit_lanes[i].tolist(),
-            "stop_lanes": m.stop_sign_lanes[i].tolist(),
-            "boundaries": list(zip(m.boundaries.side[sel_b].tolist(), m.boundaries.lane_start_index[sel_b].tolist(),
-                                   m.boundaries.lane_end_index[sel_b].tolist(),
-                                   m.boundaries.boundary_feature_id[sel_b].tolist(),
-                                   m.boundaries.boundary_type[sel_b].tolist())),
-            "neighbors": [(int(m.neighbors.side[j]), int(m.neighbors.feature_id[j]),
-                           int(m.neighbors.self_start_index[j]), int(m.neighbors.self_end_index[j]),
-                           int(m.neighbors.neighbor_start_index[j]), int(m.neighbors.neighbor_end_index[j]),
-                           [tuple(r) for r in m.neighbors.boundaries[j].tolist()]) for j in sel_n],
-        })
+        feats.append(
+            {
+                "id": int(m.id[i]),
+                "kind": int(m.kind[i]),
+                "subtype": int(m.subtype[i]),
+                "points": [tuple(p) for p in m.points[i].tolist()],
+                "speed": float(m.speed_limit_mph[i]),
+                "interp": bool(m.interpolating[i]),
+                "entry": m.entry_lanes[i].tolist(),
+                "exit": m.exit_lanes[i].tolist(),
+                "stop_lanes": m.stop_sign_lanes[i].tolist(),
+                "boundaries": list(
+                    zip(
+                        m.boundaries.side[sel_b].tolist(),
+                        m.boundaries.lane_start_index[sel_b].tolist(),
+                        m.boundaries.lane_end_index[sel_b].tolist(),
+                        m.boundaries.boundary_feature_id[sel_b].tolist(),
+                        m.boundaries.boundary_type[sel_b].tolist(),
+                    )
+                ),
+                "neighbors": [
+                    (
+                        int(m.neighbors.side[j]),
+                        int(m.neighbors.feature_id[j]),
+                        int(m.neighbors.self_start_index[j]),
+                        int(m.neighbors.self_end_index[j]),
+                        int(m.neighbors.neighbor_start_index[j]),
+                        int(m.neighbors.neighbor_end_index[j]),
+                        [tuple(r) for r in m.neighbors.boundaries[j].tolist()],
+                    )
+                    for j in sel_n
+                ],
+            }
+        )
     out["features"] = feats
-    out["signals"] = [[(int(lane), int(st), *map(float, p)) for lane, st, p in
-                       zip(g.lane[s].tolist(), g.state[g.lane.offsets[s]:g.lane.offsets[s + 1]].tolist(),
-                           g.stop_point[g.lane.offsets[s]:g.lane.offsets[s + 1]])] for s in range(len(g.lane))]
+    out["signals"] = [
+        [
+            (int(lane), int(st), *map(float, p))
+            for lane, st, p in zip(
+                g.lane[s].tolist(),
+                g.state[g.lane.offsets[s] : g.lane.offsets[s + 1]].tolist(),
+                g.stop_point[g.lane.offsets[s] : g.lane.offsets[s + 1]],
+            )
+        ]
+        for s in range(len(g.lane))
+    ]
     return out
 
 

@@ -72,8 +72,10 @@ class Manifest:
         path = Path(folder) / MANIFEST
         if not path.exists():
             if (Path(folder) / RUN_FILE).exists():
-                raise OccsimError(f"{folder} is an unfinished dataset (a run stopped before it ended); "
-                                  "finish it with the same command and --resume")
+                raise OccsimError(
+                    f"{folder} is an unfinished dataset (a run stopped before it ended); "
+                    "finish it with the same command and --resume"
+                )
             raise OccsimError(f"{folder} is not an occsim dataset: it has no {MANIFEST}")
         try:
             data = json.loads(path.read_text())

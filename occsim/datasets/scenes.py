@@ -68,7 +68,9 @@ SCENES_SCHEMA = pa.schema(
         _field("predict_difficulty", pa.list_(pa.int8()), "(Q,) their difficulty: 0 none, 1 level 1, 2 level 2."),
         _field("objects_of_interest", pa.list_(pa.int64()), "(I,) track ids of WOMD's objects of interest."),
         _field("track_id", pa.list_(pa.int64()), "(A,) WOMD track ids."),
-        _field("track_type", pa.list_(pa.int8()), "(A,) object type: 0 unset, 1 vehicle, 2 pedestrian, 3 cyclist, 4 other."),
+        _field(
+            "track_type", pa.list_(pa.int8()), "(A,) object type: 0 unset, 1 vehicle, 2 pedestrian, 3 cyclist, 4 other."
+        ),
         *[
             _field(f"{axis}_mm", _lists(pa.int32(), 2), f"(A, T) box centre {axis}, world frame, millimetres.")
             for axis in "xyz"
@@ -86,7 +88,9 @@ SCENES_SCHEMA = pa.schema(
             pa.list_(pa.int8()),
             "(F,) 1 lane, 2 road_line, 3 road_edge, 4 stop_sign, 5 crosswalk, 6 speed_bump, 7 driveway (0: none).",
         ),
-        _field("map_subtype", pa.list_(pa.int8()), "(F,) lane, road line or road edge type code (WOMD's); 0 otherwise."),
+        _field(
+            "map_subtype", pa.list_(pa.int8()), "(F,) lane, road line or road edge type code (WOMD's); 0 otherwise."
+        ),
         *[
             _field(
                 f"map_{axis}_mm",
@@ -113,9 +117,13 @@ SCENES_SCHEMA = pa.schema(
             "the neighbour's id, the overlapping point ranges, and the boundaries between them.",
         ),
         _field("signal_lane", _lists(pa.int64(), 2), "(T, n) ids of the lanes with a signal state at each step."),
-        _field("signal_state", _lists(pa.int8(), 2), "(T, n) their signal state (WOMD's TrafficSignalLaneState codes)."),
+        _field(
+            "signal_state", _lists(pa.int8(), 2), "(T, n) their signal state (WOMD's TrafficSignalLaneState codes)."
+        ),
         *[
-            _field(f"signal_stop_{axis}_mm", _lists(pa.int32(), 2), f"(T, n) stop point {axis}, world frame, millimetres.")
+            _field(
+                f"signal_stop_{axis}_mm", _lists(pa.int32(), 2), f"(T, n) stop point {axis}, world frame, millimetres."
+            )
             for axis in "xyz"
         ],
     ],
@@ -180,8 +188,10 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
     def ragged(name, dtype, type_, source=maps):
         rows = [getattr(m, name) for m in source]
         return nested_list_array(
-            cat([r.values for r in rows], dtype), cat([r.lengths() for r in rows], np.int64),
-            np.array([len(r) for r in rows]), type_,
+            cat([r.values for r in rows], dtype),
+            cat([r.lengths() for r in rows], np.int64),
+            np.array([len(r) for r in rows]),
+            type_,
         )
 
     def per_scene(values, lengths, type_):
@@ -192,12 +202,21 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
         "timestamps": per_scene(cat([s.timestamps for s in scenes], np.float64), num_steps, pa.float64()),
         "current_time_index": pa.array([s.current_time_index for s in scenes], pa.int32()),
         "sdc_index": pa.array([s.sdc_index for s in scenes], pa.int32()),
-        "predict_index": per_scene(cat([s.predict_index for s in scenes], np.int32),
-                                   np.array([len(s.predict_index) for s in scenes]), pa.int32()),
-        "predict_difficulty": per_scene(cat([s.predict_difficulty for s in scenes], np.int8),
-                                        np.array([len(s.predict_index) for s in scenes]), pa.int8()),
-        "objects_of_interest": per_scene(cat([s.objects_of_interest for s in scenes], np.int64),
-                                         np.array([len(s.objects_of_interest) for s in scenes]), pa.int64()),
+        "predict_index": per_scene(
+            cat([s.predict_index for s in scenes], np.int32),
+            np.array([len(s.predict_index) for s in scenes]),
+            pa.int32(),
+        ),
+        "predict_difficulty": per_scene(
+            cat([s.predict_difficulty for s in scenes], np.int8),
+            np.array([len(s.predict_index) for s in scenes]),
+            pa.int8(),
+        ),
+        "objects_of_interest": per_scene(
+            cat([s.objects_of_interest for s in scenes], np.int64),
+            np.array([len(s.objects_of_interest) for s in scenes]),
+            pa.int64(),
+        ),
         "track_id": per_scene(cat([t.id for t in tracks], np.int64), num_tracks, pa.int64()),
         "track_type": per_scene(cat([t.type for t in tracks], np.int8), num_tracks, pa.int8()),
     }
@@ -213,8 +232,9 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
     columns["map_subtype"] = per_scene(cat([m.subtype for m in maps], np.int8), num_features, pa.int8())
     for i, axis in enumerate("xyz"):
         columns[f"map_{axis}_mm"] = nested_list_array(_to_mm(points[:, i]), point_lengths, num_features, pa.int32())
-    columns["lane_speed_limit_mph"] = per_scene(cat([m.speed_limit_mph for m in maps], np.float64), num_features,
-                                                pa.float64())
+    columns["lane_speed_limit_mph"] = per_scene(
+        cat([m.speed_limit_mph for m in maps], np.float64), num_features, pa.float64()
+    )
     columns["lane_interpolating"] = per_scene(cat([m.interpolating for m in maps], bool), num_features, pa.bool_())
     columns["lane_entry_lanes"] = ragged("entry_lanes", np.int64, pa.int64())
     columns["lane_exit_lanes"] = ragged("exit_lanes", np.int64, pa.int64())
@@ -222,10 +242,14 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
     b = [m.boundaries for m in maps]
     columns["lane_boundaries"] = per_scene(
         pa.StructArray.from_arrays(
-            [pa.array(cat([getattr(x, f.name) for x in b], f.type.to_pandas_dtype()), f.type) for f in LANE_BOUNDARY_TYPE],
+            [
+                pa.array(cat([getattr(x, f.name) for x in b], f.type.to_pandas_dtype()), f.type)
+                for f in LANE_BOUNDARY_TYPE
+            ],
             fields=list(LANE_BOUNDARY_TYPE),
         ),
-        np.array([len(x.feature) for x in b]), None,
+        np.array([len(x.feature) for x in b]),
+        None,
     )
     n = [m.neighbors for m in maps]
     nb_rows = np.concatenate([x.boundaries.values for x in n]) if n else np.zeros((0, 4), np.int64)
@@ -236,19 +260,26 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
     neighbor_fields = list(LANE_NEIGHBOR_TYPE)
     columns["lane_neighbors"] = per_scene(
         pa.StructArray.from_arrays(
-            [pa.array(cat([getattr(x, f.name) for x in n], f.type.to_pandas_dtype()), f.type) for f in neighbor_fields[:-1]]
+            [
+                pa.array(cat([getattr(x, f.name) for x in n], f.type.to_pandas_dtype()), f.type)
+                for f in neighbor_fields[:-1]
+            ]
             + [list_array(nb_struct, cat([x.boundaries.lengths() for x in n], np.int64))],
             fields=neighbor_fields,
         ),
-        np.array([len(x.feature) for x in n]), None,
+        np.array([len(x.feature) for x in n]),
+        None,
     )
-    columns["signal_lane"] = nested_list_array(cat([g.lane.values for g in sig], np.int64), signal_lengths,
-                                               signal_steps, pa.int64())
-    columns["signal_state"] = nested_list_array(cat([g.state for g in sig], np.int8), signal_lengths, signal_steps,
-                                                pa.int8())
+    columns["signal_lane"] = nested_list_array(
+        cat([g.lane.values for g in sig], np.int64), signal_lengths, signal_steps, pa.int64()
+    )
+    columns["signal_state"] = nested_list_array(
+        cat([g.state for g in sig], np.int8), signal_lengths, signal_steps, pa.int8()
+    )
     for i, axis in enumerate("xyz"):
-        columns[f"signal_stop_{axis}_mm"] = nested_list_array(_to_mm(signal_points[:, i]), signal_lengths,
-                                                              signal_steps, pa.int32())
+        columns[f"signal_stop_{axis}_mm"] = nested_list_array(
+            _to_mm(signal_points[:, i]), signal_lengths, signal_steps, pa.int32()
+        )
     return pa.Table.from_pydict(columns, schema=SCENES_SCHEMA)
 
 
@@ -320,8 +351,9 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
             count = int(outer[r])
             row_lengths = inner[cursor_rows[name] : cursor_rows[name] + count]
             total = int(row_lengths.sum())
-            raggeds[name] = Ragged.from_lengths(values[cursor[name] : cursor[name] + total].astype(np.int64),
-                                                row_lengths.astype(np.int64))
+            raggeds[name] = Ragged.from_lengths(
+                values[cursor[name] : cursor[name] + total].astype(np.int64), row_lengths.astype(np.int64)
+            )
             cursor[name] += total
             cursor_rows[name] += count
         map_features = MapFeatures(
@@ -381,7 +413,10 @@ class _StructRows:
             if pa.types.is_list(field.type):
                 rows, inner = flat(child)
                 table = np.stack([numpy_of(c).astype(np.int64) for c in rows.flatten()], axis=1)
-                self.fields[field.name] = (table.reshape(len(rows), rows.type.num_fields), np.concatenate([[0], np.cumsum(inner)]))
+                self.fields[field.name] = (
+                    table.reshape(len(rows), rows.type.num_fields),
+                    np.concatenate([[0], np.cumsum(inner)]),
+                )
             else:
                 self.fields[field.name] = numpy_of(child).astype(field.type.to_pandas_dtype())
 

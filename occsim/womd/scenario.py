@@ -117,6 +117,7 @@ K_T_ID_VARINT = T_ID << 3 | VARINT
 K_T_STATES_LEN = T_STATES << 3 | LEN
 K_T_TYPE_VARINT = T_TYPE << 3 | VARINT
 
+
 class _Spans:
     """Byte spans of repeated records, collected run by run and expanded at once."""
 

@@ -83,7 +83,8 @@ def read_records(
                 raise RecordError(path, index, f"the GZIP stream is damaged ({exc})") from None
             if len(body) < length + 4:
                 raise RecordError(
-                    path, index,
+                    path,
+                    index,
                     f"truncated record: {length} bytes announced, the file ends after {max(len(body) - 4, 0)}",
                 )
             data = body[:length]

@@ -256,10 +256,19 @@ def _matches(records: np.ndarray, steps: list[tuple]) -> np.ndarray:
     return good
 
 
+MAX_LAYOUTS = 8
+"""Layouts learnt per record length before the rest are decoded field by field."""
+
+
 def decode_records(
     buf: bytes, starts: np.ndarray, lengths: np.ndarray, layout: dict[int, Field]
 ) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]]:
     """Decode many records of one message type at once.
+
+    Records are grouped by length. Within a group, the layout of the first
+    record is learnt and every record that follows it is decoded at once; the
+    next record that does not is learnt in turn, up to :data:`MAX_LAYOUTS`
+    layouts, and whatever is left is decoded field by field.
 
     Args:
         buf: the serialized bytes that hold the records.
@@ -278,64 +287,88 @@ def decode_records(
     found = {spec.name: [] for spec in layout.values() if spec.kind == "records"}
     data = np.frombuffer(buf, np.uint8)
     if n and lengths.min() == lengths.max():
-        groups = [(int(lengths[0]), None)]
+        groups = [(int(lengths[0]), np.arange(n))]
     else:
         unique, inverse = np.unique(lengths, return_inverse=True)
         groups = [(length, np.flatnonzero(inverse == g)) for g, length in enumerate(unique.tolist())]
+    slow = []
     for length, rows in groups:
         if length == 0:
             continue
-        first = int(starts[0 if rows is None else rows[0]])
-        steps = _learn(buf, first, first + length, layout)
-        if rows is None:
-            rows = slice(None)
-        if not steps:
-            good = np.zeros(n if isinstance(rows, slice) else len(rows), bool)
-        else:
-            # one gather of every record of this length: a (rows, length) byte matrix
-            records = sliding_window_view(data, length)[starts[rows]]
-            good = _matches(records, steps)
-            if good.all():
-                ok, matched = rows, records
+        # one gather of every record of this length: a (rows, length) byte matrix
+        records = sliding_window_view(data, length)[starts[rows]]
+        pending = np.ones(len(rows), bool)
+        for _ in range(MAX_LAYOUTS):
+            first = int(np.argmax(pending))
+            start = int(starts[rows[first]])
+            steps = _learn(buf, start, start + length, layout)
+            if not steps:
+                slow.append(rows[first])
+                pending[first] = False
             else:
-                ok, matched = np.arange(n)[rows][good], records[good]
-            fixed = [(name, kind, off + len(key)) for off, key, name, kind, _ in steps if kind in ("f64", "f32")]
-            if fixed:
-                view = matched.view(
-                    np.dtype(
-                        {
-                            "names": [name for name, _, _ in fixed],
-                            "formats": ["<f8" if kind == "f64" else "<f4" for _, kind, _ in fixed],
-                            "offsets": [at for _, _, at in fixed],
-                            "itemsize": length,
-                        }
-                    )
-                )[:, 0]
-            for off, key, name, kind, width in steps:
-                at = off + len(key)
-                if name is None:
-                    continue
-                if kind in ("f64", "f32"):
-                    values[name][ok] = view[name]
-                elif kind == "records":
-                    owner = np.arange(n)[ok]
-                    found[name].append(np.stack([owner, starts[owner] + at, np.full(len(owner), width)], 1))
-                elif width == 1:
-                    values[name][ok] = matched[:, at]
-                else:
-                    weights = np.left_shift(np.uint64(1), np.arange(width, dtype=np.uint64) * np.uint64(7))
-                    raw = (matched[:, at : at + width] & 0x7F).astype(np.uint64)
-                    values[name][ok] = (raw * weights).sum(axis=1).view(np.int64)
-        slow = {name: [] for name in found}
-        for row in np.arange(n)[rows][~good]:
-            s = int(starts[row])
-            _decode_one(buf, s, s + int(lengths[row]), layout, values | slow, int(row))
-        for name, rows_found in slow.items():
-            if rows_found:
-                found[name].append(np.asarray(rows_found, np.int64))
+                good = pending & _matches(records, steps)
+                _extract(
+                    records[good] if not good.all() else records,
+                    rows[good],
+                    starts,
+                    steps,
+                    values,
+                    found,
+                    whole=bool(good.all()) and len(rows) == n,
+                )
+                pending &= ~good
+            if not pending.any():
+                break
+        slow.extend(rows[pending])
+    extra = {name: [] for name in found}
+    for row in slow:
+        s = int(starts[row])
+        _decode_one(buf, s, s + int(lengths[row]), layout, values | extra, int(row))
+    for name, rows_found in extra.items():
+        if rows_found:
+            found[name].append(np.asarray(rows_found, np.int64))
     spans = {}
     for name, parts in found.items():
         table = np.concatenate(parts) if parts else np.zeros((0, 3), np.int64)
         table = table[np.lexsort((table[:, 1], table[:, 0]))]
         spans[name] = (table[:, 1], table[:, 2], table[:, 0])
     return values, spans
+
+
+def _extract(
+    matched: np.ndarray,
+    rows: np.ndarray,
+    starts: np.ndarray,
+    steps: list[tuple],
+    values: dict,
+    found: dict,
+    whole: bool,
+) -> None:
+    """Decode the (k, length) byte matrix of records that follow one learnt layout into ``rows``."""
+    target = slice(None) if whole else rows
+    fixed = [(name, kind, off + len(key)) for off, key, name, kind, _ in steps if kind in ("f64", "f32")]
+    if fixed:
+        view = matched.view(
+            np.dtype(
+                {
+                    "names": [name for name, _, _ in fixed],
+                    "formats": ["<f8" if kind == "f64" else "<f4" for _, kind, _ in fixed],
+                    "offsets": [at for _, _, at in fixed],
+                    "itemsize": matched.shape[1],
+                }
+            )
+        )[:, 0]
+    for off, key, name, kind, width in steps:
+        at = off + len(key)
+        if name is None:
+            continue
+        if kind in ("f64", "f32"):
+            values[name][target] = view[name]
+        elif kind == "records":
+            found[name].append(np.stack([rows, starts[rows] + at, np.full(len(rows), width)], 1))
+        elif width == 1:
+            values[name][target] = matched[:, at]
+        else:
+            weights = np.left_shift(np.uint64(1), np.arange(width, dtype=np.uint64) * np.uint64(7))
+            raw = (matched[:, at : at + width] & 0x7F).astype(np.uint64)
+            values[name][target] = (raw * weights).sum(axis=1).view(np.int64)
