@@ -142,6 +142,108 @@ def info(
     typer.echo(json.dumps(facts, indent=2) if as_json else format_info(facts))
 
 
+class Obs(StrEnum):
+    """Names for the observability settings of the paper."""
+
+    full = "full"
+    partial = "partial"
+    limited = "limited"
+
+
+@app.command()
+def occlude(
+    scenes: Annotated[Path, typer.Argument(help="A scenes dataset (occsim convert).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the samples dataset to write.")],
+    prob: Annotated[
+        float | None,
+        typer.Option(min=0.0, max=1.0, help="Probability that each occluder's shadow is active (0..1)."),
+    ] = None,
+    obs: Annotated[Obs | None, typer.Option(help="full (prob 0), partial (needs --prob) or limited (prob 1).")] = None,
+    mode: Annotated[
+        str | None, typer.Option(help="occinf: the training variant, one occlusion at full observability.")
+    ] = None,
+    interest: Annotated[
+        str, typer.Option(help="Occlusion of interest: union (all active shadows), single (the paper's), none.")
+    ] = "union",
+    visibility: Annotated[
+        str, typer.Option(help="When an agent is hidden: center, all-corners, any-corner or fraction:F.")
+    ] = "center",
+    ego: Annotated[str, typer.Option(help="sdc, or predict (every track in tracks_to_predict).")] = "sdc",
+    times: Annotated[
+        list[int] | None, typer.Option("--times", help="Sample time step t (repeat for several; 10..50).")
+    ] = None,
+    range_m: Annotated[float, typer.Option("--range", help="What a sample keeps around the ego (m).")] = 60.0,
+    seed: Annotated[int, typer.Option(help="Seed of every draw.")] = 0,
+    anchors: Annotated[str, typer.Option(help="Occlusion anchor sampler: grid, uniform or poisson.")] = "grid",
+    spacing: Annotated[float, typer.Option(help="Grid step, or poisson minimum distance (m).")] = 1.5,
+    count: Annotated[int, typer.Option(help="How many uniform anchors.")] = 500,
+    cap: Annotated[int, typer.Option(help="At most this many occlusion anchors.")] = 500,
+    query: Annotated[str, typer.Option(help="all, or corridor: only occlusions along the ego's future path.")] = "all",
+    corridor_width: Annotated[float, typer.Option(help="Width of the --query corridor (m).")] = 4.0,
+    label: Annotated[
+        str, typer.Option(help="nearest (a hidden agent's nearest anchor) or footprint (every anchor in its box).")
+    ] = "nearest",
+    workers: Workers = None,
+    resume: Resume = False,
+    overwrite: Overwrite = False,
+):
+    """Compute occlusions from the ego, apply an observability setting, and write training samples."""
+    from occsim.config import TIMING
+    from occsim.observability import OccludeConfig
+    from occsim.occlude import occlude as run
+
+    p = _observability(prob, obs, mode)
+    if mode == "occinf":
+        interest = "single"
+    config = _run(
+        OccludeConfig,
+        prob=p,
+        interest=interest,
+        visibility=visibility,
+        ego=ego,
+        times=tuple(times or [TIMING.current_index]),
+        range_m=range_m,
+        seed=seed,
+        anchors=anchors,
+        spacing_m=spacing,
+        count=count,
+        cap=cap,
+        query=query,
+        corridor_width_m=corridor_width,
+        label=label,
+    )
+    summary = _run(run, scenes, out, config, workers=workers, resume=resume, overwrite=overwrite)
+    t = summary.tally
+    lines = [
+        f"wrote {out}: {t.samples} samples from {t.scenes} scenes in {summary.shards} shards"
+        + (f" ({summary.shards_resumed} kept from the interrupted run)" if summary.shards_resumed else ""),
+        f"  observability  p = {config.prob}, interest {config.interest}, visibility {config.visibility}",
+        f"  agents at t    {t.hidden_agents} hidden, {t.observed_agents} observed (the egos left out)",
+        f"  anchors        {t.anchors} ({t.occlusion_anchors} in occlusions, {t.occupied_anchors} occupied)",
+        f"  time           {summary.seconds:.1f} s ({t.samples / max(summary.seconds, 1e-9):.0f} samples/s)",
+    ]
+    if t.without_sample:
+        lines.append("  no sample for  " + "; ".join(f"{v} x {k}" for k, v in t.without_sample.items()))
+    typer.echo("\n".join(lines))
+
+
+def _observability(prob: float | None, obs: Obs | None, mode: str | None) -> float:
+    """The p that --prob, --obs and --mode name together; contradictions are refused."""
+    if mode not in (None, "occinf"):
+        _fail(f"--mode must be occinf (got {mode!r})")
+    named = {Obs.full: 0.0, Obs.limited: 1.0}
+    if obs == Obs.partial and prob is None:
+        _fail("--obs partial needs --prob P")
+    if obs in named and prob is not None and prob != named[obs]:
+        _fail(f"--obs {obs.value} means --prob {named[obs]:g}, not {prob:g}")
+    p = named.get(obs, prob) if obs is not None else prob
+    if mode == "occinf":
+        if p not in (None, 0.0):
+            _fail("--mode occinf is full observability with one occlusion: it takes no --prob")
+        return 0.0
+    return 0.0 if p is None else p
+
+
 def main() -> None:
     """Entry point of the ``occsim`` console script."""
     app(prog_name="occsim")

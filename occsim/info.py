@@ -49,13 +49,36 @@ def dataset_info(path: str | Path) -> dict:
         facts["map_features_by_kind"] = by_kind
         facts["skipped"] = len(manifest.counts.get("skipped", []))
         facts["bytes_in"] = manifest.counts.get("bytes_in")
-    else:
-        from occsim.samples_info import samples_counts
-
-        facts.update(samples_counts(files))
+    elif manifest.kind == "samples":
+        facts.update(_samples_counts(files))
     facts["config"] = manifest.config
     facts["inputs"] = manifest.inputs
     return facts
+
+
+def _samples_counts(files: list[Path]) -> dict:
+    """Samples, anchors and agents at t, counted from the data (the ego, agent 0, left out of the agents)."""
+    counts = dict.fromkeys(
+        ("samples", "anchors", "occlusion_anchors", "occupied_anchors", "hidden_agents", "observed_agents"), 0
+    )
+    columns = ["anchor_is_occlusion", "anchor_agent", "hidden", "observed"]
+    for file in files:
+        parquet = pq.ParquetFile(file)
+        for group in range(parquet.num_row_groups):
+            table = parquet.read_row_group(group, columns=columns)
+            counts["samples"] += table.num_rows
+            occlusion, _ = flat_numpy(table.column("anchor_is_occlusion"))
+            agent, _ = flat_numpy(table.column("anchor_agent"))
+            counts["anchors"] += len(agent)
+            counts["occlusion_anchors"] += int(occlusion.sum())
+            counts["occupied_anchors"] += int((occlusion & (agent >= 0)).sum())
+            for name in ("hidden", "observed"):
+                values, (agents, _) = flat_numpy(table.column(name), 2)
+                at_t = values.reshape(-1, 11)[:, -1]
+                first = np.concatenate([[0], np.cumsum(agents)[:-1]])  # each sample's ego row
+                at_t[first] = False
+                counts[f"{name}_agents"] += int(at_t.sum())
+    return counts
 
 
 def scenario_ids(path: str | Path) -> list[str]:

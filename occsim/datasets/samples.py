@@ -1,0 +1,260 @@
+"""The samples dataset: one Parquet row per (scenario, ego, t), and its reader.
+
+Everything a model reads is float32 in the ego frame at t. Shadows are stored
+as WKB, which shapely, GeoPandas and DuckDB's spatial extension read directly.
+:data:`SAMPLES_SCHEMA` is the one definition of the layout.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import shapely
+
+from occsim.datasets.arrow import flat_numpy, list_array, nested_list_array
+from occsim.sample import Sample
+from occsim.scene import Ragged
+
+SAMPLES_SCHEMA_VERSION = 1
+
+
+def _field(name: str, type_: pa.DataType, doc: str) -> pa.Field:
+    return pa.field(name, type_, nullable=False, metadata={"doc": doc})
+
+
+_F32_2 = pa.list_(pa.list_(pa.float32()))
+_BOOL_2 = pa.list_(pa.list_(pa.bool_()))
+_HISTORY = ("x", "y", "heading", "velocity_x", "velocity_y")
+
+SAMPLES_SCHEMA = pa.schema(
+    [
+        _field("scenario_id", pa.string(), "WOMD scenario id."),
+        _field("ego_id", pa.int64(), "Track id of the ego (agent 0)."),
+        _field("t", pa.int32(), "The sample's time step in the scenario."),
+        _field("prob", pa.float32(), "Observability p: the probability each occluder's shadow is active."),
+        _field("ego_pose", pa.list_(pa.float64()), "(3,) the ego's world x, y (m) and heading (rad) at t."),
+        _field("agent_ids", pa.list_(pa.int64()), "(A,) track ids of the agents within range, the ego first."),
+        _field("agent_type", pa.list_(pa.int8()), "(A,) object type codes."),
+        _field("agent_length", pa.list_(pa.float32()), "(A,) box length (m) at the last valid history step."),
+        _field("agent_width", pa.list_(pa.float32()), "(A,) box width (m) at the last valid history step."),
+        *[
+            _field(f"history_{n}", _F32_2, f"(A, 11) {n.replace('_', ' ')} over t-10..t, ego frame; 0 where not valid.")
+            for n in _HISTORY
+        ],
+        _field("valid", _BOOL_2, "(A, 11) WOMD has the state."),
+        _field("hidden", _BOOL_2, "(A, 11) valid at that step but inside an active shadow."),
+        _field("observed", _BOOL_2, "(A, 11) valid and not hidden."),
+        _field("future_x", _F32_2, "(A, 40) true x over t+1..t+40, ego frame."),
+        _field("future_y", _F32_2, "(A, 40) true y over t+1..t+40, ego frame."),
+        _field("future_valid", _BOOL_2, "(A, 40) WOMD has the future state."),
+        _field("map_x", _F32_2, "(M, P) x of the thinned map polylines within range, ego frame."),
+        _field("map_y", _F32_2, "(M, P) y of the thinned map polylines within range, ego frame."),
+        _field("map_kind", pa.list_(pa.int8()), "(M,) map kind code of each polyline."),
+        _field("map_subtype", pa.list_(pa.int8()), "(M,) lane, road line or road edge type code."),
+        _field("map_feature_id", pa.list_(pa.int64()), "(M,) WOMD id of the feature each polyline comes from."),
+        _field("occluders", pa.list_(pa.int32()), "(O,) agents whose shadows are active."),
+        _field("shadows_wkb", pa.list_(pa.binary()), "(O,) WKB of each active shadow at t (empty if not valid at t)."),
+        _field("occlusion_wkb", pa.binary(), "WKB of the union of the active shadows at t."),
+        _field("interest_wkb", pa.binary(), "WKB of the occlusion of interest, where occlusion anchors lie."),
+        _field("interest_occluder", pa.int32(), "The agent whose shadow is the occlusion of interest, or -1."),
+        _field("anchor_x", pa.list_(pa.float32()), "(N,) anchor x, ego frame: observed agents' first."),
+        _field("anchor_y", pa.list_(pa.float32()), "(N,) anchor y, ego frame."),
+        _field("anchor_is_occlusion", pa.list_(pa.bool_()), "(N,) an occlusion anchor (else an observed agent's)."),
+        _field(
+            "anchor_agent",
+            pa.list_(pa.int32()),
+            "(N,) the agent an anchor stands for, whose future is its target; -1 for a free anchor.",
+        ),
+    ],
+    metadata={"occsim.kind": "samples", "occsim.schema_version": str(SAMPLES_SCHEMA_VERSION)},
+)
+
+
+def _cat(arrays, dtype) -> np.ndarray:
+    return np.concatenate([np.asarray(a, dtype).ravel() for a in arrays]) if arrays else np.zeros(0, dtype)
+
+
+def samples_to_table(samples: list[Sample]) -> pa.Table:
+    """One row per sample, in :data:`SAMPLES_SCHEMA`."""
+    n_agents = np.array([len(s.agent_ids) for s in samples])
+    per_agent = lambda arrays, steps, dtype, type_: nested_list_array(  # noqa: E731
+        _cat(arrays, dtype), np.full(int(n_agents.sum()), steps), n_agents, type_
+    )
+    n_anchors = np.array([len(s.anchors) for s in samples])
+    n_maps = np.array([len(s.map_points) for s in samples])
+    wkb = lambda g: shapely.to_wkb(g) if not g.is_empty else b""  # noqa: E731
+    cols = {
+        "scenario_id": pa.array([s.scenario_id for s in samples], pa.string()),
+        "ego_id": pa.array([s.ego_id for s in samples], pa.int64()),
+        "t": pa.array([s.t for s in samples], pa.int32()),
+        "prob": pa.array([s.prob for s in samples], pa.float32()),
+        "ego_pose": list_array(_cat([s.ego_pose for s in samples], np.float64), np.full(len(samples), 3), pa.float64()),
+        "agent_ids": list_array(_cat([s.agent_ids for s in samples], np.int64), n_agents, pa.int64()),
+        "agent_type": list_array(_cat([s.agent_type for s in samples], np.int8), n_agents, pa.int8()),
+        "agent_length": list_array(_cat([s.size[:, 0] for s in samples], np.float32), n_agents, pa.float32()),
+        "agent_width": list_array(_cat([s.size[:, 1] for s in samples], np.float32), n_agents, pa.float32()),
+    }
+    for i, name in enumerate(_HISTORY):
+        cols[f"history_{name}"] = per_agent([s.history[..., i] for s in samples], 11, np.float32, pa.float32())
+    for name in ("valid", "hidden", "observed"):
+        cols[name] = per_agent([getattr(s, name) for s in samples], 11, bool, pa.bool_())
+    cols["future_x"] = per_agent([s.future[..., 0] for s in samples], 40, np.float32, pa.float32())
+    cols["future_y"] = per_agent([s.future[..., 1] for s in samples], 40, np.float32, pa.float32())
+    cols["future_valid"] = per_agent([s.future_valid for s in samples], 40, bool, pa.bool_())
+    point_lengths = _cat([s.map_points.lengths() for s in samples], np.int64)
+    for i, axis in enumerate("xy"):
+        cols[f"map_{axis}"] = nested_list_array(
+            _cat([s.map_points.values[:, i] for s in samples], np.float32), point_lengths, n_maps, pa.float32()
+        )
+    cols["map_kind"] = list_array(_cat([s.map_kind for s in samples], np.int8), n_maps, pa.int8())
+    cols["map_subtype"] = list_array(_cat([s.map_subtype for s in samples], np.int8), n_maps, pa.int8())
+    cols["map_feature_id"] = list_array(_cat([s.map_feature_id for s in samples], np.int64), n_maps, pa.int64())
+    cols["occluders"] = list_array(
+        _cat([s.occluders for s in samples], np.int32), np.array([len(s.occluders) for s in samples]), pa.int32()
+    )
+    cols["shadows_wkb"] = pa.array([[wkb(g) for g in s.shadows] for s in samples], pa.list_(pa.binary()))
+    cols["occlusion_wkb"] = pa.array([wkb(s.occlusion) for s in samples], pa.binary())
+    cols["interest_wkb"] = pa.array([wkb(s.interest) for s in samples], pa.binary())
+    cols["interest_occluder"] = pa.array([s.interest_occluder for s in samples], pa.int32())
+    cols["anchor_x"] = list_array(_cat([s.anchors[:, 0] for s in samples], np.float32), n_anchors, pa.float32())
+    cols["anchor_y"] = list_array(_cat([s.anchors[:, 1] for s in samples], np.float32), n_anchors, pa.float32())
+    cols["anchor_is_occlusion"] = list_array(
+        _cat([s.anchor_is_occlusion for s in samples], bool), n_anchors, pa.bool_()
+    )
+    cols["anchor_agent"] = list_array(_cat([s.anchor_agent for s in samples], np.int32), n_anchors, pa.int32())
+    return pa.Table.from_pydict(cols, schema=SAMPLES_SCHEMA)
+
+
+def _geometry(blob: bytes) -> shapely.Geometry:
+    return shapely.from_wkb(blob) if blob else shapely.Polygon()
+
+
+def table_to_samples(table: pa.Table) -> list[Sample]:
+    """The samples of a table in :data:`SAMPLES_SCHEMA`."""
+    col = {name: table.column(name) for name in table.schema.names}
+    rows = table.num_rows
+
+    def split(name, depth=1):
+        values, lengths = flat_numpy(col[name], depth)
+        return values, [np.concatenate([[0], np.cumsum(level)]) for level in lengths]
+
+    agent_ids, (agent_off,) = split("agent_ids")
+    per_agent = {}
+    for name in [f"history_{n}" for n in _HISTORY] + [
+        "valid",
+        "hidden",
+        "observed",
+        "future_x",
+        "future_y",
+        "future_valid",
+    ]:
+        per_agent[name] = split(name, 2)[0]
+    simple = {
+        name: split(name)
+        for name in (
+            "agent_type",
+            "agent_length",
+            "agent_width",
+            "map_kind",
+            "map_subtype",
+            "map_feature_id",
+            "occluders",
+            "anchor_x",
+            "anchor_y",
+            "anchor_is_occlusion",
+            "anchor_agent",
+            "ego_pose",
+        )
+    }
+    map_x, (map_off, point_off) = split("map_x", 2)
+    map_y = split("map_y", 2)[0]
+    shadows = col["shadows_wkb"].to_pylist()
+    out = []
+    for r in range(rows):
+        a0, a1 = int(agent_off[r]), int(agent_off[r + 1])
+        n = a1 - a0
+
+        def agents(name, steps):
+            return per_agent[name][a0 * steps : a1 * steps].reshape(n, steps)
+
+        def row(name):
+            values, (offsets,) = simple[name]
+            return values[offsets[r] : offsets[r + 1]]
+
+        m0, m1 = int(map_off[r]), int(map_off[r + 1])
+        p0, p1 = int(point_off[m0]), int(point_off[m1])
+        history = np.stack([agents(f"history_{k}", 11) for k in _HISTORY], axis=-1)
+        out.append(
+            Sample(
+                scenario_id=col["scenario_id"][r].as_py(),
+                ego_id=int(col["ego_id"][r].as_py()),
+                t=int(col["t"][r].as_py()),
+                prob=float(col["prob"][r].as_py()),
+                ego_pose=row("ego_pose"),
+                agent_ids=agent_ids[a0:a1],
+                agent_type=row("agent_type"),
+                size=np.stack([row("agent_length"), row("agent_width")], axis=1),
+                history=history,
+                valid=agents("valid", 11),
+                hidden=agents("hidden", 11),
+                observed=agents("observed", 11),
+                future=np.stack([agents("future_x", 40), agents("future_y", 40)], axis=-1),
+                future_valid=agents("future_valid", 40),
+                map_points=Ragged(
+                    np.stack([map_x[p0:p1], map_y[p0:p1]], axis=1), (point_off[m0 : m1 + 1] - p0).astype(np.int64)
+                ),
+                map_kind=row("map_kind"),
+                map_subtype=row("map_subtype"),
+                map_feature_id=row("map_feature_id"),
+                occluders=row("occluders"),
+                shadows=np.array([_geometry(b) for b in shadows[r]], dtype=object),
+                occlusion=_geometry(col["occlusion_wkb"][r].as_py()),
+                interest=_geometry(col["interest_wkb"][r].as_py()),
+                interest_occluder=int(col["interest_occluder"][r].as_py()),
+                anchors=np.stack([row("anchor_x"), row("anchor_y")], axis=1),
+                anchor_is_occlusion=row("anchor_is_occlusion"),
+                anchor_agent=row("anchor_agent"),
+            )
+        )
+    return out
+
+
+class SamplesDataset:
+    """A samples dataset on disk: iterate its :class:`Sample` objects (streaming), or index them."""
+
+    def __init__(self, path: str | Path):
+        from occsim.datasets.manifest import Manifest
+        from occsim.datasets.output import shard_files
+
+        self.path = Path(path)
+        self.manifest = Manifest.read(self.path)
+        self.files = shard_files(self.path)
+
+    def __iter__(self) -> Iterator[Sample]:
+        for file in self.files:
+            parquet = pq.ParquetFile(file)
+            for group in range(parquet.num_row_groups):
+                yield from table_to_samples(parquet.read_row_group(group))
+
+    def __len__(self) -> int:
+        return sum(pq.read_metadata(f).num_rows for f in self.files)
+
+    def __getitem__(self, index: int) -> Sample:
+        """The sample at a position in dataset order."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"sample {index} is out of range: {self.path} holds {len(self)}")
+        for file in self.files:
+            rows = pq.read_metadata(file).num_rows
+            if index < rows:
+                return table_to_samples(pq.read_table(file).slice(index, 1))[0]
+            index -= rows
+        raise IndexError(index)
+
+
+def read_samples(path: str | Path) -> SamplesDataset:
+    """Open a samples dataset written by ``occsim occlude``."""
+    return SamplesDataset(path)

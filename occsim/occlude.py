@@ -1,0 +1,196 @@
+"""``occsim occlude``: a scenes dataset into a samples dataset.
+
+One task per scenes shard, written to one samples shard of the same number.
+Each sample's draws are seeded by (seed, scenario, ego, t), so the rows are the
+same whatever the number of workers or the order the shards run in.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from occsim.config import STORAGE
+from occsim.datasets.manifest import Manifest, file_digest
+from occsim.datasets.output import ShardWriter, finish, prepare_output, shard_files
+from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
+from occsim.datasets.scenes import table_to_scenes
+from occsim.errors import OccsimError
+from occsim.executor import default_workers, report, run_tasks
+from occsim.observability import OccludeConfig, Thinned, egos_of, make_sample
+from occsim.sample import Sample
+
+
+@dataclass
+class SampleTally:
+    """What a samples shard (or dataset) holds."""
+
+    scenes: int = 0
+    samples: int = 0
+    agents: int = 0
+    hidden_agents: int = 0
+    observed_agents: int = 0
+    anchors: int = 0
+    occlusion_anchors: int = 0
+    occupied_anchors: int = 0
+    occluded_targets: int = 0
+    without_sample: dict = field(default_factory=dict)
+
+    def add(self, sample: Sample) -> None:
+        self.samples += 1
+        self.agents += len(sample.agent_ids)
+        # at t, without the ego (agent 0), which is always observed
+        self.hidden_agents += int(sample.hidden[1:, -1].sum())
+        self.observed_agents += int(sample.observed[1:, -1].sum())
+        self.anchors += len(sample.anchors)
+        self.occlusion_anchors += int(sample.anchor_is_occlusion.sum())
+        self.occupied_anchors += int((sample.occupied & sample.anchor_is_occlusion).sum())
+        self.occluded_targets += len(np.unique(sample.anchor_agent[sample.anchor_is_occlusion & sample.occupied]))
+
+    def merge(self, other: SampleTally) -> None:
+        for name, value in asdict(other).items():
+            if isinstance(value, dict):
+                mine = getattr(self, name)
+                for key, count in value.items():
+                    mine[key] = mine.get(key, 0) + count
+            else:
+                setattr(self, name, getattr(self, name) + value)
+
+
+@dataclass(frozen=True)
+class OccludeTask:
+    scenes: str
+    shard: str
+    out: str
+    config: OccludeConfig
+
+
+@dataclass
+class OccludeSummary:
+    out: str
+    tally: SampleTally
+    bytes_out: int
+    shards: int
+    shards_resumed: int
+    seconds: float
+
+
+def samples_of(scene, config: OccludeConfig) -> tuple[list[Sample], dict[str, int]]:
+    """Every sample of one scene, and why any (ego, t) gave none."""
+    thinned = Thinned.of(scene, config.map_spacing_m)
+    samples, missing = [], {}
+    for ego in egos_of(scene, config):
+        for t in config.times:
+            made = make_sample(scene, ego, t, config, thinned)
+            if isinstance(made, str):
+                missing[made] = missing.get(made, 0) + 1
+            else:
+                samples.append(made)
+    if not egos_of(scene, config):
+        missing["no ego"] = missing.get("no ego", 0) + 1
+    return samples, missing
+
+
+def _occlude_shard(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
+    tally = SampleTally()
+    writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA)
+    batch: list[Sample] = []
+    try:
+        parquet = pq.ParquetFile(task.scenes)
+        for group in range(parquet.num_row_groups):
+            scenes = table_to_scenes(parquet.read_row_group(group))
+            for scene in scenes:
+                samples, missing = samples_of(scene, task.config)
+                tally.scenes += 1
+                for sample in samples:
+                    tally.add(sample)
+                tally.merge(SampleTally(without_sample=missing))
+                batch.extend(samples)
+                if len(batch) >= STORAGE.rows_per_group:
+                    writer.write(samples_to_table(batch))
+                    batch = []
+            report(len(scenes))
+        if batch:
+            writer.write(samples_to_table(batch))
+        rows = writer.rows
+        size = writer.close({"occsim.tally": json.dumps(asdict(tally))})
+    except BaseException:
+        writer.abort()
+        raise
+    return task.shard, rows, size, tally
+
+
+def occlude(
+    scenes: str | os.PathLike,
+    out: str | os.PathLike,
+    config: OccludeConfig = OccludeConfig(),
+    workers: int | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> OccludeSummary:
+    """Make a samples dataset at ``out`` from the scenes dataset at ``scenes``.
+
+    Raises:
+        OccsimError: bad arguments, a damaged scenes dataset, or an output folder that is not safe to write.
+    """
+    started = time.perf_counter()
+    scenes, out = Path(scenes), Path(out)
+    if not scenes.is_dir():
+        raise OccsimError(f"{scenes}: no such scenes dataset")
+    source = Manifest.read(scenes)
+    if source.kind != "scenes":
+        raise OccsimError(f"{scenes} is a {source.kind} dataset; occlude reads a scenes dataset (occsim convert)")
+    workers = default_workers() if workers is None else workers
+    if workers < 1:
+        raise OccsimError(f"--workers must be at least 1 (got {workers})")
+    files = shard_files(scenes)
+    inputs = [
+        {"path": str(f.resolve()), "bytes": f.stat().st_size, "rows": pq.read_metadata(f).num_rows} for f in files
+    ]
+    tasks = [OccludeTask(str(f), f"samples-{i:05d}.parquet", str(out), config) for i, f in enumerate(files)]
+    plan = {"config": config.as_dict(), "inputs": inputs}
+    done = prepare_output(out, plan, [t.shard for t in tasks], resume, overwrite)
+    todo = [t for t in tasks if t.shard not in done]
+    results = run_tasks(
+        _occlude_shard,
+        todo,
+        workers,
+        sum(i["rows"] for i in inputs[: len(tasks)] if Path(i["path"]).name not in done),
+        "occlude",
+        " scenes",
+        progress,
+    )
+    by_shard = {shard: (rows, size, tally) for shard, rows, size, tally in results}
+    tally = SampleTally()
+    shards = []
+    for task in tasks:
+        if task.shard in by_shard:
+            rows, size, t = by_shard[task.shard]
+        else:
+            path = out / task.shard
+            meta = pq.read_metadata(path)
+            rows, size = meta.num_rows, path.stat().st_size
+            t = SampleTally(**json.loads(meta.metadata[b"occsim.tally"]))
+        tally.merge(t)
+        shards.append({"file": task.shard, "rows": rows, "bytes": size, "input": task.scenes, "tally": asdict(t)})
+    for entry in inputs:
+        entry["sha256"] = file_digest(entry["path"])
+    manifest = Manifest(
+        kind="samples",
+        schema_version=SAMPLES_SCHEMA_VERSION,
+        config=config.as_dict(),
+        inputs=[{"scenes": str(scenes.resolve()), "scenes_created": source.created}] + inputs,
+        shards=shards,
+        counts=asdict(tally),
+    )
+    finish(out, manifest)
+    return OccludeSummary(
+        str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done), time.perf_counter() - started
+    )
