@@ -129,7 +129,7 @@ def _occlude_shard(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
 def occlude(
     scenes: str | os.PathLike,
     out: str | os.PathLike,
-    config: OccludeConfig = OccludeConfig(),
+    config: OccludeConfig | None = None,
     workers: int | None = None,
     resume: bool = False,
     overwrite: bool = False,
@@ -141,6 +141,7 @@ def occlude(
         OccsimError: bad arguments, a damaged scenes dataset, or an output folder that is not safe to write.
     """
     started = time.perf_counter()
+    config = OccludeConfig() if config is None else config
     scenes, out = Path(scenes), Path(out)
     if not scenes.is_dir():
         raise OccsimError(f"{scenes}: no such scenes dataset")

@@ -152,7 +152,7 @@ def table_to_samples(table: pa.Table) -> list[Sample]:
         "future_y",
         "future_valid",
     ]:
-        per_agent[name] = split(name, 2)[0]
+        per_agent[name] = (split(name, 2)[0], 40 if name.startswith("future") else 11)
     simple = {
         name: split(name)
         for name in (
@@ -176,48 +176,42 @@ def table_to_samples(table: pa.Table) -> list[Sample]:
     out = []
     for r in range(rows):
         a0, a1 = int(agent_off[r]), int(agent_off[r + 1])
-        n = a1 - a0
-
-        def agents(name, steps):
-            return per_agent[name][a0 * steps : a1 * steps].reshape(n, steps)
-
-        def row(name):
-            values, (offsets,) = simple[name]
-            return values[offsets[r] : offsets[r + 1]]
-
+        agents = {
+            name: values[a0 * steps : a1 * steps].reshape(a1 - a0, steps) for name, (values, steps) in per_agent.items()
+        }
+        one = {name: values[offsets[r] : offsets[r + 1]] for name, (values, (offsets,)) in simple.items()}
         m0, m1 = int(map_off[r]), int(map_off[r + 1])
         p0, p1 = int(point_off[m0]), int(point_off[m1])
-        history = np.stack([agents(f"history_{k}", 11) for k in _HISTORY], axis=-1)
         out.append(
             Sample(
                 scenario_id=col["scenario_id"][r].as_py(),
                 ego_id=int(col["ego_id"][r].as_py()),
                 t=int(col["t"][r].as_py()),
                 prob=float(col["prob"][r].as_py()),
-                ego_pose=row("ego_pose"),
+                ego_pose=one["ego_pose"],
                 agent_ids=agent_ids[a0:a1],
-                agent_type=row("agent_type"),
-                size=np.stack([row("agent_length"), row("agent_width")], axis=1),
-                history=history,
-                valid=agents("valid", 11),
-                hidden=agents("hidden", 11),
-                observed=agents("observed", 11),
-                future=np.stack([agents("future_x", 40), agents("future_y", 40)], axis=-1),
-                future_valid=agents("future_valid", 40),
+                agent_type=one["agent_type"],
+                size=np.stack([one["agent_length"], one["agent_width"]], axis=1),
+                history=np.stack([agents[f"history_{k}"] for k in _HISTORY], axis=-1),
+                valid=agents["valid"],
+                hidden=agents["hidden"],
+                observed=agents["observed"],
+                future=np.stack([agents["future_x"], agents["future_y"]], axis=-1),
+                future_valid=agents["future_valid"],
                 map_points=Ragged(
                     np.stack([map_x[p0:p1], map_y[p0:p1]], axis=1), (point_off[m0 : m1 + 1] - p0).astype(np.int64)
                 ),
-                map_kind=row("map_kind"),
-                map_subtype=row("map_subtype"),
-                map_feature_id=row("map_feature_id"),
-                occluders=row("occluders"),
+                map_kind=one["map_kind"],
+                map_subtype=one["map_subtype"],
+                map_feature_id=one["map_feature_id"],
+                occluders=one["occluders"],
                 shadows=np.array([_geometry(b) for b in shadows[r]], dtype=object),
                 occlusion=_geometry(col["occlusion_wkb"][r].as_py()),
                 interest=_geometry(col["interest_wkb"][r].as_py()),
                 interest_occluder=int(col["interest_occluder"][r].as_py()),
-                anchors=np.stack([row("anchor_x"), row("anchor_y")], axis=1),
-                anchor_is_occlusion=row("anchor_is_occlusion"),
-                anchor_agent=row("anchor_agent"),
+                anchors=np.stack([one["anchor_x"], one["anchor_y"]], axis=1),
+                anchor_is_occlusion=one["anchor_is_occlusion"],
+                anchor_agent=one["anchor_agent"],
             )
         )
     return out
