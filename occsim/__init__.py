@@ -12,6 +12,10 @@ _LAZY = {
     "read_scenes": "occsim.datasets.scenes",
     "Scene": "occsim.scene",
     "convert": "occsim.convert",
+    "read_samples": "occsim.datasets.samples",
+    "Sample": "occsim.sample",
+    "occlude": "occsim.occlude",
+    "OccludeConfig": "occsim.observability",
 }
 
 __all__ = ["__version__", *_LAZY]

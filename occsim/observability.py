@@ -118,20 +118,6 @@ def egos_of(scene: Scene, config: OccludeConfig) -> list[int]:
     return [int(i) for i in scene.predict_index if 0 <= i < len(scene.tracks)]
 
 
-@dataclass
-class Thinned:
-    """A scene's map after thinning, shared by all of its samples (world frame)."""
-
-    points: np.ndarray  # (P, 2) float64
-    feature: np.ndarray  # (P,) int64 feature index of each point
-
-    @classmethod
-    def of(cls, scene: Scene, spacing: float) -> Thinned:
-        pts = scene.map.points
-        keep = thin(pts.values, pts.lengths(), spacing)
-        return cls(pts.values[keep, :2], pts.rows()[keep])
-
-
 def _to_ego(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
     c, s = np.cos(pose[2]), np.sin(pose[2])
     d = xy - pose[:2]
@@ -143,28 +129,36 @@ def _rotate(v: np.ndarray, angle: float) -> np.ndarray:
     return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
 
 
-def _map_in_range(scene: Scene, thinned: Thinned, pose: np.ndarray, range_m: float):
-    """The thinned points within range in the ego frame, split into polylines where they leave the range."""
-    xy = _to_ego(thinned.points, pose)
-    near = (xy**2).sum(axis=1) <= range_m**2
-    idx = np.flatnonzero(near)
-    # a new polyline starts at each feature's first kept point, and after every gap
-    starts = np.ones(len(idx), bool)
-    starts[1:] = (thinned.feature[idx[1:]] != thinned.feature[idx[:-1]]) | (np.diff(idx) != 1)
-    piece = np.cumsum(starts) - 1
-    first = idx[starts]
-    feature = thinned.feature[first]
-    lengths = np.bincount(piece, minlength=len(first))
+def map_in_range(scene: Scene, pose: np.ndarray, range_m: float, spacing: float):
+    """The map polylines within range, in the ego frame, thinned.
+
+    Each run of consecutive points of a feature within ``range_m`` of the ego is
+    one polyline; thinning then keeps its first and last points and every point
+    at least ``spacing`` from the last one kept.
+
+    Returns:
+        ``(points, kind, subtype, feature_id)``: points ragged by polyline, (P, 2)
+        float32 in the ego frame; and (M,) codes and WOMD ids of the features.
+    """
     m = scene.map
+    xy = _to_ego(m.points.values[:, :2], pose)
+    idx = np.flatnonzero((xy**2).sum(axis=1) <= range_m**2)
+    feature = m.points.rows()[idx]
+    starts = np.ones(len(idx), bool)
+    starts[1:] = (feature[1:] != feature[:-1]) | (np.diff(idx) != 1)
+    piece = np.cumsum(starts) - 1
+    lengths = np.bincount(piece, minlength=int(starts.sum()))
+    keep = thin(xy[idx], lengths, spacing)
+    owner = feature[starts]
     return (
-        Ragged.from_lengths(xy[idx].astype(np.float32), lengths),
-        m.kind[feature],
-        m.subtype[feature],
-        m.id[feature],
+        Ragged.from_lengths(xy[idx[keep]].astype(np.float32), np.bincount(piece[keep], minlength=len(lengths))),
+        m.kind[owner],
+        m.subtype[owner],
+        m.id[owner],
     )
 
 
-def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig, thinned: Thinned) -> Sample | str:
+def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample | str:
     """One sample, or the reason there is none (the ego is not valid at t)."""
     tr = scene.tracks
     if not tr.valid[ego, t]:
@@ -233,7 +227,8 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig, thinned: 
         _, owner = label_nearest(occ_anchors, centre_t[candidates])
     else:
         _, owner = label_footprint(occ_anchors, boxes[candidates, at_t])
-    occ_agent = np.where(owner >= 0, candidates[np.maximum(owner, 0)], -1)
+    occ_agent = np.full(len(owner), -1, np.int64)
+    occ_agent[owner >= 0] = candidates[owner[owner >= 0]]
 
     seen = observed.any(axis=1)
     seen[0] = False  # the ego's own plan is known: it is not asked about
@@ -248,7 +243,7 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig, thinned: 
     size = np.stack([tr.length[agents, steps], tr.width[agents, steps]], -1)[np.arange(n), last_valid]
     fut = _to_ego(np.stack([tr.x[agents, future], tr.y[agents, future]], axis=-1), pose)
     future_valid = tr.valid[agents, future]
-    map_points, map_kind, map_subtype, map_id = _map_in_range(scene, thinned, pose, config.range_m)
+    map_points, map_kind, map_subtype, map_id = map_in_range(scene, pose, config.range_m, config.map_spacing_m)
 
     return Sample(
         scenario_id=scene.scenario_id,
