@@ -142,6 +142,40 @@ def info(
     typer.echo(json.dumps(facts, indent=2) if as_json else format_info(facts))
 
 
+@app.command()
+def render(
+    dataset: Annotated[Path, typer.Argument(help="A scenes or samples dataset.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Image to write: .png or .svg.")],
+    scenario_id: Annotated[str | None, typer.Option("--id", help="Scenario id to draw.")] = None,
+    index: Annotated[int | None, typer.Option(min=0, help="Row to draw, in dataset order.")] = None,
+    compare: Annotated[
+        bool, typer.Option("--compare", help="A scene four ways: full, partial 50%, limited, occ. inf.")
+    ] = False,
+    grid: Annotated[int | None, typer.Option(min=1, help="A contact sheet of the first N rows.")] = None,
+    predictions: Annotated[
+        Path | None, typer.Option(help="Predictions from `occsim eval --save-predictions` to draw.")
+    ] = None,
+    range_m: Annotated[float, typer.Option("--range", help="Half the width of the view (m).")] = 60.0,
+    dpi: Annotated[int, typer.Option(min=10, help="Resolution of a PNG.")] = 150,
+):
+    """Draw a bird's-eye preview of a scene, a sample, its predictions, or a contact sheet."""
+    from occsim.render import render_dataset
+
+    path = _run(
+        render_dataset,
+        dataset,
+        out,
+        scenario_id=scenario_id,
+        index=index,
+        compare=compare,
+        grid=grid,
+        predictions=predictions,
+        range_m=range_m,
+        dpi=dpi,
+    )
+    typer.echo(f"wrote {path}")
+
+
 class Obs(StrEnum):
     """Names for the observability settings of the paper."""
 
