@@ -39,6 +39,13 @@ class OnError(StrEnum):
 Workers = Annotated[
     int | None, typer.Option("--workers", "-w", min=1, help="Local worker processes (default: all cores).")
 ]
+ExecutorKind = Annotated[
+    str, typer.Option("--executor", help="local (processes on this machine) or dask (a cluster, or a LocalCluster).")
+]
+Scheduler = Annotated[
+    str | None,
+    typer.Option("--scheduler", help="Address of a running Dask scheduler, e.g. tcp://10.0.0.5:8786."),
+]
 Resume = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run with the same inputs and options.")]
 Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace the dataset already in the output folder.")]
 
@@ -74,6 +81,8 @@ def convert(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the scenes dataset to write.")],
     shard_size: Annotated[int, typer.Option(min=1, help="Scenarios per Parquet shard.")] = STORAGE.scenes_per_shard,
     workers: Workers = None,
+    executor: ExecutorKind = "local",
+    scheduler: Scheduler = None,
     limit: Annotated[int | None, typer.Option(min=1, help="Convert at most N scenarios.")] = None,
     resume: Resume = False,
     overwrite: Overwrite = False,
@@ -90,6 +99,8 @@ def convert(
         out,
         shard_size=shard_size,
         workers=workers,
+        executor=executor,
+        scheduler=scheduler,
         limit=limit,
         resume=resume,
         overwrite=overwrite,
@@ -218,6 +229,8 @@ def occlude(
         str, typer.Option(help="nearest (a hidden agent's nearest anchor) or footprint (every anchor in its box).")
     ] = "nearest",
     workers: Workers = None,
+    executor: ExecutorKind = "local",
+    scheduler: Scheduler = None,
     resume: Resume = False,
     overwrite: Overwrite = False,
 ):
@@ -246,7 +259,17 @@ def occlude(
         corridor_width_m=corridor_width,
         label=label,
     )
-    summary = _run(run, scenes, out, config, workers=workers, resume=resume, overwrite=overwrite)
+    summary = _run(
+        run,
+        scenes,
+        out,
+        config,
+        workers=workers,
+        executor=executor,
+        scheduler=scheduler,
+        resume=resume,
+        overwrite=overwrite,
+    )
     t = summary.tally
     lines = [
         f"wrote {out}: {t.samples} samples from {t.scenes} scenes in {summary.shards} shards"

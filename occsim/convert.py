@@ -31,7 +31,7 @@ from occsim.datasets.scenes import (
     scenes_to_table,
 )
 from occsim.errors import OccsimError, RecordError
-from occsim.executor import default_workers, report, run_tasks
+from occsim.executor import Executor, report, run_tasks
 from occsim.scene import Scene
 from occsim.types import MapKind, ObjectType
 from occsim.womd.scenario import decode_scenario, describe_bad_record
@@ -269,6 +269,8 @@ def convert(
     out: str | os.PathLike,
     shard_size: int = STORAGE.scenes_per_shard,
     workers: int | None = None,
+    executor: str = "local",
+    scheduler: str | None = None,
     limit: int | None = None,
     resume: bool = False,
     overwrite: bool = False,
@@ -281,7 +283,9 @@ def convert(
         inputs: files, globs or folders of TFRecords (plain or GZIP).
         out: the dataset folder; it must be new or empty unless ``resume`` or ``overwrite``.
         shard_size: scenarios per Parquet shard.
-        workers: local processes (default: all cores).
+        workers: local processes, or LocalCluster workers (default: all cores).
+        executor: ``local`` processes or ``dask``.
+        scheduler: a Dask scheduler's address; without it ``dask`` starts a LocalCluster.
         limit: convert at most this many scenarios, taken in input order.
         resume: keep the shards an interrupted run with the same inputs and options finished.
         overwrite: replace the dataset already at ``out``.
@@ -295,9 +299,7 @@ def convert(
 
     started = time.perf_counter()
     out = Path(out)
-    workers = default_workers() if workers is None else workers
-    if workers < 1:
-        raise OccsimError(f"--workers must be at least 1 (got {workers})")
+    runner = Executor(executor, workers, scheduler)
     tasks, described, skipped = plan_convert(inputs, out, shard_size, limit, on_error)
     config = {
         "shard_size": shard_size,
@@ -313,7 +315,7 @@ def convert(
     digests = threading.Thread(target=_digest_inputs, args=(described,), daemon=True)
     digests.start()
     results = run_tasks(
-        _convert_shard, todo, workers, sum(t.stop - t.start for t in todo), "convert", " scenarios", progress
+        _convert_shard, todo, [t.stop - t.start for t in todo], runner, "convert", " scenarios", progress
     )
     by_shard = {r.task.shard: r for r in results}
     tally = Tally(skipped=list(skipped))

@@ -1,8 +1,11 @@
-"""Running a stage's tasks: in this process, or on a pool of local worker processes.
+"""Running a stage's tasks: in this process, on local worker processes, or on Dask.
 
 Every stage (convert, occlude, synth) splits its work into independent tasks
-whose results do not depend on where or in which order they run. Tasks report
-progress through :func:`report`; the bar in the parent process counts it.
+whose results do not depend on where or in which order they run, and whose
+outputs are written under temporary names and renamed when complete. So a
+task can run anywhere, and run again after a worker dies, without changing
+the dataset. Tasks report progress through :func:`report`; the bar in the
+parent process counts it (on Dask, task by task).
 """
 
 from __future__ import annotations
@@ -12,9 +15,15 @@ import os
 import queue
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
 from typing import Any
 
 from tqdm import tqdm
+
+from occsim.errors import OccsimError
+
+EXECUTORS = ("local", "dask")
+SCHEDULER_TIMEOUT_S = 5
 
 _report: Callable[[int], None] | None = None
 
@@ -39,52 +48,91 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
+@dataclass(frozen=True)
+class Executor:
+    """Where a stage runs.
+
+    Attributes:
+        kind: ``local`` (processes on this machine) or ``dask``.
+        workers: local processes, or the workers of the LocalCluster started for the run
+            (default: all cores).
+        scheduler: address of a running Dask scheduler (``tcp://host:8786``); without it a
+            LocalCluster is started for the run.
+    """
+
+    kind: str = "local"
+    workers: int | None = None
+    scheduler: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in EXECUTORS:
+            raise OccsimError(f"--executor must be one of {', '.join(EXECUTORS)} (got {self.kind!r})")
+        if self.workers is not None and self.workers < 1:
+            raise OccsimError(f"--workers must be at least 1 (got {self.workers})")
+        if self.scheduler and self.kind != "dask":
+            raise OccsimError("--scheduler needs --executor dask")
+
+    @property
+    def count(self) -> int:
+        return default_workers() if self.workers is None else self.workers
+
+
 def run_tasks(
     fn: Callable[[Any], Any],
     tasks: Sequence[Any],
-    workers: int,
-    total: int,
+    sizes: Sequence[int],
+    executor: Executor,
     desc: str,
     unit: str,
     progress: bool = True,
 ) -> list[Any]:
     """Run ``fn`` on every task and return the results in task order.
 
-    The first task to raise stops the run: the others are cancelled and the
-    error propagates, so a stage never carries on past a failure it was told
-    to stop at.
+    ``sizes`` gives each task's units of work, for the progress bar. The first
+    task to raise stops the run: the others are cancelled and the error
+    propagates, so a stage never carries on past a failure it was told to stop at.
     """
-    global _report
-    bar = tqdm(total=total, desc=desc, unit=unit, disable=not progress, dynamic_ncols=True, smoothing=0.1)
+    bar = tqdm(total=sum(sizes), desc=desc, unit=unit, disable=not progress, dynamic_ncols=True, smoothing=0.1)
     try:
-        if workers <= 1 or len(tasks) <= 1:
-            _report = bar.update
-            try:
-                return [fn(task) for task in tasks]
-            finally:
-                _report = None
-        ctx = mp.get_context("spawn")
-        q = ctx.Queue()
-        results: list[Any] = [None] * len(tasks)
-        with ProcessPoolExecutor(
-            min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(q,)
-        ) as pool:
-            pending = {pool.submit(fn, task): i for i, task in enumerate(tasks)}
-            try:
-                while pending:
-                    done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                    _drain(q, bar)
-                    for future in done:
-                        results[pending.pop(future)] = future.result()
-            except BaseException:
-                for future in pending:
-                    future.cancel()
-                pool.shutdown(wait=True, cancel_futures=True)
-                raise
-        _drain(q, bar)
-        return results
+        if executor.kind == "dask":
+            from occsim.cluster import run_on_dask
+
+            return run_on_dask(fn, tasks, sizes, executor, bar)
+        if executor.count <= 1 or len(tasks) <= 1:
+            return _run_here(fn, tasks, bar)
+        return _run_on_processes(fn, tasks, executor.count, bar)
     finally:
         bar.close()
+
+
+def _run_here(fn, tasks, bar) -> list[Any]:
+    global _report
+    _report = bar.update
+    try:
+        return [fn(task) for task in tasks]
+    finally:
+        _report = None
+
+
+def _run_on_processes(fn, tasks, workers: int, bar) -> list[Any]:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    results: list[Any] = [None] * len(tasks)
+    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(q,)) as pool:
+        pending = {pool.submit(fn, task): i for i, task in enumerate(tasks)}
+        try:
+            while pending:
+                done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                _drain(q, bar)
+                for future in done:
+                    results[pending.pop(future)] = future.result()
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    _drain(q, bar)
+    return results
 
 
 def _drain(q, bar) -> None:

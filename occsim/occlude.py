@@ -20,11 +20,14 @@ from occsim.config import STORAGE
 from occsim.datasets.manifest import Manifest, file_digest
 from occsim.datasets.output import ShardWriter, finish, prepare_output, shard_files
 from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
-from occsim.datasets.scenes import table_to_scenes
+from occsim.datasets.scenes import LINK_COLUMNS, SCENES_SCHEMA, iter_shard
 from occsim.errors import OccsimError
-from occsim.executor import default_workers, report, run_tasks
-from occsim.observability import OccludeConfig, Thinned, egos_of, make_sample
+from occsim.executor import Executor, report, run_tasks
+from occsim.observability import OccludeConfig, egos_of, make_sample
 from occsim.sample import Sample
+
+GEOMETRY_COLUMNS = [name for name in SCENES_SCHEMA.names if name not in LINK_COLUMNS]
+"""What occlude reads of a scene: no lane links, no signals."""
 
 
 @dataclass
@@ -83,11 +86,10 @@ class OccludeSummary:
 
 def samples_of(scene, config: OccludeConfig) -> tuple[list[Sample], dict[str, int]]:
     """Every sample of one scene, and why any (ego, t) gave none."""
-    thinned = Thinned.of(scene, config.map_spacing_m)
     samples, missing = [], {}
     for ego in egos_of(scene, config):
         for t in config.times:
-            made = make_sample(scene, ego, t, config, thinned)
+            made = make_sample(scene, ego, t, config)
             if isinstance(made, str):
                 missing[made] = missing.get(made, 0) + 1
             else:
@@ -102,20 +104,17 @@ def _occlude_shard(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
     writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA)
     batch: list[Sample] = []
     try:
-        parquet = pq.ParquetFile(task.scenes)
-        for group in range(parquet.num_row_groups):
-            scenes = table_to_scenes(parquet.read_row_group(group))
-            for scene in scenes:
-                samples, missing = samples_of(scene, task.config)
-                tally.scenes += 1
-                for sample in samples:
-                    tally.add(sample)
-                tally.merge(SampleTally(without_sample=missing))
-                batch.extend(samples)
-                if len(batch) >= STORAGE.rows_per_group:
-                    writer.write(samples_to_table(batch))
-                    batch = []
-            report(len(scenes))
+        for scene in iter_shard(task.scenes, GEOMETRY_COLUMNS):
+            samples, missing = samples_of(scene, task.config)
+            tally.scenes += 1
+            for sample in samples:
+                tally.add(sample)
+            tally.merge(SampleTally(without_sample=missing))
+            batch.extend(samples)
+            if len(batch) >= STORAGE.rows_per_group:
+                writer.write(samples_to_table(batch))
+                batch = []
+            report(1)
         if batch:
             writer.write(samples_to_table(batch))
         rows = writer.rows
@@ -131,11 +130,15 @@ def occlude(
     out: str | os.PathLike,
     config: OccludeConfig | None = None,
     workers: int | None = None,
+    executor: str = "local",
+    scheduler: str | None = None,
     resume: bool = False,
     overwrite: bool = False,
     progress: bool = True,
 ) -> OccludeSummary:
     """Make a samples dataset at ``out`` from the scenes dataset at ``scenes``.
+
+    ``workers``, ``executor`` and ``scheduler`` say where it runs, as for :func:`occsim.convert.convert`.
 
     Raises:
         OccsimError: bad arguments, a damaged scenes dataset, or an output folder that is not safe to write.
@@ -148,9 +151,7 @@ def occlude(
     source = Manifest.read(scenes)
     if source.kind != "scenes":
         raise OccsimError(f"{scenes} is a {source.kind} dataset; occlude reads a scenes dataset (occsim convert)")
-    workers = default_workers() if workers is None else workers
-    if workers < 1:
-        raise OccsimError(f"--workers must be at least 1 (got {workers})")
+    runner = Executor(executor, workers, scheduler)
     files = shard_files(scenes)
     inputs = [
         {"path": str(f.resolve()), "bytes": f.stat().st_size, "rows": pq.read_metadata(f).num_rows} for f in files
@@ -159,15 +160,8 @@ def occlude(
     plan = {"config": config.as_dict(), "inputs": inputs}
     done = prepare_output(out, plan, [t.shard for t in tasks], resume, overwrite)
     todo = [t for t in tasks if t.shard not in done]
-    results = run_tasks(
-        _occlude_shard,
-        todo,
-        workers,
-        sum(i["rows"] for i in inputs[: len(tasks)] if Path(i["path"]).name not in done),
-        "occlude",
-        " scenes",
-        progress,
-    )
+    rows_of = {task.shard: entry["rows"] for task, entry in zip(tasks, inputs)}
+    results = run_tasks(_occlude_shard, todo, [rows_of[t.shard] for t in todo], runner, "occlude", " scenes", progress)
     by_shard = {shard: (rows, size, tally) for shard, rows, size, tally in results}
     tally = SampleTally()
     shards = []

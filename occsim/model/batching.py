@@ -1,0 +1,288 @@
+"""From training examples to padded batches: validation, anchor selection, limits, padding.
+
+An example is a dict of unpadded numpy arrays in the ego frame (metres, radians), with A agents,
+M polylines of P points, N anchors, H history steps and T future steps:
+
+- ``agent_history (A, H, 8)`` float32: x, y, cos(heading), sin(heading), vx, vy, length, width
+  (zeros where not observed); ``agent_mask (A, H)`` bool; ``agent_type (A,)`` int32 ObjectType
+- ``map_points (M, P, 2)`` float32; ``map_mask (M, P)`` bool; ``map_kind (M,)`` int32 MapKind;
+  ``map_subtype (M,)`` int32
+- ``anchors (N, 2)`` float32; ``anchor_is_occlusion (N,)`` bool (False: an observed agent's
+  anchor at its last observed position); ``occupied (N,)`` bool; ``target (N, T, 2)`` float32
+  future positions; ``target_mask (N, T)`` bool
+
+The four label fields (``anchor_is_occlusion`` to ``target_mask``) are needed for training, not
+for prediction. A padded batch has the same fields with a leading batch axis B, every other
+varying axis padded to the largest in the batch with zeros (False for masks), and
+``anchor_mask (B, N)`` marking the real anchors.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+
+from occsim.model.config import ModelConfig
+
+INPUT_FIELDS = (
+    "agent_history",
+    "agent_mask",
+    "agent_type",
+    "map_points",
+    "map_mask",
+    "map_kind",
+    "map_subtype",
+    "anchors",
+)
+LABEL_FIELDS = ("anchor_is_occlusion", "occupied", "target", "target_mask")
+ANCHOR_FIELDS = ("anchors", "anchor_mask", *LABEL_FIELDS)
+
+
+def field_specs(config: ModelConfig) -> dict[str, tuple[tuple[str | int, ...], type]]:
+    """Each example field's shape (letters name the varying axes) and dtype."""
+    history, future = config.history_steps, config.future_steps
+    return {
+        "agent_history": (("A", history, config.agent_features), np.float32),
+        "agent_mask": (("A", history), np.bool_),
+        "agent_type": (("A",), np.int32),
+        "map_points": (("M", "P", 2), np.float32),
+        "map_mask": (("M", "P"), np.bool_),
+        "map_kind": (("M",), np.int32),
+        "map_subtype": (("M",), np.int32),
+        "anchors": (("N", 2), np.float32),
+        "anchor_mask": (("N",), np.bool_),
+        "anchor_is_occlusion": (("N",), np.bool_),
+        "occupied": (("N",), np.bool_),
+        "target": (("N", future, 2), np.float32),
+        "target_mask": (("N", future), np.bool_),
+    }
+
+
+def tensor_specs(config: ModelConfig, names: Iterable[str] | None = None, batched: bool = False) -> dict:
+    """``tf.TensorSpec`` of each field (all of ``field_specs`` unless ``names``), varying axes None;
+    with a leading batch axis if ``batched``."""
+    import tensorflow as tf
+
+    specs = field_specs(config)
+    lead = [None] if batched else []
+    return {
+        name: tf.TensorSpec(
+            lead + [None if isinstance(s, str) else s for s in specs[name][0]], tf.as_dtype(specs[name][1])
+        )
+        for name in (specs if names is None else names)
+    }
+
+
+def validate_example(example: dict[str, Any], config: ModelConfig, require_labels: bool = True) -> None:
+    """Raise ``ValueError`` naming the field if ``example`` does not have the documented shapes."""
+    required = INPUT_FIELDS + (LABEL_FIELDS if require_labels else ())
+    missing = [name for name in required if name not in example]
+    if missing:
+        raise ValueError(f"example lacks field(s) {', '.join(missing)}")
+    sizes: dict[str, tuple[int, str]] = {}
+    for name, (shape, _) in field_specs(config).items():
+        if name not in example:
+            continue
+        actual = np.shape(example[name])
+        if len(actual) != len(shape):
+            raise ValueError(f"example field {name} must have shape {_spell(shape)}, got {actual}")
+        for axis, (want, got) in enumerate(zip(shape, actual, strict=True)):
+            if isinstance(want, int) and want != got:
+                raise ValueError(f"example field {name} must have shape {_spell(shape)}, got {actual}")
+            if isinstance(want, str):
+                seen = sizes.setdefault(want, (got, name))
+                if seen[0] != got:
+                    raise ValueError(
+                        f"example fields {seen[1]} and {name} disagree on {want}: {seen[0]} and {got} "
+                        f"(axis {axis} of {name})"
+                    )
+
+
+def _spell(shape: tuple[str | int, ...]) -> str:
+    return "(" + ", ".join(str(s) for s in shape) + ")"
+
+
+def _take(example: dict[str, np.ndarray], names: Iterable[str], keep: np.ndarray) -> dict[str, np.ndarray]:
+    return {**example, **{name: example[name][keep] for name in names if name in example}}
+
+
+def select_anchors(example: dict[str, np.ndarray], variant: str) -> dict[str, np.ndarray]:
+    """The example with only the anchors a ``variant`` is trained on.
+
+    ``scene-informer`` keeps all; ``vanilla`` keeps the observed-agent anchors; ``occ-only`` keeps
+    the occlusion anchors.
+    """
+    if variant == "scene-informer":
+        return example
+    is_occlusion = np.asarray(example["anchor_is_occlusion"], bool)
+    if variant == "vanilla":
+        return _take(example, ANCHOR_FIELDS, ~is_occlusion)
+    if variant == "occ-only":
+        return _take(example, ANCHOR_FIELDS, is_occlusion)
+    raise ValueError(f"unknown variant {variant!r}")
+
+
+def _nearest_first(distance: np.ndarray, keep: np.ndarray, limit: int) -> np.ndarray:
+    """Indices of the ``keep`` rows, at most ``limit`` of the smallest ``distance``, in row order."""
+    candidates = np.flatnonzero(keep)
+    if len(candidates) > limit:
+        candidates = np.sort(candidates[np.argsort(distance[candidates], kind="stable")[:limit]])
+    return candidates
+
+
+def split_polylines(
+    points: np.ndarray, mask: np.ndarray, max_points: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cut polylines ``(M, P, 2)`` with ``mask (M, P)`` into pieces of at most ``max_points`` points.
+
+    Consecutive pieces share their end point, so every segment of the polyline is in some piece.
+    Returns the pieces ``(M', max_points, 2)``, their mask, and ``source (M',)``, the polyline each
+    piece came from (in order). Inputs with ``P <= max_points`` come back as they are.
+    """
+    num_polylines, num_points = mask.shape
+    if num_points <= max_points:
+        return points, mask, np.arange(num_polylines)
+    # Move the valid points to the front, in order, so that pieces are runs of valid points.
+    order = np.argsort(~mask, axis=1, kind="stable")
+    points = np.take_along_axis(points, order[..., None], axis=1)
+    counts = mask.sum(axis=1)
+    stride = max_points - 1
+    max_pieces = -(-(num_points - 1) // stride)
+    pieces = np.maximum(1, -(-(counts - 1) // stride))
+    length = max_pieces * stride + 1
+    padded = np.zeros((num_polylines, length, 2), points.dtype)
+    padded[:, :num_points] = points
+    index = np.arange(max_pieces)[:, None] * stride + np.arange(max_points)
+    piece_points = padded[:, index]
+    piece_mask = index[None] < counts[:, None, None]
+    exists = np.arange(max_pieces)[None] < pieces[:, None]
+    source = np.broadcast_to(np.arange(num_polylines)[:, None], exists.shape)[exists]
+    return piece_points[exists], piece_mask[exists], source
+
+
+def limit_scene(example: dict[str, np.ndarray], config: ModelConfig) -> dict[str, np.ndarray]:
+    """The example cut to the model's data limits.
+
+    Polylines longer than ``max_points_per_polyline`` are split (``split_polylines``); polylines
+    with no valid point and agents never observed are dropped, as the model would ignore them;
+    beyond ``max_polylines`` and ``max_agents``, the ones nearest the ego (the origin) are kept.
+    Anchors are untouched.
+    """
+    out = dict(example)
+    points, mask, source = split_polylines(
+        example["map_points"], example["map_mask"], config.max_points_per_polyline
+    )
+    distance = np.where(mask, np.linalg.norm(points, axis=-1), np.inf).min(axis=1, initial=np.inf)
+    kept = _nearest_first(distance, mask.any(axis=1), config.max_polylines)
+    out["map_points"], out["map_mask"] = points[kept], mask[kept]
+    out["map_kind"], out["map_subtype"] = (
+        example["map_kind"][source[kept]],
+        example["map_subtype"][source[kept]],
+    )
+
+    agent_mask = example["agent_mask"]
+    last = agent_mask.shape[1] - 1 - np.argmax(agent_mask[:, ::-1], axis=1)
+    last_position = example["agent_history"][np.arange(len(last)), last, :2]
+    kept = _nearest_first(np.linalg.norm(last_position, axis=-1), agent_mask.any(axis=1), config.max_agents)
+    return _take(out, ("agent_history", "agent_mask", "agent_type"), kept)
+
+
+def prepare_example(
+    example: dict[str, Any], config: ModelConfig, select: bool = True, require_labels: bool = True
+) -> dict[str, np.ndarray]:
+    """Validate, cast to the documented dtypes, keep the variant's anchors (if ``select``) and cut
+    to the data limits; adds ``anchor_mask (N,)``. Fields not in the format are dropped.
+
+    An axis of size 0 gets one masked-out row (so ``anchor_mask`` may end in a False, and the
+    real anchors are its True prefix).
+    """
+    validate_example(example, config, require_labels)
+    specs = field_specs(config)
+    out = {name: np.asarray(example[name], dtype=specs[name][1]) for name in specs if name in example}
+    out["anchor_mask"] = np.ones(len(out["anchors"]), bool)
+    if select:
+        out = select_anchors(out, config.variant)
+    out = limit_scene(out, config)
+    # An empty axis (no agents, no map, no anchors) becomes one masked-out row, since reductions
+    # over empty axes fail on some backends; the network ignores the row.
+    return {name: _grow(value, np.maximum(value.shape, 1)) for name, value in out.items()}
+
+
+def _grow(array: np.ndarray, shape) -> np.ndarray:
+    """``array`` zero-padded at the end of each axis to ``shape``."""
+    shape = tuple(int(s) for s in shape)
+    if array.shape == shape:
+        return array
+    out = np.zeros(shape, array.dtype)
+    out[tuple(slice(0, s) for s in array.shape)] = array
+    return out
+
+
+def pad_batch(examples: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Stack examples into one batch, padding each axis to the largest in the batch (at least 1).
+
+    Pad values are zero and False, so padded agents, points and anchors are masked out. Every
+    example must have the same fields; ``anchor_mask`` is added (True for real anchors) when
+    absent. Fields are as in the module docstring, with a leading batch axis.
+    """
+    if not examples:
+        raise ValueError("pad_batch needs at least one example")
+    examples = [
+        ex if "anchor_mask" in ex else {**ex, "anchor_mask": np.ones(len(ex["anchors"]), bool)}
+        for ex in examples
+    ]
+    names = list(examples[0])
+    for index, ex in enumerate(examples):
+        if set(ex) != set(names):
+            raise ValueError(
+                f"example {index} has fields {sorted(ex)}, example 0 has {sorted(names)}; "
+                "a batch needs the same"
+            )
+    batch = {}
+    for name in names:
+        arrays = [np.asarray(ex[name]) for ex in examples]
+        shape = np.maximum(np.max([a.shape for a in arrays], axis=0), 1)
+        batch[name] = np.stack([_grow(array, shape) for array in arrays])
+    return batch
+
+
+def make_dataset(
+    example_iterable_factory: Callable[[], Iterable[dict[str, Any]]],
+    batch_size: int,
+    shuffle_buffer: int = 256,
+    seed: int = 0,
+    repeat: bool | int = False,
+    model_config: ModelConfig | None = None,
+    skip: int = 0,
+):
+    """A ``tf.data.Dataset`` of padded training batches, streamed from a generator.
+
+    ``example_iterable_factory()`` is called once per pass over the data and must return a fresh
+    iterable of examples; they are read one at a time, never all held. Each is prepared
+    (``prepare_example``: the variant's anchors, the data limits), shuffled through a buffer of
+    ``shuffle_buffer`` examples (seeded, reshuffled each pass), and batched with padding to the
+    largest in the batch. ``repeat``: False for one pass, True for endless passes, an int for that
+    many. ``skip`` drops that many prepared examples after the shuffle, before batching, which lets
+    a resumed run see the same batches as an uninterrupted one.
+    """
+    import tensorflow as tf
+
+    config = model_config or ModelConfig()
+    signature = tensor_specs(config)
+
+    def generate():
+        for example in example_iterable_factory():
+            yield prepare_example(example, config)
+
+    dataset = tf.data.Dataset.from_generator(generate, output_signature=signature)
+    if shuffle_buffer > 1:
+        dataset = dataset.shuffle(shuffle_buffer, seed=seed, reshuffle_each_iteration=True)
+    if repeat is True:
+        dataset = dataset.repeat()
+    elif repeat is not False:
+        dataset = dataset.repeat(int(repeat))
+    if skip:
+        dataset = dataset.skip(skip)
+    return dataset.padded_batch(batch_size).prefetch(tf.data.AUTOTUNE)

@@ -1,0 +1,185 @@
+"""The Scene Informer's architecture and training settings, as frozen dataclasses.
+
+``ModelConfig.named("default")`` is the paper's model (section IV, about 11.3M trainable
+parameters); ``ModelConfig.named("tiny")`` is a small one for tests and CPU demos. Both round-trip
+through JSON dicts so that a run directory records exactly what it trained.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from occsim.config import TIMING
+from occsim.types import MapKind, RoadLineType
+
+VARIANTS = ("scene-informer", "vanilla", "occ-only")
+"""What a model is trained on.
+
+- ``scene-informer``: occlusion anchors and observed-agent anchors (the paper's model).
+- ``vanilla``: observed-agent anchors only, plain trajectory prediction; at evaluation it is
+  queried at the positions of hidden agents.
+- ``occ-only``: occlusion anchors only, the paper's occlusion-inference adaptation.
+"""
+
+
+def _tupled(value: Any) -> Any:
+    # JSON has no tuples: the hidden-size fields come back as lists.
+    return tuple(value) if isinstance(value, list) else value
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of the Scene Informer network and the limits its inputs are cut to.
+
+    Widths are feature counts; the trajectory head predicts ``modes`` trajectories of
+    ``future_steps`` steps, each step a bivariate Gaussian in the ego frame (metres).
+    """
+
+    variant: str = "scene-informer"
+    """One of ``VARIANTS``: which anchors the model is trained on."""
+    d_model: int = 256
+    """Width of every token (agents, polylines, anchors)."""
+    encoder_layers: int = 4
+    decoder_layers: int = 2
+    heads: int = 4
+    ff: int = 2048
+    """Width of the transformer feed-forward blocks."""
+    dropout: float = 0.1
+    """Dropout of the transformer blocks (attention weights and residual branches)."""
+    modes: int = 7
+    """K, trajectories per anchor."""
+    history_steps: int = TIMING.history_steps
+    future_steps: int = TIMING.future_steps
+    agent_features: int = 8
+    """Per-step agent features: x, y, cos(heading), sin(heading), vx, vy, length, width."""
+    agent_hidden: tuple[int, ...] = (512, 512)
+    """Hidden widths of each agent-type MLP."""
+    map_point_hidden: int = 256
+    """Per-point width inside the PointNet polyline encoder."""
+    anchor_hidden: tuple[int, ...] = (256, 256)
+    anchor_frequencies: int = 16
+    """Sinusoids per coordinate added to an anchor's x, y before its MLP (0: x, y only). An MLP
+    over raw coordinates learns only smooth functions of them at first, and neighbouring anchors
+    1.5 m apart must be told apart (one is occupied, the next free); MTR embeds its query points
+    likewise."""
+    anchor_wavelengths_m: tuple[float, float] = (1.0, 200.0)
+    """Shortest and longest wavelength of those sinusoids, spaced geometrically (metres)."""
+    occupancy_hidden: tuple[int, ...] = (128,)
+    mode_hidden: tuple[int, ...] = (256,)
+    trajectory_hidden: tuple[int, ...] = (512,)
+    num_map_kinds: int = len(MapKind)
+    num_map_subtypes: int = len(RoadLineType)
+    """Size of the subtype one-hot; the largest WOMD subtype enum (road lines) fits, larger
+    codes share the last slot."""
+    sigma_min: float = 0.05
+    """Floor of the predicted standard deviations (metres), so the NLL stays bounded."""
+    rho_limit: float = 0.9
+    """Bound of the predicted correlation, |rho| < rho_limit."""
+    max_agents: int = 128
+    """Agents kept per example, nearest to the ego first."""
+    max_polylines: int = 768
+    """Polylines (after splitting) kept per example, nearest to the ego first."""
+    max_points_per_polyline: int = 20
+    """Longer polylines are split into pieces of this many points that share their end points."""
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; expected one of {', '.join(VARIANTS)}")
+        if self.d_model % self.heads:
+            raise ValueError(f"d_model ({self.d_model}) must be a multiple of heads ({self.heads})")
+        if self.max_points_per_polyline < 2:
+            raise ValueError("max_points_per_polyline must be at least 2 (a polyline piece needs a segment)")
+        if not 0.0 < self.rho_limit < 1.0:
+            raise ValueError(f"rho_limit must lie in (0, 1), got {self.rho_limit}")
+
+    @staticmethod
+    def named(name: str) -> ModelConfig:
+        """The configuration called ``name``: ``default`` (the paper's) or ``tiny``."""
+        try:
+            return NAMED_CONFIGS[name]
+        except KeyError:
+            raise ValueError(
+                f"unknown model config {name!r}; expected one of {', '.join(NAMED_CONFIGS)}"
+            ) from None
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict of every field."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """The inverse of ``to_dict``; an unknown key is an error, a missing one takes its default."""
+        return cls(**_checked_fields(cls, data))
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How a model is trained. Defaults follow the paper (section IV) where it says."""
+
+    batch_size: int = 10
+    grad_accumulation: int = 2
+    """Micro-batches averaged into one optimizer step. The paper trains "with a batch size of 20
+    accumulated over 2 steps"; its public configuration has 10 per micro-batch, as here."""
+    lr: float = 1e-4
+    warmup_steps: int = 10_000
+    """Optimizer steps over which the learning rate rises linearly from 0 to ``lr``."""
+    weight_decay: float = 0.01
+    clip_norm: float | None = 1.0
+    """Global gradient-norm clip; None for none."""
+    mixed_precision: bool = False
+    """float16 compute with loss scaling (as the paper on a GPU); slow on CPUs."""
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 3
+    log_every: int = 50
+    """Optimizer steps between TensorBoard scalars."""
+    shuffle_buffer: int = 256
+    """Examples held by the streaming shuffle."""
+    occupancy_pos_weight: float = 1.0
+    """Weight of the occupied class in the occupancy BCE (occupied anchors are rare)."""
+    loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Weights of the (regression, mode classification, occupancy) terms."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1 or self.grad_accumulation < 1:
+            raise ValueError("batch_size and grad_accumulation must be at least 1")
+        if self.checkpoint_every < 1 or self.log_every < 1 or self.keep_checkpoints < 1:
+            raise ValueError("checkpoint_every, log_every and keep_checkpoints must be at least 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict of every field."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """The inverse of ``to_dict``; an unknown key is an error, a missing one takes its default."""
+        return cls(**_checked_fields(cls, data))
+
+
+def _checked_fields(cls: type, data: dict[str, Any]) -> dict[str, Any]:
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown field(s) {', '.join(unknown)}")
+    return {k: _tupled(v) for k, v in data.items()}
+
+
+NAMED_CONFIGS: dict[str, ModelConfig] = {
+    "default": ModelConfig(),
+    "tiny": ModelConfig(
+        d_model=32,
+        encoder_layers=1,
+        decoder_layers=1,
+        heads=2,
+        ff=64,
+        dropout=0.0,
+        agent_hidden=(64,),
+        map_point_hidden=32,
+        anchor_hidden=(32,),
+        occupancy_hidden=(32,),
+        mode_hidden=(32,),
+        trajectory_hidden=(64,),
+    ),
+}

@@ -1,0 +1,326 @@
+"""The Scene Informer network (paper, section III), written with ``keras.ops`` only.
+
+Scene encoder: one MLP per agent type over each agent's flattened history, a PointNet
+polyline encoder for the map, and a transformer encoder over the ``[agents; polylines]`` tokens.
+Anchor decoder: an MLP embeds each anchor's position, transformer decoder layers attend among the
+anchors and to the scene, and three heads give the occupancy logit, the mode logits and K
+Gaussian trajectories per anchor.
+
+Agent types: vehicles, pedestrians and cyclists have their own MLPs, as in the paper; UNSET and
+OTHER agents (rare in WOMD) share the vehicle MLP.
+
+Padding never changes a result: every attention and pooling step is masked so that padded
+agents, polylines, points and anchors get exactly zero weight, and a row with nothing to attend
+to (no scene tokens, no anchors) gives zeros rather than NaN. The transformer blocks are
+pre-norm (LayerNorm before each sub-layer), which trains without the learning-rate tricks a
+post-norm stack needs.
+"""
+
+from __future__ import annotations
+
+import keras
+import numpy as np
+from keras import layers, ops
+
+from occsim.model.batching import INPUT_FIELDS
+from occsim.model.config import ModelConfig
+from occsim.types import ObjectType
+
+INPUT_KEYS = (*INPUT_FIELDS, "anchor_mask")
+"""The batch fields the network reads (see ``occsim.model.batching.pad_batch`` for shapes)."""
+
+# Finite, so that a fully masked row stays finite on its way to zero weights.
+_MASKED_SCORE = -1e9
+
+
+class MLP(layers.Layer):
+    """Dense -> ReLU for each hidden width, then a linear Dense to ``out`` features.
+
+    Acts on the last axis: ``(..., in) -> (..., out)``. No normalisation: BatchNorm would couple
+    the tokens of a batch (padding would change results), and a LayerNorm right after the first
+    layer of a 2-d position input would keep only its direction, not its distance.
+    """
+
+    def __init__(self, hidden: tuple[int, ...], out: int, **kwargs):
+        super().__init__(**kwargs)
+        self.dense = [layers.Dense(width, activation="relu", dtype=self.dtype_policy) for width in hidden]
+        self.out = layers.Dense(out, dtype=self.dtype_policy)
+
+    def call(self, x):
+        for dense in self.dense:
+            x = dense(x)
+        return self.out(x)
+
+
+class Attention(layers.Layer):
+    """Multi-head attention of queries ``(B, T, D)`` over a memory ``(B, S, D)`` with a key mask.
+
+    ``memory_mask (B, S)`` bool marks the real memory tokens. Masked keys get weight exactly 0;
+    a query with no real key gets a zero output. Scores and softmax run in float32 whatever the
+    compute dtype, so mixed precision cannot overflow them.
+    """
+
+    def __init__(self, d_model: int, heads: int, dropout: float, **kwargs):
+        super().__init__(**kwargs)
+        self.d_model = d_model
+        self.heads = heads
+        self.query = layers.Dense(d_model, dtype=self.dtype_policy)
+        self.key = layers.Dense(d_model, dtype=self.dtype_policy)
+        self.value = layers.Dense(d_model, dtype=self.dtype_policy)
+        self.output_dense = layers.Dense(d_model, dtype=self.dtype_policy)
+        self.dropout = layers.Dropout(dropout, dtype=self.dtype_policy)
+
+    def _split(self, x):
+        batch = ops.shape(x)[0]
+        return ops.reshape(x, (batch, -1, self.heads, self.d_model // self.heads))
+
+    def call(self, query, memory, memory_mask, training=False):
+        head_dim = self.d_model // self.heads
+        q = self._split(self.query(query))
+        k = self._split(self.key(memory))
+        v = self._split(self.value(memory))
+        scores = ops.cast(ops.einsum("bqhd,bkhd->bhqk", q, k), "float32") * (head_dim**-0.5)
+        key_mask = memory_mask[:, None, None, :]
+        # A softmax by hand: the masked keys' exponentials are zeroed before the sum, and a row
+        # with no real key divides by 1 instead of 0.
+        scores = ops.where(key_mask, scores, _MASKED_SCORE)
+        scores = scores - ops.stop_gradient(ops.max(scores, axis=-1, keepdims=True))
+        exponentials = ops.exp(scores) * ops.cast(key_mask, "float32")
+        total = ops.sum(exponentials, axis=-1, keepdims=True)
+        weights = exponentials / ops.where(total > 0, total, ops.ones_like(total))
+        weights = self.dropout(ops.cast(weights, self.compute_dtype), training=training)
+        out = ops.einsum("bhqk,bkhd->bqhd", weights, v)
+        return self.output_dense(ops.reshape(out, (ops.shape(query)[0], -1, self.d_model)))
+
+
+class FeedForward(layers.Layer):
+    """The transformer's position-wise block: Dense(ff) -> ReLU -> dropout -> Dense(d_model)."""
+
+    def __init__(self, d_model: int, ff: int, dropout: float, **kwargs):
+        super().__init__(**kwargs)
+        self.inner = layers.Dense(ff, dtype=self.dtype_policy)
+        self.outer = layers.Dense(d_model, dtype=self.dtype_policy)
+        self.dropout = layers.Dropout(dropout, dtype=self.dtype_policy)
+
+    def call(self, x, training=False):
+        return self.outer(self.dropout(ops.relu(self.inner(x)), training=training))
+
+
+class EncoderLayer(layers.Layer):
+    """Pre-norm self-attention + feed-forward over tokens ``(B, S, D)`` with mask ``(B, S)``."""
+
+    def __init__(self, config: ModelConfig, **kwargs):
+        super().__init__(**kwargs)
+        policy = self.dtype_policy
+        self.norm_attention = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
+        self.attention = Attention(config.d_model, config.heads, config.dropout, dtype=policy)
+        self.norm_ff = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
+        self.ff = FeedForward(config.d_model, config.ff, config.dropout, dtype=policy)
+        self.dropout = layers.Dropout(config.dropout, dtype=policy)
+
+    def call(self, x, mask, training=False):
+        h = self.norm_attention(x)
+        x = x + self.dropout(self.attention(h, h, mask, training=training), training=training)
+        return x + self.dropout(self.ff(self.norm_ff(x), training=training), training=training)
+
+
+class DecoderLayer(layers.Layer):
+    """Pre-norm self-attention among anchors, cross-attention to the scene, feed-forward.
+
+    ``x (B, N, D)`` anchors with ``mask (B, N)``; ``memory (B, S, D)`` scene tokens with
+    ``memory_mask (B, S)``.
+    """
+
+    def __init__(self, config: ModelConfig, **kwargs):
+        super().__init__(**kwargs)
+        policy = self.dtype_policy
+        self.norm_self = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
+        self.self_attention = Attention(config.d_model, config.heads, config.dropout, dtype=policy)
+        self.norm_cross = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
+        self.cross_attention = Attention(config.d_model, config.heads, config.dropout, dtype=policy)
+        self.norm_ff = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
+        self.ff = FeedForward(config.d_model, config.ff, config.dropout, dtype=policy)
+        self.dropout = layers.Dropout(config.dropout, dtype=policy)
+
+    def call(self, x, mask, memory, memory_mask, training=False):
+        h = self.norm_self(x)
+        x = x + self.dropout(self.self_attention(h, h, mask, training=training), training=training)
+        h = self.norm_cross(x)
+        x = x + self.dropout(
+            self.cross_attention(h, memory, memory_mask, training=training), training=training
+        )
+        return x + self.dropout(self.ff(self.norm_ff(x), training=training), training=training)
+
+
+def anchor_features(anchors, config: ModelConfig):
+    """``anchors (..., 2)`` -> ``(..., 2 + 4 F)``: x, y, then sin and cos of each at F frequencies."""
+    if not config.anchor_frequencies:
+        return anchors
+    shortest, longest = config.anchor_wavelengths_m
+    wavelengths = np.geomspace(shortest, longest, config.anchor_frequencies)
+    angles = anchors[..., None] * ops.convert_to_tensor(2 * np.pi / wavelengths, anchors.dtype)
+    shape = (*ops.shape(anchors)[:-1], 2 * config.anchor_frequencies)
+    return ops.concatenate(
+        [anchors, ops.reshape(ops.sin(angles), shape), ops.reshape(ops.cos(angles), shape)], -1
+    )
+
+
+def _masked_max(x, mask):
+    """Max over axis -2 of ``x (..., P, C)`` where ``mask (..., P)``; zeros where nothing is valid."""
+    lowest = float(np.finfo(keras.backend.standardize_dtype(x.dtype)).min)
+    pooled = ops.max(ops.where(mask[..., None], x, lowest), axis=-2)
+    return ops.where(ops.any(mask, axis=-1)[..., None], pooled, ops.zeros_like(pooled))
+
+
+class SceneInformer(keras.Model):
+    """The Scene Informer: scene encoder + anchor decoder.
+
+    ``call(inputs)`` takes a dict of the ``INPUT_KEYS`` of a padded batch (ego frame, metres):
+
+    - ``agent_history (B, A, H, 8)`` float, ``agent_mask (B, A, H)`` bool, ``agent_type (B, A)`` int
+    - ``map_points (B, M, P, 2)`` float, ``map_mask (B, M, P)`` bool, ``map_kind (B, M)`` int,
+      ``map_subtype (B, M)`` int
+    - ``anchors (B, N, 2)`` float, ``anchor_mask (B, N)`` bool
+
+    and returns float32:
+
+    - ``occupancy_logit (B, N)``
+    - ``mode_logits (B, N, K)``
+    - ``trajectories (B, N, K, T, 5)``: per step (mu_x, mu_y, sigma_x, sigma_y, rho), means in the
+      ego frame (the anchor plus a predicted offset), sigma in metres, |rho| < ``rho_limit``.
+
+    Every axis must have at least one element (``pad_batch`` and ``make_dataset`` see to it):
+    some backends refuse reductions over empty axes. Outputs at padded anchors are finite and
+    meaningless.
+    """
+
+    def __init__(self, model_config: ModelConfig, **kwargs):
+        super().__init__(**kwargs)
+        self.model_config = config = model_config
+        policy = self.dtype_policy
+        d = config.d_model
+        # Index 0 serves vehicles and also UNSET/OTHER agents; see the module docstring.
+        self.agent_encoders = [
+            MLP(config.agent_hidden, d, dtype=policy, name=f"agent_mlp_{kind}")
+            for kind in ("vehicle", "pedestrian", "cyclist")
+        ]
+        width = config.map_point_hidden
+        self.point_mlp = MLP((width,), width, dtype=policy, name="point_mlp")
+        self.point_context_mlp = MLP((width,), width, dtype=policy, name="point_context_mlp")
+        self.polyline_out = MLP((width,), d, dtype=policy, name="polyline_out")
+        self.encoder_layers = [EncoderLayer(config, dtype=policy) for _ in range(config.encoder_layers)]
+        self.encoder_norm = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
+        self.anchor_mlp = MLP(config.anchor_hidden, d, dtype=policy, name="anchor_mlp")
+        self.decoder_layers = [DecoderLayer(config, dtype=policy) for _ in range(config.decoder_layers)]
+        self.decoder_norm = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
+        self.occupancy_head = MLP(config.occupancy_hidden, 1, dtype=policy, name="occupancy_head")
+        self.mode_head = MLP(config.mode_hidden, config.modes, dtype=policy, name="mode_head")
+        self.trajectory_head = MLP(
+            config.trajectory_hidden,
+            config.modes * config.future_steps * 5,
+            dtype=policy,
+            name="trajectory_head",
+        )
+
+    def get_config(self):
+        return {**super().get_config(), "model_config": self.model_config.to_dict()}
+
+    @classmethod
+    def from_config(cls, config):
+        config = dict(config)
+        return cls(ModelConfig.from_dict(config.pop("model_config")), **config)
+
+    def _encode_agents(self, inputs):
+        """Agent tokens ``(B, A, D)`` and their mask ``(B, A)`` (observed at any step)."""
+        config = self.model_config
+        history = ops.cast(inputs["agent_history"], self.compute_dtype)
+        step_mask = ops.cast(inputs["agent_mask"], "bool")
+        valid = ops.cast(step_mask, self.compute_dtype)[..., None]
+        # Zeroing unobserved steps and giving the mask as a feature lets the MLP tell a hidden
+        # step from an agent standing at the origin.
+        features = ops.concatenate([history * valid, valid], axis=-1)
+        batch, agents = ops.shape(history)[0], ops.shape(history)[1]
+        features = ops.reshape(features, (batch, agents, config.history_steps * (config.agent_features + 1)))
+        vehicle, pedestrian, cyclist = (encoder(features) for encoder in self.agent_encoders)
+        agent_type = inputs["agent_type"][..., None]
+        tokens = ops.where(
+            agent_type == int(ObjectType.PEDESTRIAN),
+            pedestrian,
+            ops.where(agent_type == int(ObjectType.CYCLIST), cyclist, vehicle),
+        )
+        return tokens, ops.any(step_mask, axis=-1)
+
+    def _encode_polylines(self, inputs):
+        """Polyline tokens ``(B, M, D)`` and their mask ``(B, M)`` (any valid point)."""
+        config = self.model_config
+        points = ops.cast(inputs["map_points"], self.compute_dtype)
+        mask = ops.cast(inputs["map_mask"], "bool")
+        next_points = ops.concatenate([points[:, :, 1:], ops.zeros_like(points[:, :, :1])], axis=2)
+        next_mask = ops.concatenate([mask[:, :, 1:], ops.zeros_like(mask[:, :, :1])], axis=2)
+        segment = ops.where((mask & next_mask)[..., None], next_points - points, ops.zeros_like(points))
+        kind = ops.one_hot(ops.clip(inputs["map_kind"], 0, config.num_map_kinds - 1), config.num_map_kinds)
+        subtype = ops.one_hot(
+            ops.clip(inputs["map_subtype"], 0, config.num_map_subtypes - 1), config.num_map_subtypes
+        )
+        point_valid = ops.cast(mask, self.compute_dtype)[..., None]
+        context = ops.cast(ops.concatenate([kind, subtype], axis=-1), self.compute_dtype)[:, :, None, :]
+        features = ops.concatenate([points * point_valid, segment, context * point_valid], axis=-1)
+        per_point = ops.relu(self.point_mlp(features))
+        pooled = _masked_max(per_point, mask)
+        # PointNet's second stage: each point sees the polyline's pooled feature.
+        per_point = self.point_context_mlp(
+            ops.concatenate([per_point, pooled[:, :, None, :] * point_valid], axis=-1)
+        )
+        tokens = self.polyline_out(ops.relu(_masked_max(per_point, mask)))
+        return tokens, ops.any(mask, axis=-1)
+
+    def call(self, inputs, training=False):
+        config = self.model_config
+        agent_tokens, agent_valid = self._encode_agents(inputs)
+        map_tokens, map_valid = self._encode_polylines(inputs)
+        scene = ops.concatenate([agent_tokens, map_tokens], axis=1)
+        scene_mask = ops.concatenate([agent_valid, map_valid], axis=1)
+        for layer in self.encoder_layers:
+            scene = layer(scene, scene_mask, training=training)
+        scene = self.encoder_norm(scene) * ops.cast(scene_mask, self.compute_dtype)[..., None]
+
+        anchors = ops.cast(inputs["anchors"], "float32")
+        anchor_mask = ops.cast(inputs["anchor_mask"], "bool")
+        x = self.anchor_mlp(ops.cast(anchor_features(anchors, config), self.compute_dtype))
+        for layer in self.decoder_layers:
+            x = layer(x, anchor_mask, scene, scene_mask, training=training)
+        x = self.decoder_norm(x)
+
+        batch, num_anchors = ops.shape(anchors)[0], ops.shape(anchors)[1]
+        raw = ops.cast(self.trajectory_head(x), "float32")
+        raw = ops.reshape(raw, (batch, num_anchors, config.modes, config.future_steps, 5))
+        mean = anchors[:, :, None, None, :] + raw[..., :2]
+        sigma = ops.softplus(raw[..., 2:4]) + config.sigma_min
+        rho = config.rho_limit * ops.tanh(raw[..., 4:])
+        return {
+            "occupancy_logit": ops.cast(self.occupancy_head(x)[..., 0], "float32"),
+            "mode_logits": ops.cast(self.mode_head(x), "float32"),
+            "trajectories": ops.concatenate([mean, sigma, rho], axis=-1),
+        }
+
+
+def dummy_inputs(config: ModelConfig) -> dict[str, np.ndarray]:
+    """A one-example batch of the smallest shapes, to create a model's variables."""
+    return {
+        "agent_history": np.zeros((1, 1, config.history_steps, config.agent_features), np.float32),
+        "agent_mask": np.ones((1, 1, config.history_steps), bool),
+        "agent_type": np.ones((1, 1), np.int32),
+        "map_points": np.zeros((1, 1, 2, 2), np.float32),
+        "map_mask": np.ones((1, 1, 2), bool),
+        "map_kind": np.ones((1, 1), np.int32),
+        "map_subtype": np.zeros((1, 1), np.int32),
+        "anchors": np.zeros((1, 1, 2), np.float32),
+        "anchor_mask": np.ones((1, 1), bool),
+    }
+
+
+def build_model(config: ModelConfig, mixed_precision: bool = False) -> SceneInformer:
+    """A ``SceneInformer`` with its variables created (float16 compute if ``mixed_precision``)."""
+    model = SceneInformer(config, dtype="mixed_float16" if mixed_precision else "float32")
+    model(dummy_inputs(config))
+    return model

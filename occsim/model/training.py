@@ -1,0 +1,385 @@
+"""Training, checkpoints and prediction of the Scene Informer.
+
+A run directory holds::
+
+    config.json                 the model and training configs
+    checkpoints/ckpt-NNNNNNNN.npz   model variables (with dropout seeds), optimizer state, step
+    logs/                       TensorBoard scalars: the loss and its parts, learning rate, samples/s
+
+The network and loss are ``keras.ops``; this module is the TensorFlow-specific driver (tf.data,
+``tf.function``, ``tf.summary``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import keras
+import numpy as np
+
+from occsim.model.batching import make_dataset, pad_batch, prepare_example, tensor_specs
+from occsim.model.config import ModelConfig, TrainConfig
+from occsim.model.loss import LOSS_PARTS, scene_informer_loss
+from occsim.model.network import INPUT_KEYS, SceneInformer, build_model
+
+CONFIG_FILE = "config.json"
+CHECKPOINT_DIR = "checkpoints"
+LOG_DIR = "logs"
+
+
+@keras.saving.register_keras_serializable(package="occsim")
+class WarmupConstant(keras.optimizers.schedules.LearningRateSchedule):
+    """Learning rate rising linearly from 0 to ``peak`` over ``warmup_steps`` optimizer steps, then
+    constant (the paper's schedule).
+
+    Keras calls a schedule with its micro-step counter, which runs ``accumulation`` times faster
+    than the optimizer steps when gradients are accumulated. Update k (from 0) gets
+    ``peak * min(1, (k + 1) / warmup_steps)``, so the first update already moves.
+    """
+
+    def __init__(self, peak: float, warmup_steps: int, accumulation: int = 1):
+        self.peak = peak
+        self.warmup_steps = warmup_steps
+        self.accumulation = accumulation
+
+    def __call__(self, step):
+        update = keras.ops.floor(keras.ops.cast(step, "float32") / self.accumulation)
+        return self.peak * keras.ops.minimum(1.0, (update + 1.0) / max(self.warmup_steps, 1))
+
+    def get_config(self):
+        return {"peak": self.peak, "warmup_steps": self.warmup_steps, "accumulation": self.accumulation}
+
+
+def make_optimizer(train_config: TrainConfig) -> keras.optimizers.Optimizer:
+    """AdamW with the warm-up schedule, gradient accumulation, clipping and (if mixed) loss scaling."""
+    optimizer = keras.optimizers.AdamW(
+        learning_rate=WarmupConstant(
+            train_config.lr, train_config.warmup_steps, train_config.grad_accumulation
+        ),
+        weight_decay=train_config.weight_decay,
+        global_clipnorm=train_config.clip_norm,
+        gradient_accumulation_steps=train_config.grad_accumulation
+        if train_config.grad_accumulation > 1
+        else None,
+    )
+    if train_config.mixed_precision:
+        optimizer = keras.optimizers.LossScaleOptimizer(optimizer)
+    return optimizer
+
+
+@dataclass
+class TrainResult:
+    """What a ``train`` call did."""
+
+    model: SceneInformer
+    steps: int
+    """Optimizer steps done in total, the resumed ones included."""
+    samples: int
+    """Examples seen by this call."""
+    seconds: float
+    """Wall time of this call's steps after its first (which includes tracing)."""
+    timed_samples: int
+    """Examples of the steps that ``seconds`` covers."""
+    loss: dict[str, float] = field(default_factory=dict)
+    """Mean loss parts of the last logging interval."""
+
+    @property
+    def samples_per_second(self) -> float:
+        """Training throughput after the first step; NaN if there was only one."""
+        return self.timed_samples / self.seconds if self.seconds > 0 else float("nan")
+
+
+def checkpoints(out_dir: str | Path) -> list[Path]:
+    """A run's checkpoint files, oldest first."""
+    return sorted((Path(out_dir) / CHECKPOINT_DIR).glob("ckpt-*.npz"))
+
+
+def _save_checkpoint(out_dir: Path, step: int, model: SceneInformer, optimizer, keep: int) -> Path:
+    directory = out_dir / CHECKPOINT_DIR
+    directory.mkdir(parents=True, exist_ok=True)
+    arrays = {f"model/{i}": np.asarray(v.numpy()) for i, v in enumerate(model.variables)}
+    arrays.update({f"optimizer/{i}": np.asarray(v.numpy()) for i, v in enumerate(optimizer.variables)})
+    arrays["step"] = np.asarray(step, np.int64)
+    path = directory / f"ckpt-{step:08d}.npz"
+    # Written under a temporary name and renamed, so a crash never leaves a half checkpoint.
+    partial = directory / f".{path.name}.partial"
+    with open(partial, "wb") as handle:
+        np.savez(handle, **arrays)
+    os.replace(partial, path)
+    for old in checkpoints(out_dir)[:-keep]:
+        old.unlink()
+    return path
+
+
+def _assign(variables: list, data, prefix: str, path: Path) -> None:
+    names = [name for name in data.files if name.startswith(prefix + "/")]
+    if len(names) != len(variables):
+        raise ValueError(
+            f"{path}: holds {len(names)} {prefix} variables, the model has {len(variables)}; "
+            "it was written by a different configuration"
+        )
+    for i, variable in enumerate(variables):
+        value = data[f"{prefix}/{i}"]
+        if tuple(value.shape) != tuple(variable.shape):
+            raise ValueError(
+                f"{path}: {prefix} variable {i} ({variable.path}) has shape {value.shape}, the model expects "
+                f"{tuple(variable.shape)}; it was written by a different configuration"
+            )
+        variable.assign(value)
+
+
+def load_checkpoint(path: str | Path, model: SceneInformer, optimizer=None) -> int:
+    """Restore ``model`` (and ``optimizer``, if given and built) from a checkpoint; returns its step."""
+    path = Path(path)
+    with np.load(path) as data:
+        _assign(model.variables, data, "model", path)
+        if optimizer is not None:
+            _assign(optimizer.variables, data, "optimizer", path)
+        return int(data["step"])
+
+
+def _read_config(out_dir: Path) -> tuple[ModelConfig, TrainConfig]:
+    path = out_dir / CONFIG_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: {out_dir} is not a training run directory")
+    data = json.loads(path.read_text())
+    return ModelConfig.from_dict(data["model"]), TrainConfig.from_dict(data["train"])
+
+
+def load_run(out_dir: str | Path) -> SceneInformer:
+    """The model of a run directory, with the weights of its latest checkpoint (float32 compute)."""
+    out_dir = Path(out_dir)
+    model_config, _ = _read_config(out_dir)
+    found = checkpoints(out_dir)
+    if not found:
+        raise FileNotFoundError(f"{out_dir / CHECKPOINT_DIR} holds no checkpoint")
+    model = build_model(model_config)
+    load_checkpoint(found[-1], model)
+    return model
+
+
+def _start_run(
+    out_dir: Path, model_config: ModelConfig, train_config: TrainConfig, resume: bool
+) -> Path | None:
+    """Check the run directory and write its config; the checkpoint to resume from, if any."""
+    found = checkpoints(out_dir)
+    if (out_dir / CONFIG_FILE).exists():
+        if not resume and found:
+            raise FileExistsError(
+                f"{out_dir} already holds a run with checkpoints; pass resume=True to continue it or choose "
+                f"another directory"
+            )
+        if resume:
+            saved = _read_config(out_dir)
+            if saved != (model_config, train_config):
+                raise ValueError(
+                    f"{out_dir / CONFIG_FILE} differs from the configs given; "
+                    "a resumed run must use the same "
+                    "ones (read them with ModelConfig.from_dict / TrainConfig.from_dict)"
+                )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    config = {"model": model_config.to_dict(), "train": train_config.to_dict()}
+    (out_dir / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
+    return found[-1] if resume and found else None
+
+
+class _Meter:
+    """Loss parts and samples summed since it was made."""
+
+    def __init__(self):
+        self.sums = dict.fromkeys(LOSS_PARTS, 0.0)
+        self.batches = self.samples = 0
+        self.start = time.perf_counter()
+
+    def add(self, parts, size: int) -> None:
+        for name in LOSS_PARTS:
+            self.sums[name] += float(parts[name])
+        self.batches += 1
+        self.samples += size
+
+    def means(self) -> dict[str, float]:
+        return {name: total / max(self.batches, 1) for name, total in self.sums.items()}
+
+    def rate(self) -> float:
+        """Samples per second."""
+        return self.samples / max(time.perf_counter() - self.start, 1e-9)
+
+
+def _scalar(tag: str, value: float, step: int) -> None:
+    """A TensorBoard scalar in the default writer.
+
+    ``tf.summary.scalar`` needs the tensorboard package; this writes the same event (a float
+    tensor tagged for the scalars plugin) with TensorFlow alone.
+    """
+    import tensorflow as tf
+    from tensorflow.core.framework import summary_pb2
+
+    metadata = summary_pb2.SummaryMetadata(
+        plugin_data=summary_pb2.SummaryMetadata.PluginData(plugin_name="scalars")
+    )
+    tf.summary.write(tag, tf.constant(value, tf.float32), step=step, metadata=metadata)
+
+
+def train(
+    example_factory: Callable[[], Iterable[dict[str, Any]]],
+    out_dir: str | Path,
+    model_config: ModelConfig | None = None,
+    train_config: TrainConfig | None = None,
+    steps: int | None = None,
+    epochs: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> TrainResult:
+    """Train a Scene Informer on the examples of ``example_factory()`` and write a run directory.
+
+    ``example_factory()`` returns a fresh iterable of examples (the format of
+    ``occsim.model.batching``) each time it is called, once per pass over the data. Training
+    stops after ``steps`` optimizer steps in total (resumed ones included) or ``epochs`` passes,
+    whichever comes first; with neither, after one pass. A trailing partial gradient
+    accumulation at the end of the data is not applied.
+
+    With ``resume=True`` the run continues from its latest checkpoint: weights, optimizer state,
+    dropout seeds and the position in the (seeded, shuffled) example stream are restored, so
+    the steps that follow are those of an uninterrupted run, up to floating-point reduction
+    order. Reaching the position replays the stream up to it.
+
+    Seeds Python's, numpy's and the backend's global generators with ``train_config.seed``.
+    """
+    import tensorflow as tf
+    from tqdm.auto import tqdm
+
+    model_config = model_config or ModelConfig()
+    train_config = train_config or TrainConfig()
+    if steps is None and epochs is None:
+        epochs = 1
+    out_dir = Path(out_dir)
+    resume_from = _start_run(out_dir, model_config, train_config, resume)
+
+    keras.utils.set_random_seed(train_config.seed)
+    model = build_model(model_config, mixed_precision=train_config.mixed_precision)
+    optimizer = make_optimizer(train_config)
+    optimizer.build(model.trainable_variables)
+    step = load_checkpoint(resume_from, model, optimizer) if resume_from else 0
+    if steps is not None and step >= steps:
+        return TrainResult(model, step, 0, 0.0, 0)
+    logged: dict[str, float] = {}
+
+    accumulation = train_config.grad_accumulation
+    dataset = make_dataset(
+        example_factory,
+        train_config.batch_size,
+        shuffle_buffer=train_config.shuffle_buffer,
+        seed=train_config.seed,
+        repeat=True if epochs is None else epochs,
+        model_config=model_config,
+        skip=step * accumulation * train_config.batch_size,
+    )
+
+    @tf.function(input_signature=[dataset.element_spec])
+    def micro_step(batch):
+        with tf.GradientTape() as tape:
+            parts = scene_informer_loss(
+                model(batch, training=True),
+                batch,
+                train_config.occupancy_pos_weight,
+                train_config.loss_weights,
+            )
+            scaled = optimizer.scale_loss(parts["total"])
+        gradients = tape.gradient(scaled, model.trainable_variables)
+        optimizer.apply(gradients, model.trainable_variables)
+        return parts
+
+    writer = tf.summary.create_file_writer(str(out_dir / LOG_DIR))
+    bar = tqdm(total=steps, initial=step, disable=not progress, unit="step", dynamic_ncols=True)
+    interval = _Meter()
+    samples = micro = 0
+    first_step_done: tuple[float, int] | None = None  # (time, samples) when this call's first step ended
+    last_step_done = (0.0, 0)
+    with writer.as_default():
+        for batch in dataset:
+            size = int(batch["anchors"].shape[0])
+            interval.add(micro_step(batch), size)
+            samples += size
+            micro += 1
+            if micro % accumulation:
+                continue
+            step += 1
+            last_step_done = (time.perf_counter(), samples)
+            first_step_done = first_step_done or last_step_done
+            bar.set_postfix(
+                loss=f"{interval.means()['total']:.3f}", samples_s=f"{interval.rate():.1f}", refresh=False
+            )
+            bar.update(1)
+            last = steps is not None and step >= steps
+            if step % train_config.log_every == 0 or last:
+                for name, value in interval.means().items():
+                    _scalar(f"loss/{name}", value, step)
+                _scalar("learning_rate", float(optimizer.learning_rate), step)
+                _scalar("samples_per_second", interval.rate(), step)
+                logged, interval = interval.means(), _Meter()
+            if step % train_config.checkpoint_every == 0 and not last:
+                _save_checkpoint(out_dir, step, model, optimizer, train_config.keep_checkpoints)
+            if last:
+                break
+    bar.close()
+    writer.flush()
+    if interval.batches:
+        logged = interval.means()
+    _save_checkpoint(out_dir, step, model, optimizer, train_config.keep_checkpoints)
+    first_time, first_samples = first_step_done or last_step_done
+    return TrainResult(
+        model, step, samples, last_step_done[0] - first_time, last_step_done[1] - first_samples, logged
+    )
+
+
+def _chunks(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
+    chunk = []
+    for item in items:
+        chunk.append(item)
+        if len(chunk) == size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+def predict(
+    model: SceneInformer,
+    example_iterable: Iterable[dict[str, Any]],
+    batch_size: int = 16,
+) -> Iterator[dict[str, np.ndarray]]:
+    """Predictions for each example, in order, unpadded.
+
+    Examples need the input fields only (labels are ignored) and keep all their anchors, whatever
+    the model's variant, so that the outputs line up with ``example["anchors"]``. Yields dicts of
+    ``p_occ (N,)``, ``mode_probs (N, K)`` and ``trajectories (N, K, T, 5)`` (per step mu_x, mu_y,
+    sigma_x, sigma_y, rho; ego frame, metres).
+    """
+    import tensorflow as tf
+
+    signature = tensor_specs(model.model_config, INPUT_KEYS, batched=True)
+
+    @tf.function(input_signature=[signature])
+    def forward(inputs):
+        outputs = model(inputs, training=False)
+        return {
+            "p_occ": keras.ops.sigmoid(outputs["occupancy_logit"]),
+            "mode_probs": keras.ops.softmax(outputs["mode_logits"], axis=-1),
+            "trajectories": outputs["trajectories"],
+        }
+
+    for chunk in _chunks(example_iterable, batch_size):
+        prepared = [
+            prepare_example(ex, model.model_config, select=False, require_labels=False) for ex in chunk
+        ]
+        batch = pad_batch([{name: ex[name] for name in INPUT_KEYS} for ex in prepared])
+        outputs = {name: value.numpy() for name, value in forward(batch).items()}
+        for i, ex in enumerate(prepared):
+            count = int(ex["anchor_mask"].sum())
+            yield {name: value[i, :count] for name, value in outputs.items()}
