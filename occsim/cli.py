@@ -164,7 +164,7 @@ def render(
     ] = False,
     grid: Annotated[int | None, typer.Option(min=1, help="A contact sheet of the first N rows.")] = None,
     predictions: Annotated[
-        Path | None, typer.Option(help="Predictions from `occsim eval --save-predictions` to draw.")
+        Path | None, typer.Option(help="A .npz of predictions from `occsim eval --save-predictions` to draw.")
     ] = None,
     range_m: Annotated[float, typer.Option("--range", help="Half the width of the view (m).")] = 60.0,
     dpi: Annotated[int, typer.Option(min=10, help="Resolution of a PNG.")] = 150,
@@ -185,6 +185,100 @@ def render(
         dpi=dpi,
     )
     typer.echo(f"wrote {path}")
+
+
+@app.command()
+def train(
+    samples: Annotated[Path, typer.Argument(help="A samples dataset (occsim occlude).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: configs, checkpoints, logs.")],
+    config: Annotated[
+        str, typer.Option(help="Model size: default (the paper's, 11.3M), tiny, or a JSON file.")
+    ] = "tiny",
+    variant: Annotated[
+        str, typer.Option(help="scene-informer, vanilla (no occlusion anchors), occ-only, or prior (non-learned).")
+    ] = "scene-informer",
+    steps: Annotated[int | None, typer.Option(min=1, help="Optimizer steps in all (resumed ones included).")] = None,
+    epochs: Annotated[
+        int | None, typer.Option(min=1, help="Passes over the samples (default: 1 without --steps).")
+    ] = None,
+    batch_size: Annotated[int, typer.Option(min=1, help="Samples per micro-batch.")] = 10,
+    grad_accumulation: Annotated[int, typer.Option(min=1, help="Micro-batches per optimizer step.")] = 2,
+    lr: Annotated[float, typer.Option(help="Peak learning rate of AdamW.")] = 1e-4,
+    warmup_steps: Annotated[int, typer.Option(min=0, help="Steps of linear warm-up from 0 to --lr.")] = 10_000,
+    clip_norm: Annotated[float, typer.Option(help="Global gradient-norm clip (0: none).")] = 1.0,
+    occupancy_pos_weight: Annotated[float, typer.Option(help="Weight of occupied anchors in the BCE.")] = 1.0,
+    mixed_precision: Annotated[bool, typer.Option(help="float16 compute with loss scaling (for GPUs).")] = False,
+    checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 1000,
+    seed: Annotated[int, typer.Option(help="Seed of the initialisation and the shuffle.")] = 0,
+    resume: Resume = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Build the model, print its size, train nothing.")] = False,
+):
+    """Train the Scene Informer (or a baseline) on a samples dataset, streaming it."""
+    from occsim.model.pipeline import parameter_count, train_on_samples
+
+    if dry_run:
+        count = _run(parameter_count, config, variant if variant != "prior" else "scene-informer")
+        typer.echo(f"{config} model, {variant}: {count:,} trainable parameters ({count / 1e6:.2f}M)")
+        return
+    summary = _run(
+        train_on_samples,
+        samples,
+        out,
+        config=config,
+        variant=variant,
+        steps=steps,
+        epochs=epochs,
+        resume=resume,
+        batch_size=batch_size,
+        grad_accumulation=grad_accumulation,
+        lr=lr,
+        warmup_steps=warmup_steps,
+        clip_norm=clip_norm or None,
+        occupancy_pos_weight=occupancy_pos_weight,
+        mixed_precision=mixed_precision,
+        checkpoint_every=checkpoint_every,
+        seed=seed,
+    )
+    if summary.variant == "prior":
+        typer.echo(f"wrote {out}: the occupancy prior, fitted on {summary.samples} samples")
+        return
+    loss = ", ".join(f"{k} {v:.3f}" for k, v in summary.loss.items())
+    typer.echo(
+        f"wrote {out}: {summary.steps} steps, {summary.samples} samples this run "
+        f"({summary.samples_per_second:.1f} samples/s){'; loss ' + loss if loss else ''}"
+    )
+
+
+@app.command("eval")
+def evaluate(
+    run: Annotated[Path, typer.Argument(help="A run folder (occsim train).")],
+    samples: Annotated[list[Path], typer.Argument(help="Samples datasets, one per observability level.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as one JSON object.")] = False,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Folder for metrics.json, table.md, metrics.png [RUN/eval].")
+    ] = None,
+    save_predictions: Annotated[
+        Path | None, typer.Option(help="Folder to write each dataset's predictions to (DATASET.npz), for render.")
+    ] = None,
+    batch_size: Annotated[int, typer.Option(min=1, help="Samples per forward pass.")] = 16,
+):
+    """Report ACC_OCC, ACC_FREE, minADE and minFDE (and more) on each observability level, as in Table I."""
+    from occsim.model.pipeline import evaluate as run_eval
+    from occsim.model.pipeline import markdown_table, write_report
+
+    results = _run(
+        run_eval, run, samples, save_predictions=save_predictions, batch_size=batch_size, progress=not as_json
+    )
+    name = json.loads((run / "run.json").read_text())["variant"]
+    paths = write_report(results, out or run / "eval", name)
+    if as_json:
+        typer.echo(json.dumps(results, indent=2))
+        return
+    typer.echo(markdown_table(results, name))
+    typer.echo(
+        f"wrote {paths['json']}, {paths['table']} and {paths['plot']}"
+        + (f"; predictions in {save_predictions}" if save_predictions else "")
+    )
 
 
 class Obs(StrEnum):

@@ -62,17 +62,21 @@ class Prediction:
     """A model's outputs for one sample's anchors (``occsim eval --save-predictions``).
 
     Attributes:
+        anchors: (N, 2) float the anchors queried, ego frame (m).
         p_occ: (N,) float occupancy probability of each anchor.
         mode_probs: (N, K) float probability of each mode.
         trajectories: (N, K, 40, 5) float per future step ``(mu_x, mu_y, sigma_x, sigma_y, rho)``, ego frame.
     """
 
+    anchors: np.ndarray
     p_occ: np.ndarray
     mode_probs: np.ndarray
     trajectories: np.ndarray
 
     def __post_init__(self) -> None:
         n = len(self.p_occ)
+        if self.anchors.shape != (n, 2):
+            raise ValueError(f"anchors must be (N, 2) with N = {n}, got {self.anchors.shape}")
         if self.mode_probs.ndim != 2 or len(self.mode_probs) != n:
             raise ValueError(f"mode_probs must be (N, K) with N = {n}, got {self.mode_probs.shape}")
         if self.trajectories.shape[:2] != self.mode_probs.shape or self.trajectories.shape[-1] != 5:
@@ -274,12 +278,12 @@ def draw_sample(
                 label="anchor",
             )
         else:
-            draw_predictions(ax, sample, prediction)
+            draw_predictions(ax, prediction)
     ax.scatter([0], [0], marker="*", s=120, color=COLORS["ego"], zorder=_Z["ego"], label="ego")
     _frame_axis(ax, (0.0, 0.0), range_m, title)
 
 
-def draw_predictions(ax, sample: Sample, prediction: Prediction, min_occupancy: float = 0.5) -> None:
+def draw_predictions(ax, prediction: Prediction, min_occupancy: float = 0.5) -> None:
     """Anchors by occupancy probability; the K trajectories of likely ones by mode probability (paper Fig. 4)."""
     from matplotlib.collections import LineCollection
     from matplotlib.colors import to_rgba
@@ -289,8 +293,8 @@ def draw_predictions(ax, sample: Sample, prediction: Prediction, min_occupancy: 
     colors = np.tile(base, (len(p), 1))
     colors[:, 3] = 0.15 + 0.85 * p
     ax.scatter(
-        sample.anchors[:, 0],
-        sample.anchors[:, 1],
+        prediction.anchors[:, 0],
+        prediction.anchors[:, 1],
         s=6,
         c=colors,
         zorder=_Z["anchor"],
@@ -387,7 +391,9 @@ def load_predictions(path: str | Path) -> dict[tuple[str, int, int], Prediction]
     out = {}
     for i, key in enumerate(zip(data["scenario_id"].tolist(), data["ego_id"].tolist(), data["t"].tolist())):
         a, b = offsets[i], offsets[i + 1]
-        out[key] = Prediction(data["p_occ"][a:b], data["mode_probs"][a:b], data["trajectories"][a:b])
+        out[key] = Prediction(
+            data["anchors"][a:b], data["p_occ"][a:b], data["mode_probs"][a:b], data["trajectories"][a:b]
+        )
     return out
 
 

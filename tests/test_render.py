@@ -182,8 +182,8 @@ def test_compare_grid_and_predictions(scenes, limited_sample, tmp_path):
     traj = np.zeros((n, k, 40, 5))
     traj[..., 0] = limited_sample.anchors[:, None, None, 0] + np.linspace(0, 10, 40)
     traj[..., 1] = limited_sample.anchors[:, None, None, 1]
-    pred = Prediction(p_occ, np.full((n, k), 1 / k), traj)
+    pred = Prediction(limited_sample.anchors, p_occ, np.full((n, k), 1 / k), traj)
     fig, ax, image = draw_one(limited_sample, tmp_path / "p.png", pred)
     assert pixels_near(image, "prediction", 0.25).sum() > 50
     with pytest.raises(ValueError, match="mode_probs"):
-        Prediction(p_occ, np.zeros((n + 1, k)), traj)
+        Prediction(limited_sample.anchors, p_occ, np.zeros((n + 1, k)), traj)
