@@ -1,0 +1,333 @@
+"""Anchors, the points a model is asked about, and their occupancy labels.
+
+Samplers place occlusion anchors inside a region (the occlusion of interest,
+optionally cut by a query region such as :func:`corridor`); labellers mark which
+anchors hidden agents occupy. Every coordinate is in the region's frame (the
+ego frame at t in a sample), in metres. Every random draw comes from the
+``numpy.random.Generator`` the caller passes, so a sample's anchors depend only
+on its seed. "Inside" a region includes its boundary.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import shapely
+
+from occsim.config import ANCHORS
+from occsim.geometry.boxes import in_box
+
+# Grids larger than this are refused rather than let a mistaken spacing or frame exhaust memory.
+_MAX_GRID_POINTS = 10_000_000
+# Points per spacing^2 of area in a maximal Poisson-disk sample: disks of half the
+# spacing around its points cover about 54.7 % of the plane.
+_MAXIMAL_DISK_DENSITY = 0.6965
+_BRIDSON_CANDIDATES = 30
+# Rejection sampling gives up on regions that fill less of their bounding box than
+# this (a sliver), where it would need millions of draws per point.
+_MIN_ACCEPTANCE = 1e-6
+# Uniform draws tried for a new seed before a Poisson-disk sample counts as full:
+# a gap of under about 0.5 % of the region's area may stay empty.
+_RESEED_CANDIDATES = 1024
+
+
+def _empty_points() -> np.ndarray:
+    return np.zeros((0, 2))
+
+
+def _has_area(region: shapely.Geometry | None) -> bool:
+    return region is not None and not region.is_empty and region.area > 0.0
+
+
+def _check_spacing(spacing: float, cap: int) -> None:
+    if not spacing > 0.0:
+        raise ValueError(f"anchor spacing must be positive (metres), got {spacing!r}")
+    if cap < 0:
+        raise ValueError(f"anchor cap must be zero or more, got {cap!r}")
+
+
+def _subset(points: np.ndarray, cap: int, rng: np.random.Generator) -> np.ndarray:
+    """At most ``cap`` of the points, drawn at random, kept in their order."""
+    if len(points) <= cap:
+        return points
+    return points[np.sort(rng.choice(len(points), size=cap, replace=False))]
+
+
+def grid_anchors(
+    region: shapely.Geometry,
+    spacing: float = ANCHORS.grid_spacing_m,
+    cap: int = ANCHORS.max_anchors,
+    *,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Points of the regular grid of multiples of ``spacing`` that lie inside ``region``.
+
+    Args:
+        region: a shapely geometry, in metres (any frame; the grid is aligned to its origin).
+        spacing: grid step (m).
+        cap: the most points returned; beyond it a random subset of ``cap`` is kept.
+        rng: draws the subset.
+
+    Returns:
+        ``(N, 2)`` float, N <= cap, in grid order (rows of increasing y, each of increasing x).
+    """
+    _check_spacing(spacing, cap)
+    if region is None or region.is_empty:
+        return _empty_points()
+    min_x, min_y, max_x, max_y = region.bounds
+    columns = np.arange(math.ceil(min_x / spacing), math.floor(max_x / spacing) + 1) * spacing
+    rows = np.arange(math.ceil(min_y / spacing), math.floor(max_y / spacing) + 1) * spacing
+    if columns.size * rows.size > _MAX_GRID_POINTS:
+        raise ValueError(
+            f"a {spacing} m grid over the region's {max_x - min_x:.0f} x {max_y - min_y:.0f} m bounds has "
+            f"{columns.size * rows.size} points; use a larger spacing or a smaller region"
+        )
+    x, y = np.meshgrid(columns, rows)
+    x, y = x.ravel(), y.ravel()
+    shapely.prepare(region)
+    inside = shapely.intersects_xy(region, x, y)
+    return _subset(np.stack([x[inside], y[inside]], axis=-1), cap, rng)
+
+
+def uniform_anchors(region: shapely.Geometry, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` points drawn uniformly inside ``region`` (by rejection from its bounding box).
+
+    Args:
+        region: a shapely geometry, in metres.
+        count: how many points.
+        rng: draws the points.
+
+    Returns:
+        ``(count, 2)`` float in draw order; ``(0, 2)`` when the region has no area.
+
+    Raises:
+        ValueError: for a negative count, or a region that fills less than a
+            millionth of its bounding box.
+    """
+    if count < 0:
+        raise ValueError(f"anchor count must be zero or more, got {count!r}")
+    if count == 0 or not _has_area(region):
+        return _empty_points()
+    min_x, min_y, max_x, max_y = region.bounds
+    acceptance = region.area / ((max_x - min_x) * (max_y - min_y))
+    if acceptance < _MIN_ACCEPTANCE:
+        raise ValueError(
+            f"the region fills only {acceptance:.1e} of its bounding box, too little to sample by rejection"
+        )
+    shapely.prepare(region)
+    batches, found = [], 0
+    while found < count:
+        size = min(int(1.2 * (count - found) / acceptance) + 16, 1 << 20)
+        draws = rng.uniform((min_x, min_y), (max_x, max_y), size=(size, 2))
+        draws = draws[shapely.intersects_xy(region, draws[:, 0], draws[:, 1])]
+        batches.append(draws)
+        found += len(draws)
+    return np.concatenate(batches)[:count]
+
+
+class _DiskSample:
+    """Accepted points of a Poisson-disk sample and a background grid to find their neighbours.
+
+    The grid's cells are ``radius / sqrt(2)`` wide, so each holds at most one point
+    and every point nearer than ``radius`` lies within two cells. Two spare cells
+    on every side let a point of the region look at its neighbours without bounds checks.
+    """
+
+    _AROUND = np.stack(np.meshgrid(np.arange(-2, 3), np.arange(-2, 3)), axis=-1).reshape(-1, 2)
+
+    def __init__(self, bounds: tuple[float, float, float, float], radius: float):
+        self.origin = np.array(bounds[:2])
+        self.radius = radius
+        self.cell = radius / math.sqrt(2.0)
+        shape = (int((bounds[3] - bounds[1]) / self.cell) + 5, int((bounds[2] - bounds[0]) / self.cell) + 5)
+        self.grid = np.full(shape, -1, dtype=np.int64)
+        self.points = np.zeros((64, 2))
+        self.count = 0
+
+    def _cells(self, xy: np.ndarray) -> np.ndarray:
+        return np.floor((xy - self.origin) / self.cell).astype(np.int64)[..., ::-1] + 2  # (row, column)
+
+    def far_enough(self, xy: np.ndarray) -> np.ndarray:
+        """``(K,)`` bool: no accepted point within ``radius`` of each of the ``(K, 2)`` candidates."""
+        cells = self._cells(xy)[:, None, :] + self._AROUND  # (K, 25, 2)
+        index = self.grid[cells[..., 0], cells[..., 1]]
+        gap = self.points[index] - xy[:, None, :]
+        close = (index >= 0) & (np.einsum("kni,kni->kn", gap, gap) < self.radius**2)
+        return ~close.any(axis=1)
+
+    def add(self, xy: np.ndarray) -> int:
+        if self.count == len(self.points):
+            self.points = np.concatenate([self.points, np.zeros_like(self.points)])
+        self.points[self.count] = xy
+        row, column = self._cells(xy)
+        self.grid[row, column] = self.count
+        self.count += 1
+        return self.count - 1
+
+
+def _bridson(region: shapely.Geometry, radius: float, rng: np.random.Generator) -> np.ndarray:
+    """A nearly maximal Poisson-disk sample of ``region`` with minimum distance ``radius``.
+
+    Bridson's algorithm, reseeded with uniform draws whenever its front dies out,
+    so that every part of a region in pieces gets points.
+    """
+    sample = _DiskSample(region.bounds, radius)
+    front: list[int] = []
+    while True:
+        if not front:
+            seeds = uniform_anchors(region, _RESEED_CANDIDATES, rng)
+            usable = np.flatnonzero(sample.far_enough(seeds))
+            if usable.size == 0:
+                return sample.points[: sample.count].copy()
+            front.append(sample.add(seeds[usable[0]]))
+            continue
+        slot = int(rng.integers(len(front)))
+        centre = sample.points[front[slot]]
+        angle = rng.uniform(0.0, 2.0 * math.pi, _BRIDSON_CANDIDATES)
+        distance = radius * np.sqrt(rng.uniform(1.0, 4.0, _BRIDSON_CANDIDATES))  # uniform over the annulus
+        candidates = centre + distance[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+        usable = np.flatnonzero(shapely.intersects_xy(region, candidates[:, 0], candidates[:, 1]))
+        usable = usable[sample.far_enough(candidates[usable])] if usable.size else usable
+        if usable.size:
+            front.append(sample.add(candidates[usable[0]]))
+        else:
+            front[slot] = front[-1]
+            front.pop()
+
+
+def poisson_anchors(
+    region: shapely.Geometry,
+    spacing: float = ANCHORS.grid_spacing_m,
+    cap: int = ANCHORS.max_anchors,
+    *,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Blue-noise points inside ``region``: no two closer than ``spacing``, at most ``cap``.
+
+    Where a sample at ``spacing`` would hold more than ``cap`` points, the minimum
+    distance is widened so that about ``cap`` points cover the whole region evenly
+    (rather than ``cap`` points crowding one part of it); a random subset trims
+    any excess. Otherwise the sample is nearly maximal: no point of the region
+    lies farther than ``2 * spacing`` from an anchor, bar gaps of under about
+    0.5 % of the region's area.
+
+    Args:
+        region: a shapely geometry, in metres.
+        spacing: the minimum distance between anchors (m).
+        cap: the most points returned.
+        rng: draws the points.
+
+    Returns:
+        ``(N, 2)`` float, N <= cap, in the order they were accepted; ``(0, 2)``
+        when the region has no area.
+
+    Raises:
+        ValueError: for a spacing that is not positive, a negative cap, or a
+            sliver region (as :func:`uniform_anchors`, which seeds the sample).
+    """
+    _check_spacing(spacing, cap)
+    if cap == 0 or not _has_area(region):
+        return _empty_points()
+    shapely.prepare(region)
+    expected = _MAXIMAL_DISK_DENSITY * region.area / spacing**2
+    radius = spacing * max(1.0, math.sqrt(expected / cap))
+    return _subset(_bridson(region, radius, rng), cap, rng)
+
+
+def corridor(path_xy: np.ndarray, width: float = ANCHORS.corridor_width_m) -> shapely.Geometry:
+    """The band ``width`` wide around a path: a query region along the ego's future.
+
+    Args:
+        path_xy: ``(S, 2)`` float, the path's points (m); rows that are not finite
+            (missing steps) are dropped.
+        width: the band's full width (m); the ends are rounded.
+
+    Returns:
+        A shapely polygon: a disk of diameter ``width`` for a path that stays in one
+        place, empty for a path with no finite point.
+    """
+    if not width > 0.0:
+        raise ValueError(f"corridor width must be positive (metres), got {width!r}")
+    path = np.asarray(path_xy, dtype=float).reshape(-1, 2)
+    path = path[np.isfinite(path).all(axis=1)]
+    if len(path) == 0:
+        return shapely.Polygon()
+    moved = np.concatenate([[True], (np.diff(path, axis=0) != 0.0).any(axis=1)])
+    path = path[moved]
+    line = shapely.Point(path[0]) if len(path) == 1 else shapely.LineString(path)
+    return line.buffer(width / 2.0)
+
+
+def _check_points(name: str, xy: np.ndarray, columns: int) -> np.ndarray:
+    xy = np.asarray(xy, dtype=float)
+    if xy.size == 0:
+        xy = xy.reshape(0, columns)
+    if xy.ndim != 2 or xy.shape[1] != columns:
+        raise ValueError(f"{name} must have shape (N, {columns}), got {xy.shape}")
+    if not np.isfinite(xy).all():
+        raise ValueError(f"{name} holds values that are not finite; pass only valid states")
+    return xy
+
+
+def _free(count: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.zeros(count, dtype=bool), np.full(count, -1, dtype=np.int64)
+
+
+def label_nearest(anchors: np.ndarray, hidden_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Occupancy by nearest anchor: each hidden agent occupies the anchor nearest its centre.
+
+    When several agents share a nearest anchor, the nearest of them owns it (ties go
+    to the lower index) and the others label nothing: one anchor carries one target.
+
+    Args:
+        anchors: ``(N, 2)`` float, anchor positions (m).
+        hidden_xy: ``(H, 2)`` float, centres of the hidden agents at t (m), same frame.
+
+    Returns:
+        ``occupied`` ``(N,)`` bool and ``owner`` ``(N,)`` int64, the row of
+        ``hidden_xy`` that occupies each anchor, -1 where free.
+    """
+    anchors = _check_points("anchors", anchors, 2)
+    hidden_xy = _check_points("hidden_xy", hidden_xy, 2)
+    occupied, owner = _free(len(anchors))
+    if len(anchors) == 0 or len(hidden_xy) == 0:
+        return occupied, owner
+    gap = hidden_xy[:, None, :] - anchors[None, :, :]
+    squared = np.einsum("hni,hni->hn", gap, gap)
+    nearest = np.argmin(squared, axis=1)
+    agents = np.arange(len(hidden_xy))
+    order = np.lexsort((agents, squared[agents, nearest], nearest))
+    first = np.concatenate([[True], nearest[order][1:] != nearest[order][:-1]])
+    winners = order[first]
+    owner[nearest[winners]] = winners
+    occupied[nearest[winners]] = True
+    return occupied, owner
+
+
+def label_footprint(anchors: np.ndarray, hidden_boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Occupancy by footprint: every anchor inside a hidden agent's box (boundary included).
+
+    An anchor inside several boxes belongs to the agent whose centre is nearest
+    (ties go to the lower index).
+
+    Args:
+        anchors: ``(N, 2)`` float, anchor positions (m).
+        hidden_boxes: ``(H, 5)`` float, ``[x, y, heading, length, width]`` of the hidden
+            agents at t, same frame.
+
+    Returns:
+        ``occupied`` ``(N,)`` bool and ``owner`` ``(N,)`` int64, the row of
+        ``hidden_boxes`` that occupies each anchor, -1 where free.
+    """
+    anchors = _check_points("anchors", anchors, 2)
+    hidden_boxes = _check_points("hidden_boxes", hidden_boxes, 5)
+    occupied, owner = _free(len(anchors))
+    if len(anchors) == 0 or len(hidden_boxes) == 0:
+        return occupied, owner
+    inside = in_box(anchors[None, :, :], hidden_boxes[:, None, :])  # (H, N)
+    gap = anchors[None, :, :] - hidden_boxes[:, None, :2]
+    squared = np.where(inside, np.einsum("hni,hni->hn", gap, gap), np.inf)
+    occupied = inside.any(axis=0)
+    owner[occupied] = np.argmin(squared[:, occupied], axis=0)
+    return occupied, owner

@@ -1,0 +1,31 @@
+"""Line of sight: oriented boxes, the shadows they cast from the ego, and who is hidden.
+
+Everything here is numpy over whole ``(agents, steps)`` arrays, with shapely 2's
+vectorized functions where polygons are needed (shadow areas, unions).
+"""
+
+from occsim.geometry.boxes import box_corners, box_polygons, in_box, in_range, to_box_frame
+from occsim.geometry.shadows import (
+    VisibilityRule,
+    hidden_fraction,
+    hidden_mask,
+    in_shadow,
+    parse_visibility,
+    shadow_polygons,
+    shadow_union,
+)
+
+__all__ = [
+    "VisibilityRule",
+    "box_corners",
+    "box_polygons",
+    "hidden_fraction",
+    "hidden_mask",
+    "in_box",
+    "in_range",
+    "in_shadow",
+    "parse_visibility",
+    "shadow_polygons",
+    "shadow_union",
+    "to_box_frame",
+]

@@ -1,0 +1,436 @@
+"""Shadows of boxes seen from the ego, and which agents they hide.
+
+The shadow of a box B seen from the ego centre e, out to a range R, is the set of
+points p with ``||p - e|| <= R`` whose segment e->p meets B (B closed) while p
+itself lies outside B. A box that contains e casts no shadow. As a polygon, the
+shadow is bounded by B's far-side chain between its two extreme silhouette
+corners, the two silhouette rays, and an arc of the range circle.
+
+Point tests (:func:`in_shadow`, and :func:`hidden_mask` for the point rules) are
+exact: a point outside B is in its shadow when it lies between the two
+silhouette rays and past the chord joining the silhouette corners, three cross
+products in ego-relative coordinates. The silhouette corners are picked by
+bearings relative to the bearing of B's centre, which never wrap around. Polygons
+(:func:`shadow_polygons`, and the ``fraction`` rule) sample the arc every
+``GEOMETRY.arc_step_rad``, so they agree with the point test to within the
+arc's sagitta (about 2 mm at 60 m and 1 degree).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from occsim.config import GEOMETRY
+from occsim.geometry.boxes import box_corners, box_polygons, in_box, in_range, to_box_frame
+
+_POINT_KINDS = ("center", "all-corners", "any-corner")
+_VALID_FORMS = "'center' (the default), 'all-corners', 'any-corner', or 'fraction:F' with 0 < F <= 1"
+_EMPTY = shapely.Polygon()
+# Point-rule pairs (occluder state x agent x test point) handled per numpy pass at
+# most, which bounds the temporaries to some tens of MB whatever the scene size.
+_PAIRS_PER_CHUNK = 1 << 18
+# Fractions within this of the threshold count as reaching it, so that a box
+# fully in shadow is hidden under 'fraction:1' despite rounding in the areas.
+_FRACTION_SLACK = 1e-6
+
+
+@dataclass(frozen=True)
+class VisibilityRule:
+    """When an agent counts as hidden.
+
+    Attributes:
+        kind: ``"center"`` (its centre is in a shadow), ``"all-corners"`` (each of
+            its four corners is in some shadow), ``"any-corner"`` (one corner is),
+            or ``"fraction"`` (at least ``fraction`` of its box area is in the
+            union of the shadows).
+        fraction: the threshold for ``kind == "fraction"``, in (0, 1]; ``None`` otherwise.
+
+    ``str(rule)`` gives the text form that :func:`parse_visibility` reads back.
+    """
+
+    kind: str = "center"
+    fraction: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind in _POINT_KINDS:
+            if self.fraction is not None:
+                raise ValueError(
+                    f"visibility rule {self.kind!r} takes no fraction; valid forms: {_VALID_FORMS}"
+                )
+        elif self.kind == "fraction":
+            if self.fraction is None or not 0.0 < self.fraction <= 1.0:
+                raise ValueError(
+                    f"visibility fraction {self.fraction!r} is not in (0, 1]; valid forms: {_VALID_FORMS}"
+                )
+            object.__setattr__(self, "fraction", float(self.fraction))
+        else:
+            raise ValueError(f"unknown visibility rule kind {self.kind!r}; valid forms: {_VALID_FORMS}")
+
+    def __str__(self) -> str:
+        if self.kind == "fraction":
+            return f"fraction:{self.fraction!r}"
+        return self.kind
+
+
+def parse_visibility(text: str) -> VisibilityRule:
+    """Read a visibility rule from its text form (``--visibility`` on the CLI, the manifest).
+
+    Args:
+        text: ``"center"``, ``"all-corners"``, ``"any-corner"`` or ``"fraction:F"``
+            with 0 < F <= 1; surrounding whitespace and case are ignored.
+
+    Raises:
+        ValueError: for any other text, listing the valid forms.
+    """
+    form = str(text).strip().lower()
+    if form in _POINT_KINDS:
+        return VisibilityRule(form)
+    if form.startswith("fraction:"):
+        try:
+            value = float(form.removeprefix("fraction:"))
+        except ValueError:
+            raise ValueError(
+                f"visibility rule {text!r}: the fraction is not a number; valid forms: {_VALID_FORMS}"
+            ) from None
+        return VisibilityRule("fraction", value)
+    raise ValueError(f"unknown visibility rule {text!r}; valid forms: {_VALID_FORMS}")
+
+
+def _silhouette(
+    ego_xy: np.ndarray, boxes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Corners seen from the ego, and which two are the extreme silhouette corners.
+
+    Args:
+        ego_xy: ``(..., 2)`` and boxes ``(..., 5)``, same leading shape.
+
+    Returns:
+        ``corners`` ``(..., 4, 2)``, counter-clockwise (exactly :func:`box_corners`, so
+        that shadows share the box's edges bit for bit); ``right`` and ``left``
+        ``(...)`` int, the corner indices at the clockwise-most and the
+        counter-clockwise-most bearing; ``span`` ``(...)``, the angle between them (rad).
+    """
+    corners = box_corners(boxes)
+    rays = corners - ego_xy[..., None, :]
+    towards = boxes[..., None, :2] - ego_xy[..., None, :]
+    # Bearings relative to the bearing of the centre: a box the ego is outside of
+    # spans less than pi, so these never wrap around.
+    bearing = np.arctan2(
+        towards[..., 0] * rays[..., 1] - towards[..., 1] * rays[..., 0],
+        np.einsum("...i,...i->...", towards, rays),
+    )
+    return corners, np.argmin(bearing, axis=-1), np.argmax(bearing, axis=-1), np.ptp(bearing, axis=-1)
+
+
+class _Casters:
+    """What the point test needs of each shadow, packed in one array so that pairs gather it at once.
+
+    ``table`` is ``(16, ...)`` float, one row per quantity (metres, the vectors
+    relative to the ego): ego x, y; the clockwise-most silhouette corner x, y; the
+    counter-clockwise-most one x, y; the chord between them x, y; cross(chord,
+    clockwise corner), which places the chord's line; the box centre x, y; cos and
+    sin of its heading; its half length and half width; 1 where the ego is outside
+    the box (it casts a shadow), else 0.
+    """
+
+    def __init__(self, table: np.ndarray):
+        self.table = table
+
+    @classmethod
+    def of(cls, ego_xy: np.ndarray, boxes: np.ndarray) -> _Casters:
+        """From ``(..., 2)`` egos and ``(..., 5)`` boxes of the same leading shape."""
+        corners, right, left, _ = _silhouette(ego_xy, boxes)
+        right_ray = np.take_along_axis(corners, right[..., None, None], axis=-2)[..., 0, :] - ego_xy
+        left_ray = np.take_along_axis(corners, left[..., None, None], axis=-2)[..., 0, :] - ego_xy
+        chord = left_ray - right_ray
+        offset = chord[..., 0] * right_ray[..., 1] - chord[..., 1] * right_ray[..., 0]
+        centre = boxes[..., :2] - ego_xy
+        rows = [
+            *np.moveaxis(ego_xy, -1, 0),
+            *np.moveaxis(right_ray, -1, 0),
+            *np.moveaxis(left_ray, -1, 0),
+            *np.moveaxis(chord, -1, 0),
+            offset,
+            *np.moveaxis(centre, -1, 0),
+            np.cos(boxes[..., 2]),
+            np.sin(boxes[..., 2]),
+            0.5 * boxes[..., 3],
+            0.5 * boxes[..., 4],
+            ~in_box(ego_xy, boxes),
+        ]
+        return cls(np.stack(rows))
+
+    def take(self, index: np.ndarray) -> _Casters:
+        """The casters at ``index`` along their first axis, with an axis added for the test points."""
+        return _Casters(np.take(self.table, index, axis=1)[..., None])
+
+    def cover(self, points: np.ndarray, range_m: float) -> np.ndarray:
+        """Whether ``(..., 2)`` points, broadcast against the casters, lie in their shadows."""
+        ego_x, ego_y, right_x, right_y, left_x, left_y, chord_x, chord_y = self.table[:8]
+        offset, centre_x, centre_y, cos, sin, half_length, half_width, casts = self.table[8:]
+        x = points[..., 0] - ego_x
+        y = points[..., 1] - ego_y
+        # Between the silhouette rays and past the chord joining their corners, a point's
+        # segment crosses that chord, which lies in the (convex) box; and a segment that
+        # meets the box leaves it through the far side, which lies past the chord.
+        between = (right_x * y - right_y * x >= 0.0) & (x * left_y - y * left_x >= 0.0)
+        past = chord_x * y - chord_y * x <= offset
+        near = x * x + y * y <= range_m * range_m
+        dx, dy = x - centre_x, y - centre_y
+        outside = (np.abs(cos * dx + sin * dy) > half_length) | (np.abs(cos * dy - sin * dx) > half_width)
+        return between & past & near & outside & (casts > 0.0)
+
+
+def in_shadow(
+    ego_xy: np.ndarray, points: np.ndarray, boxes: np.ndarray, range_m: float = GEOMETRY.range_m
+) -> np.ndarray:
+    """Whether points lie in the shadows of boxes seen from the ego centre (exact point test).
+
+    Args:
+        ego_xy: ``(..., 2)`` float, the ego centre (m).
+        points: ``(..., 2)`` float, the points tested (m).
+        boxes: ``(..., 5)`` float, the occluding boxes ``[x, y, heading, length, width]``.
+            All three broadcast together and share one frame (world or ego).
+        range_m: how far shadows reach from the ego (m).
+
+    Returns:
+        ``(...)`` bool: ``||p - e|| <= range_m``, the segment e->p meets the box,
+        p is outside the box, and e is outside the box.
+    """
+    ego_xy = np.asarray(ego_xy, dtype=float)
+    boxes = np.asarray(boxes, dtype=float)
+    shape = np.broadcast_shapes(ego_xy.shape[:-1], boxes.shape[:-1])
+    casters = _Casters.of(np.broadcast_to(ego_xy, (*shape, 2)), np.broadcast_to(boxes, (*shape, 5)))
+    return casters.cover(np.asarray(points, dtype=float), range_m)
+
+
+def _disks(ego_xy: np.ndarray, range_m: float) -> np.ndarray:
+    """``(N,)`` polygons of the range circle around each ``(N, 2)`` ego, vertices every arc step."""
+    count = math.ceil(2.0 * math.pi / GEOMETRY.arc_step_rad)
+    theta = np.linspace(0.0, 2.0 * math.pi, count, endpoint=False)
+    ring = range_m * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    return shapely.polygons(ego_xy[:, None, :] + ring)
+
+
+def shadow_polygons(ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOMETRY.range_m) -> np.ndarray:
+    """Shadow of each box seen from the ego, as a polygon closed by an arc of the range circle.
+
+    Args:
+        ego_xy: ``(2,)`` float, the ego centre (m); or ``(N, 2)``, one ego per box.
+        boxes: ``(N, 5)`` float, ``[x, y, heading, length, width]``, same frame as ``ego_xy``.
+        range_m: radius of the range circle (m).
+
+    Returns:
+        ``(N,)`` object array of ``shapely.Polygon``, empty for a box that contains
+        the ego or lies wholly beyond the range, and a ``MultiPolygon`` where the
+        range circle cuts a shadow in pieces. Arc vertices are at most
+        ``GEOMETRY.arc_step_rad`` apart and lie on the circle.
+    """
+    boxes = np.asarray(boxes, dtype=float).reshape(-1, 5)
+    ego = np.broadcast_to(np.asarray(ego_xy, dtype=float), (len(boxes), 2))
+    out = np.full(len(boxes), _EMPTY, dtype=object)
+
+    # Nearest distance from the ego to each box: 0 when the ego is inside.
+    local = to_box_frame(ego, boxes)
+    gap = np.maximum(np.abs(local) - 0.5 * boxes[:, 3:5], 0.0)
+    distance = np.hypot(gap[:, 0], gap[:, 1])
+    casting = np.flatnonzero((distance > 0.0) & (distance < range_m))
+    if casting.size == 0:
+        return out
+    ego, boxes = ego[casting], boxes[casting]
+    corners, right, left, span = _silhouette(ego, boxes)
+    rays = corners - ego[:, None, :]
+    rows = np.arange(len(boxes))
+    start = np.arctan2(rays[rows, right, 1], rays[rows, right, 0])
+
+    # A corner beyond the arc's chords would fold the polygon: draw those shadows
+    # out past the box, then clip them to the range circle.
+    reach = np.linalg.norm(rays, axis=-1).max(axis=1)
+    cos_half_step = math.cos(0.5 * GEOMETRY.arc_step_rad)
+    clip = reach >= range_m * cos_half_step
+    radius = np.where(clip, reach / cos_half_step + 1.0, range_m)
+
+    arc_segments = np.maximum(np.ceil(span / GEOMETRY.arc_step_rad), 1).astype(np.int64)
+    chain = (left - right) % 4 + 1  # far-side corners from the left silhouette back to the right
+    counts = arc_segments + 1 + chain
+    owner = np.repeat(rows, counts)
+    position = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    on_arc = position <= arc_segments[owner]
+    theta = start[owner] + span[owner] * np.minimum(position / arc_segments[owner], 1.0)
+    arc_xy = ego[owner] + radius[owner, None] * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    corner = (left[owner] - (position - arc_segments[owner] - 1)) % 4
+    chain_xy = corners[owner, corner]
+    coords = np.where(on_arc[:, None], arc_xy, chain_xy)
+    polygons = shapely.polygons(shapely.linearrings(coords, indices=owner))
+    if clip.any():
+        clipped = shapely.intersection(polygons[clip], _disks(ego[clip], range_m))
+        # Where the circle only grazes the box, the cut also leaves lines and points: keep the area.
+        mixed = shapely.get_type_id(clipped) == shapely.GeometryType.GEOMETRYCOLLECTION
+        clipped[mixed] = shapely.buffer(clipped[mixed], 0.0)
+        polygons[clip] = clipped
+    out[casting] = polygons
+    return out
+
+
+def shadow_union(
+    ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOMETRY.range_m
+) -> shapely.Geometry:
+    """Union of the shadows of boxes seen from one ego.
+
+    Args:
+        ego_xy: ``(2,)`` float, the ego centre (m).
+        boxes: ``(N, 5)`` float, ``[x, y, heading, length, width]``, same frame.
+        range_m: how far shadows reach (m).
+
+    Returns:
+        A shapely geometry (empty when ``N == 0`` or no box casts a shadow).
+    """
+    return shapely.union_all(shadow_polygons(ego_xy, boxes, range_m))
+
+
+def _check_scene(
+    ego_xy: np.ndarray, boxes: np.ndarray, valid: np.ndarray, active: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ego_xy = np.asarray(ego_xy, dtype=float)
+    boxes = np.asarray(boxes, dtype=float)
+    valid = np.asarray(valid, dtype=bool)
+    active = np.asarray(active, dtype=bool)
+    if boxes.ndim != 3 or boxes.shape[-1] != 5:
+        raise ValueError(f"boxes must have shape (A, T, 5) [x, y, heading, length, width], got {boxes.shape}")
+    agents, steps = boxes.shape[:2]
+    if ego_xy.shape != (steps, 2):
+        raise ValueError(f"ego_xy must have shape (T, 2) = ({steps}, 2) to match boxes, got {ego_xy.shape}")
+    if valid.shape != (agents, steps):
+        raise ValueError(
+            f"valid must have shape (A, T) = ({agents}, {steps}) to match boxes, got {valid.shape}"
+        )
+    if active.shape != (agents,):
+        raise ValueError(f"active must have shape (A,) = ({agents},) to match boxes, got {active.shape}")
+    return ego_xy, boxes, valid, active
+
+
+def _occluder_states(
+    ego_xy: np.ndarray, boxes: np.ndarray, valid: np.ndarray, active: np.ndarray, range_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(K,)`` step and agent indices of the shadows that are on, sorted by step."""
+    casting = active[:, None] & valid & in_range(ego_xy[None], boxes[..., :2], range_m)
+    step, agent = np.nonzero(casting.T)
+    return step, agent
+
+
+def hidden_fraction(
+    ego_xy: np.ndarray,
+    boxes: np.ndarray,
+    valid: np.ndarray,
+    active: np.ndarray,
+    range_m: float = GEOMETRY.range_m,
+) -> np.ndarray:
+    """Share of each agent's box area inside the union of the active shadows at its step.
+
+    Arguments as for :func:`hidden_mask`. An agent's own shadow meets its own box
+    only on the boundary, so one union per step serves every agent.
+
+    Returns:
+        ``(A, T)`` float in [0, 1]; 0 where ``valid`` is false or the box has no area.
+    """
+    ego_xy, boxes, valid, active = _check_scene(ego_xy, boxes, valid, active)
+    agents, steps = valid.shape
+    fraction = np.zeros((agents, steps))
+    step, agent = _occluder_states(ego_xy, boxes, valid, active, range_m)
+    if step.size == 0:
+        return fraction
+    # One column per step, padded with None (which union_all skips).
+    slot = np.arange(step.size) - np.searchsorted(step, step)
+    table = np.full((slot.max() + 1, steps), None, dtype=object)
+    table[slot, step] = shadow_polygons(ego_xy[step], boxes[agent, step], range_m)
+    unions = shapely.union_all(table, axis=0)
+    area = boxes[..., 3] * boxes[..., 4]
+    who, when = np.nonzero(valid & (area > 0.0))
+    footprints = box_polygons(boxes[who, when])
+    # Prepared predicates settle the boxes wholly outside or inside the union, which
+    # is most of them, far faster than cutting each box out of it.
+    shapely.prepare(unions)
+    whole = shapely.contains_properly(unions[when], footprints)
+    fraction[who[whole], when[whole]] = 1.0
+    partly = shapely.intersects(unions[when], footprints) & ~whole
+    covered = shapely.area(shapely.intersection(footprints[partly], unions[when[partly]]))
+    fraction[who[partly], when[partly]] = np.clip(covered / area[who[partly], when[partly]], 0.0, 1.0)
+    return fraction
+
+
+def _hidden_points(
+    ego_xy: np.ndarray,
+    boxes: np.ndarray,
+    points: np.ndarray,
+    valid: np.ndarray,
+    step: np.ndarray,
+    agent: np.ndarray,
+    range_m: float,
+) -> np.ndarray:
+    """``(A, T, P)`` bool: point p of agent i at step s lies in the shadow of some listed occluder j != i.
+
+    ``points`` is ``(A, T, P, 2)``; ``step`` and ``agent`` list the occluder states.
+    Only valid agent states with a point in range are tested: no other can be hidden.
+    """
+    agents, steps, per_agent = points.shape[:3]
+    tested = valid & in_range(ego_xy[None, :, None, :], points, range_m).any(axis=-1)
+    casters = _Casters.of(ego_xy[step], boxes[agent, step])  # (K,)
+    hidden = np.zeros(agents * steps * per_agent, dtype=bool)
+    chunk = max(1, _PAIRS_PER_CHUNK // max(1, agents * per_agent))
+    for begin in range(0, step.size, chunk):
+        window = slice(begin, begin + chunk)
+        occluder, target = np.nonzero(tested[:, step[window]].T & (agent[window, None] != np.arange(agents)))
+        occluder += begin
+        at = step[occluder]
+        shadowed = casters.take(occluder).cover(points[target, at], range_m)  # (pairs, P)
+        flat = (target * steps + at)[:, None] * per_agent + np.arange(per_agent)
+        hidden[flat[shadowed]] = True
+    return hidden.reshape(agents, steps, per_agent)
+
+
+def hidden_mask(
+    ego_xy: np.ndarray,
+    boxes: np.ndarray,
+    valid: np.ndarray,
+    active: np.ndarray,
+    rule: VisibilityRule | str = "center",
+    range_m: float = GEOMETRY.range_m,
+) -> np.ndarray:
+    """Which agents the active shadows hide from the ego, at each step.
+
+    Agent j casts a shadow at step s when ``active[j]``, ``valid[j, s]`` and its
+    centre is within ``range_m`` of the ego. Agent i is hidden at step s when
+    ``valid[i, s]`` and its test points (by ``rule``) lie in the shadow of some
+    caster j != i; hidden agents still cast. Exclude the ego by setting its
+    ``active`` entry false and ignoring its row.
+
+    Args:
+        ego_xy: ``(T, 2)`` float, the ego centre at each step (m).
+        boxes: ``(A, T, 5)`` float, ``[x, y, heading, length, width]`` of every agent, same frame.
+        valid: ``(A, T)`` bool, which states exist.
+        active: ``(A,)`` bool, whose shadows are on for the whole sample.
+        rule: a :class:`VisibilityRule` or its text form (see :func:`parse_visibility`).
+        range_m: how far shadows reach and how near a caster must be (m).
+
+    Returns:
+        ``(A, T)`` bool; false wherever ``valid`` is false.
+    """
+    if not isinstance(rule, VisibilityRule):
+        rule = parse_visibility(rule)
+    ego_xy, boxes, valid, active = _check_scene(ego_xy, boxes, valid, active)
+    if rule.kind == "fraction":
+        fraction = hidden_fraction(ego_xy, boxes, valid, active, range_m)
+        return valid & (fraction >= rule.fraction - _FRACTION_SLACK)
+    step, agent = _occluder_states(ego_xy, boxes, valid, active, range_m)
+    if rule.kind == "center":
+        points = boxes[..., None, :2]
+    else:
+        points = box_corners(boxes)
+    hidden = _hidden_points(ego_xy, boxes, points, valid, step, agent, range_m)
+    if rule.kind == "all-corners":
+        return valid & hidden.all(axis=-1)
+    return valid & hidden.any(axis=-1)

@@ -1,0 +1,92 @@
+"""``occsim train`` and ``occsim eval`` as a user runs them, on generated samples."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from occsim.convert import convert
+from occsim.observability import OccludeConfig
+from occsim.occlude import occlude
+from tests.factories import write_scenarios
+from tests.test_occlude import queue_scenario
+
+pytest.importorskip("tensorflow")
+OCCSIM = [sys.executable, "-m", "occsim.cli"]
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    """A training set (occ. inf.) and evaluation sets at p = 0 and 1."""
+    folder = tmp_path_factory.mktemp("sweep")
+    path = write_scenarios(folder / "q.tfrecord", [queue_scenario(i) for i in range(6)])
+    convert([str(path)], folder / "scenes", workers=1, progress=False)
+    occlude(folder / "scenes", folder / "train", OccludeConfig(interest="single"), workers=1, progress=False)
+    for p in (0.0, 1.0):
+        occlude(folder / "scenes", folder / f"eval-{p}", OccludeConfig(prob=p, interest="single"), workers=1,
+                progress=False)
+    return folder
+
+
+def run(*args):
+    done = subprocess.run([*OCCSIM, *map(str, args)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout
+
+
+def test_train_then_eval_reports_every_metric(sweep, tmp_path):
+    out = run("train", sweep / "train", "--out", tmp_path / "run", "--steps", "3", "--batch-size", "2",
+              "--grad-accumulation", "1", "--warmup-steps", "1", "--checkpoint-every", "2")
+    assert "3 steps" in out
+    assert (tmp_path / "run" / "samples-manifest.json").exists() and (tmp_path / "run" / "config.json").exists()
+    assert list((tmp_path / "run" / "checkpoints").glob("*.npz"))
+    assert list((tmp_path / "run" / "logs").iterdir())
+    facts = json.loads(run("eval", tmp_path / "run", sweep / "eval-0.0", sweep / "eval-1.0", "--json",
+                           "--save-predictions", tmp_path / "pred"))
+    assert set(facts) == {str(sweep / "eval-0.0"), str(sweep / "eval-1.0")}
+    for name, result in facts.items():
+        assert result["prob"] == (0.0 if name.endswith("0.0") else 1.0)
+        for key in ("acc_occ", "acc_free", "auroc"):
+            assert result[key] is None or 0.0 <= result[key] <= 1.0
+        for group in ("occluded", "observed"):
+            assert set(result[group]) >= {"min_ade", "min_fde", "miss_rate_2m", "brier_min_fde"}
+        assert result["observed"]["min_ade"] > 0
+    table = (tmp_path / "run" / "eval" / "table.md").read_text()
+    assert "| | Full | Limited |" in table and "ACC_OCC / ACC_FREE" in table
+    assert (tmp_path / "run" / "eval" / "metrics.png").read_bytes()[:4] == b"\x89PNG"
+    saved = np.load(tmp_path / "pred" / "eval-1.0.npz")
+    assert saved["trajectories"].shape[1:] == (7 if False else saved["mode_probs"].shape[1], 40, 5)
+    assert saved["offsets"][-1] == len(saved["p_occ"]) == len(saved["anchors"])
+    run("render", sweep / "eval-1.0", "--predictions", tmp_path / "pred" / "eval-1.0.npz", "--out",
+        tmp_path / "p.png", "--dpi", "40")
+
+
+def test_resume_continues_from_the_last_checkpoint(sweep, tmp_path):
+    args = ["train", sweep / "train", "--out", tmp_path / "run", "--batch-size", "2", "--grad-accumulation", "1",
+            "--warmup-steps", "1", "--checkpoint-every", "1"]
+    run(*args, "--steps", "2")
+    done = subprocess.run([*OCCSIM, *map(str, args), "--steps", "4"], capture_output=True, text=True)
+    assert done.returncode != 0 and "--resume" in done.stderr
+    assert "4 steps" in run(*args, "--steps", "4", "--resume")
+
+
+def test_baselines_train_by_the_same_command(sweep, tmp_path):
+    run("train", sweep / "train", "--out", tmp_path / "prior", "--variant", "prior")
+    prior = json.loads(run("eval", tmp_path / "prior", sweep / "eval-1.0", "--json"))
+    (result,) = prior.values()
+    assert result["acc_occ"] is not None and result["occluded"]["min_ade"] is None
+    run("train", sweep / "train", "--out", tmp_path / "vanilla", "--variant", "vanilla", "--steps", "1",
+        "--batch-size", "2", "--grad-accumulation", "1")
+    (vanilla,) = json.loads(run("eval", tmp_path / "vanilla", sweep / "eval-1.0", "--json")).values()
+    assert vanilla["acc_occ"] is None  # it has no occlusion anchors to classify
+    assert vanilla["occluded"]["agents"] > 0  # queried at the hidden agents' true positions
+
+
+def test_dry_run_prints_the_parameter_count():
+    out = run("train", "unused", "--out", "unused", "--config", "default", "--dry-run")
+    count = int(out.split(":")[1].split("trainable")[0].replace(",", ""))
+    assert abs(count - 11.3e6) / 11.3e6 < 0.05
