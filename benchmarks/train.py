@@ -33,9 +33,7 @@ from occsim.config import TIMING  # noqa: E402
 from occsim.types import MapKind, ObjectType  # noqa: E402
 
 
-def synthetic_example(
-    rng: np.random.Generator, agents: int, polylines: int, points: int, anchors: int
-) -> dict:
+def synthetic_example(rng: np.random.Generator, agents: int, polylines: int, points: int, anchors: int) -> dict:
     """One example of the training format with the given sizes: agents moving at constant
     velocity, polylines as smooth walks with 1.5 m spacing, anchors at the agents' positions and
     on a 1.5 m grid, a tenth of those occupied."""
@@ -56,9 +54,7 @@ def synthetic_example(
     )
     agent_mask = rng.random((agents, history)) > 0.1
 
-    angle = rng.uniform(-np.pi, np.pi, polylines)[:, None] + np.cumsum(
-        rng.normal(0, 0.05, (polylines, points)), 1
-    )
+    angle = rng.uniform(-np.pi, np.pi, polylines)[:, None] + np.cumsum(rng.normal(0, 0.05, (polylines, points)), 1)
     steps = 1.5 * np.stack([np.cos(angle), np.sin(angle)], -1)
     map_points = rng.uniform(-60, 60, (polylines, 1, 2)) + np.cumsum(steps, axis=1)
     map_mask = np.arange(points)[None] < rng.integers(2, points + 1, polylines)[:, None]
@@ -76,14 +72,12 @@ def synthetic_example(
     return {
         "agent_history": (rows * agent_mask[..., None]).astype(np.float32),
         "agent_mask": agent_mask,
-        "agent_type": rng.choice(
-            [ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST], agents
-        ).astype(np.int32),
-        "map_points": (map_points * map_mask[..., None]).astype(np.float32),
-        "map_mask": map_mask,
-        "map_kind": rng.choice([MapKind.LANE, MapKind.ROAD_LINE, MapKind.ROAD_EDGE], polylines).astype(
+        "agent_type": rng.choice([ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST], agents).astype(
             np.int32
         ),
+        "map_points": (map_points * map_mask[..., None]).astype(np.float32),
+        "map_mask": map_mask,
+        "map_kind": rng.choice([MapKind.LANE, MapKind.ROAD_LINE, MapKind.ROAD_EDGE], polylines).astype(np.int32),
         "map_subtype": rng.integers(0, 9, polylines).astype(np.int32),
         "anchors": anchor_xy.astype(np.float32),
         "anchor_is_occlusion": np.arange(anchors) >= agents,
@@ -145,15 +139,10 @@ def main() -> None:
         f"{args.agents} agents, {args.polylines} polylines x {args.points} points, {args.anchors} anchors; "
         f"batch {args.batch_size}, {args.steps} steps, {os.cpu_count()} CPUs"
     )
-    print(
-        f"{'config':<8} {'params':>11} {'train/s':>9} {'predict/s':>10} {'train/predict':>14} "
-        f"{'peak RSS':>10}"
-    )
+    print(f"{'config':<8} {'params':>11} {'train/s':>9} {'predict/s':>10} {'train/predict':>14} {'peak RSS':>10}")
     for name in args.configs:
         command = [sys.executable, __file__, "--one", name, *sys.argv[1:]]
-        row = json.loads(
-            subprocess.run(command, check=True, capture_output=True, text=True).stdout.splitlines()[-1]
-        )
+        row = json.loads(subprocess.run(command, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
         ratio = row["train_samples_per_s"] / row["predict_samples_per_s"]
         print(
             f"{row['config']:<8} {row['parameters']:>11,} {row['train_samples_per_s']:>9.2f} "

@@ -59,7 +59,7 @@ def test_train_then_eval_reports_every_metric(sweep, tmp_path):
     assert "| | Full | Limited |" in table and "ACC_OCC / ACC_FREE" in table
     assert (tmp_path / "run" / "eval" / "metrics.png").read_bytes()[:4] == b"\x89PNG"
     saved = np.load(tmp_path / "pred" / "eval-1.0.npz")
-    assert saved["trajectories"].shape[1:] == (7 if False else saved["mode_probs"].shape[1], 40, 5)
+    assert saved["trajectories"].shape[1:] == (saved["mode_probs"].shape[1], 40, 5)
     assert saved["offsets"][-1] == len(saved["p_occ"]) == len(saved["anchors"])
     run("render", sweep / "eval-1.0", "--predictions", tmp_path / "pred" / "eval-1.0.npz", "--out",
         tmp_path / "p.png", "--dpi", "40")

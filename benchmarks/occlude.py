@@ -1,18 +1,26 @@
-"""Benchmark: the line-of-sight engine against a plain per-occluder shapely loop.
+"""Benchmark of ``occsim occlude``: the engine against a plain loop, and end to end against decode-only.
 
-On the real WOMD scene, with the SDC as the ego and every other agent's shadow
-active over the 11 history steps, it times :func:`occsim.geometry.hidden_mask`
-against a loop that builds one shapely polygon per occluder per step and tests
-each agent with ``polygon.contains(Point)``, checks that both give the same mask,
-and prints milliseconds per sample and the speed-up, for each visibility rule.
+1. On the real WOMD scene, with the SDC as the ego and every other agent's
+   shadow active over the 11 history steps, it times
+   :func:`occsim.geometry.hidden_mask` against a loop that builds one shapely
+   polygon per occluder per step and tests each agent with
+   ``polygon.contains(Point)``, checks that both give the same mask, and prints
+   milliseconds per sample and the speed-up, for each visibility rule.
+2. On the corpus of ``corpus.py`` (converted once), it times ``occsim occlude``
+   with one worker (p = 0.5, SDC, t = 10: one sample per scenario) against
+   decode-only time of the same scenarios, each in a fresh process, and compares
+   the peak RSS of a quarter of the corpus with the whole.
 
-    python benchmarks/los_engine.py [SCENE.tfrecord] [--repeat N]
+    python benchmarks/occlude.py [--repeat N] [--scenarios 1000]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -27,7 +35,10 @@ from occsim.config import GEOMETRY, TIMING  # noqa: E402
 from occsim.geometry import box_corners, hidden_mask, in_range  # noqa: E402
 from occsim.womd.tfrecord import read_records  # noqa: E402
 
-REAL_SCENE = Path(__file__).resolve().parents[2] / "shared" / "womd" / "motion_data_one_scenario.tfrecord"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from corpus import REAL as REAL_SCENE  # noqa: E402
+from corpus import WORK, decode_only, make_corpus, peak_rss_mb  # noqa: E402
+
 RULES = ["center", "all-corners", "any-corner", "fraction:0.5"]
 
 
@@ -89,8 +100,7 @@ def plain_mask(ego_xy, boxes, valid, active, rule: str) -> np.ndarray:
                 continue
             points = [boxes[i, s, :2]] if rule == "center" else list(box_corners(boxes[i, s]))
             covered = [
-                any(shadow.contains(shapely.Point(p)) for j, shadow in shadows.items() if j != i)
-                for p in points
+                any(shadow.contains(shapely.Point(p)) for j, shadow in shadows.items() if j != i) for p in points
             ]
             hidden[i, s] = all(covered) if rule == "all-corners" else any(covered)
     return hidden
@@ -106,11 +116,66 @@ def median_ms(run, repeat: int) -> float:
     return 1000.0 * statistics.median(times)
 
 
+def child(mode: str, args: list[str]) -> dict:
+    """One end-to-end measurement, in this (fresh) process."""
+    if mode == "decode":
+        return decode_only(args)
+    from occsim.observability import OccludeConfig
+    from occsim.occlude import occlude
+
+    scenes, out = args
+    shutil.rmtree(out, ignore_errors=True)
+    start = time.perf_counter()
+    summary = occlude(scenes, out, OccludeConfig(prob=0.5), workers=1, progress=False)
+    return {"seconds": time.perf_counter() - start, "scenarios": summary.tally.samples, "peak_rss_mb": peak_rss_mb()}
+
+
+def measure(mode: str, args: list) -> dict:
+    run = subprocess.run(
+        [sys.executable, __file__, "--child", mode, *map(str, args)], capture_output=True, text=True, check=True
+    )
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def scenes_of(paths: list[Path], name: str) -> Path:
+    """The corpus converted once to a scenes dataset."""
+    from occsim.convert import convert
+
+    out = WORK / name
+    if not (out / "manifest.json").exists():
+        convert([str(p) for p in paths], out, shard_size=125, overwrite=True, progress=False)
+    return out
+
+
+def end_to_end(scenarios: int) -> None:
+    paths = make_corpus(scenarios, 4)
+    scenes = scenes_of(paths, f"scenes-{scenarios}")
+    decode = measure("decode", paths)
+    occ = measure("occlude", [scenes, WORK / "occlude-out"])
+    small = scenes_of(make_corpus(scenarios // 4, 1), f"scenes-{scenarios // 4}")
+    small_rss = measure("occlude", [small, WORK / "occlude-out-small"])["peak_rss_mb"]
+    d_ms = 1000 * decode["seconds"] / decode["scenarios"]
+    o_ms = 1000 * occ["seconds"] / occ["scenarios"]
+    print(f"\nend to end, {occ['scenarios']} samples (one per scenario, p = 0.5), one worker:")
+    print(f"  decode-only (tf.data + FromString)  {d_ms:8.2f} ms/scenario")
+    print(f"  occsim occlude                      {o_ms:8.2f} ms/sample ({1000 / o_ms:.0f} samples/s)")
+    print(f"  occlude / decode-only               {o_ms / d_ms:8.2f}     (target <= 2)")
+    print(
+        f"  peak RSS, {scenarios // 4} vs {scenarios} scenarios     {small_rss:.0f} vs {occ['peak_rss_mb']:.0f} MB "
+        "(target: flat)"
+    )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scene", nargs="?", type=Path, default=REAL_SCENE)
     parser.add_argument("--repeat", type=int, default=20, help="engine runs per rule (the baseline runs 3)")
+    parser.add_argument("--scenarios", type=int, default=1000, help="scenarios of the end-to-end corpus (0: skip)")
+    parser.add_argument("--child", nargs="+")
     args = parser.parse_args()
+    if args.child:
+        print(json.dumps(child(args.child[0], args.child[1:])))
+        return 0
     if not args.scene.exists():
         print(f"skipped: the real WOMD scene is not at {args.scene} (it lives in ../shared/womd/)")
         return 0
@@ -130,6 +195,8 @@ def main() -> int:
         verdict = "same" if differ == 0 else f"{differ} differ"
         speed_up = f"{plain_ms / engine_ms:.0f}x"
         print(f"{rule:<14}{engine_ms:>11.2f}{plain_ms:>11.1f}{speed_up:>10}{int(engine.sum()):>8}  {verdict}")
+    if args.scenarios:
+        end_to_end(args.scenarios)
     return 0 if agree else 1
 
 

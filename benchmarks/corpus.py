@@ -1,0 +1,83 @@
+"""The benchmarks' corpus: the real scene in ../shared/womd/, copied N times.
+
+Each copy is rotated and moved by its own rigid transform and given its own id,
+so that no two scenarios are byte-identical (sizes and types repeat; positions
+do not). Corpora are cached under ``OCCSIM_BENCH_DIR`` (default /tmp).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT.parent / "shared" / "womd" / "motion_data_one_scenario.tfrecord"
+WORK = Path(os.environ.get("OCCSIM_BENCH_DIR", "/tmp/occsim-bench"))
+
+
+def make_corpus(n: int, files: int) -> list[Path]:
+    """N rotated copies of the real scene, spread over ``files`` TFRecord files."""
+    from occsim.womd.protos import scenario_pb2
+    from occsim.womd.tfrecord import read_records, write_records
+
+    folder = WORK / f"corpus-{n}-{files}"
+    paths = [folder / f"part-{i:02d}.tfrecord" for i in range(files)]
+    if all(p.exists() for p in paths):
+        return paths
+    folder.mkdir(parents=True, exist_ok=True)
+    base = scenario_pb2().Scenario.FromString(next(read_records(REAL))[1])
+    per_file = math.ceil(n / files)
+    for f, path in enumerate(paths):
+        records = []
+        for i in range(f * per_file, min(n, (f + 1) * per_file)):
+            s = scenario_pb2().Scenario()
+            s.CopyFrom(base)
+            angle = 2 * math.pi * ((i * 0.618034) % 1.0)
+            c, si, dx, dy = math.cos(angle), math.sin(angle), 37.1 * i, -11.3 * i
+            s.scenario_id = f"{i:016x}"
+            for t in s.tracks:
+                for st in t.states:
+                    x, y = st.center_x, st.center_y
+                    st.center_x, st.center_y = c * x - si * y + dx, si * x + c * y + dy
+                    st.heading += angle
+                    vx, vy = st.velocity_x, st.velocity_y
+                    st.velocity_x, st.velocity_y = c * vx - si * vy, si * vx + c * vy
+            for feat in s.map_features:
+                kind = feat.WhichOneof("feature_data")
+                msg = getattr(feat, kind)
+                pts = getattr(msg, "polyline", None) or getattr(msg, "polygon", None) or []
+                if kind == "stop_sign":
+                    pts = [msg.position]
+                for p in pts:
+                    p.x, p.y = c * p.x - si * p.y + dx, si * p.x + c * p.y + dy
+            records.append(s.SerializeToString())
+        write_records(path, records)
+        print(f"  made {path} ({len(records)} scenarios)", file=sys.stderr)
+    return paths
+
+
+def decode_only(paths: list[str]) -> dict:
+    """What any reader of WOMD pays: tf.data reads the records, ``Scenario.FromString`` parses them."""
+    os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"
+    import tensorflow as tf
+
+    from occsim.womd.protos import scenario_pb2
+
+    parse = scenario_pb2().Scenario.FromString
+    start = time.perf_counter()
+    count = 0
+    for record in tf.data.TFRecordDataset(paths).as_numpy_iterator():
+        parse(record)
+        count += 1
+    return {"seconds": time.perf_counter() - start, "scenarios": count, "peak_rss_mb": peak_rss_mb()}
+
+
+def peak_rss_mb() -> float:
+    """The largest resident set of this process or any of its children, in MB."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, children) / 1024
