@@ -141,17 +141,22 @@ def map_in_range(scene: Scene, pose: np.ndarray, range_m: float, spacing: float)
         float32 in the ego frame; and (M,) codes and WOMD ids of the features.
     """
     m = scene.map
-    xy = _to_ego(m.points.values[:, :2], pose)
-    idx = np.flatnonzero((xy**2).sum(axis=1) <= range_m**2)
-    feature = m.points.rows()[idx]
+    world = m.points.values[:, :2]
+    # a square around the ego first: the rotation and the circle then touch only what is near
+    box = np.flatnonzero((np.abs(world[:, 0] - pose[0]) <= range_m) & (np.abs(world[:, 1] - pose[1]) <= range_m))
+    near = _to_ego(world[box], pose)
+    inside = (near**2).sum(axis=1) <= range_m**2
+    idx = box[inside]
+    xy = near[inside]
+    feature = np.searchsorted(m.points.offsets, idx, side="right") - 1
     starts = np.ones(len(idx), bool)
     starts[1:] = (feature[1:] != feature[:-1]) | (np.diff(idx) != 1)
     piece = np.cumsum(starts) - 1
     lengths = np.bincount(piece, minlength=int(starts.sum()))
-    keep = thin(xy[idx], lengths, spacing)
+    keep = thin(xy, lengths, spacing)
     owner = feature[starts]
     return (
-        Ragged.from_lengths(xy[idx[keep]].astype(np.float32), np.bincount(piece[keep], minlength=len(lengths))),
+        Ragged.from_lengths(xy[keep].astype(np.float32), np.bincount(piece[keep], minlength=len(lengths))),
         m.kind[owner],
         m.subtype[owner],
         m.id[owner],
@@ -218,10 +223,11 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample
     # hidden agents inside the occlusion of interest label the anchors; others are simply missing
     centre_t = boxes[:, at_t, :2]
     inside = hidden[:, at_t].copy()
-    if not interest.is_empty:
-        inside &= shapely.intersects_xy(interest, centre_t[:, 0], centre_t[:, 1])
-    else:
+    if interest.is_empty:
         inside[:] = False
+    elif not (config.interest == "union" and config.query == "all" and config.visibility == "center"):
+        # an agent hidden by the centre rule has its centre in the union by definition; otherwise test it
+        inside &= shapely.intersects_xy(interest, centre_t[:, 0], centre_t[:, 1])
     candidates = np.flatnonzero(inside)
     if config.label == "nearest":
         _, owner = label_nearest(occ_anchors, centre_t[candidates])
