@@ -1,0 +1,66 @@
+"""Scaling of ``occsim convert``: local processes, and Dask with 1 and 2 workers.
+
+On the corpus of ``corpus.py``, each run in a fresh process, it prints
+scenarios/s and the speed-up over one worker. The Dask runs start a
+LocalCluster for the run, as ``--executor dask`` does without ``--scheduler``.
+
+    python benchmarks/scale.py [--scenarios 400]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+
+from corpus import REAL, WORK, make_corpus
+
+RUNS = (("local", 1), ("local", 2), ("dask", 1), ("dask", 2))
+
+
+def child(executor: str, workers: int, paths: list[str]) -> dict:
+    from occsim.convert import convert
+
+    out = WORK / f"scale-{executor}-{workers}"
+    shutil.rmtree(out, ignore_errors=True)
+    start = time.perf_counter()
+    summary = convert(paths, out, shard_size=50, workers=workers, executor=executor, progress=False)
+    return {"seconds": time.perf_counter() - start, "scenarios": summary.tally.scenarios}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenarios", type=int, default=400)
+    parser.add_argument("--child", nargs="+")
+    args = parser.parse_args()
+    if args.child:
+        executor, workers, *paths = args.child
+        print(json.dumps(child(executor, int(workers), paths)))
+        return 0
+    if not REAL.exists():
+        print(f"skipped: the real WOMD scene is not at {REAL}")
+        return 0
+    paths = [str(p) for p in make_corpus(args.scenarios, 4)]
+    rates = {}
+    for executor, workers in RUNS:
+        run = subprocess.run(
+            [sys.executable, __file__, "--child", executor, str(workers), *paths],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        result = json.loads(run.stdout.strip().splitlines()[-1])
+        rates[executor, workers] = result["scenarios"] / result["seconds"]
+    print(f"convert, {args.scenarios} scenarios (wall time includes starting the workers)")
+    print(f"{'executor':10}{'workers':>8}{'scenarios/s':>13}{'vs 1 worker':>13}")
+    for executor, workers in RUNS:
+        rate = rates[executor, workers]
+        print(f"{executor:10}{workers:>8}{rate:>13.1f}{rate / rates[executor, 1]:>12.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
