@@ -281,6 +281,26 @@ def evaluate(
     )
 
 
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for everything the demo makes.")] = Path("demo"),
+    train_scenarios: Annotated[int, typer.Option(min=1, help="Generated scenarios to train on.")] = 240,
+    eval_scenarios: Annotated[int, typer.Option(min=1, help="Generated scenarios to evaluate on.")] = 60,
+    steps: Annotated[int, typer.Option(min=1, help="Training steps of the tiny model.")] = 300,
+    workers: Workers = None,
+):
+    """Run the whole pipeline on generated traffic: synth, convert, occlude, render, train, eval."""
+    from occsim.demo import run_demo
+
+    summary = _run(
+        run_demo, out, train_scenarios=train_scenarios, eval_scenarios=eval_scenarios, steps=steps, workers=workers
+    )
+    typer.echo("\n" + summary.table.read_text())
+    typer.echo("time per stage: " + ", ".join(f"{k.split(':')[0]} {v:.0f} s" for k, v in summary.seconds.items()))
+    typer.echo("images:  " + "\n         ".join(str(p) for p in summary.images))
+    typer.echo(f"metrics: {summary.table} (table), {summary.metrics} (JSON)")
+
+
 class Obs(StrEnum):
     """Names for the observability settings of the paper."""
 

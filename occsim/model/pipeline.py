@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,12 +21,9 @@ import numpy as np
 from occsim.datasets.manifest import MANIFEST, Manifest
 from occsim.datasets.samples import read_samples
 from occsim.errors import OccsimError
-from occsim.model import metrics
+from occsim.model import backend, metrics
 from occsim.model.prior import OccupancyPrior
 from occsim.sample import Sample
-
-# TensorFlow is imported only below, when a model is built; keep its C++ log lines off the terminal.
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 VARIANTS = ("scene-informer", "vanilla", "occ-only", "prior")
 RUN_INFO = "run.json"
@@ -59,6 +55,7 @@ def model_config_of(config: str, variant: str):
 
 def parameter_count(config: str = "default", variant: str = "scene-informer") -> int:
     """Trainable parameters of a model config (``occsim train --dry-run``)."""
+    backend.load()
     from occsim.model.network import build_model
 
     model = build_model(model_config_of(config, variant))
@@ -100,6 +97,7 @@ def train_on_samples(
         prior = OccupancyPrior.fit(dataset)
         prior.save(out)
         return TrainSummary(str(out), variant, 0, len(dataset), 0.0, {})
+    backend.load()
     from occsim.model.config import TrainConfig
     from occsim.model.training import train
 
@@ -168,6 +166,7 @@ def evaluate(
     if variant == "prior":
         prior = OccupancyPrior.load(run)
     else:
+        backend.load()
         from occsim.model.training import load_run
 
         try:
