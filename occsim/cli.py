@@ -282,6 +282,40 @@ def evaluate(
 
 
 @app.command()
+def synth(
+    out: Annotated[Path, typer.Option("--out", "-o", help="A .tfrecord file, or a folder for several shards.")],
+    scenarios: Annotated[int, typer.Option(min=1, help="How many scenarios to generate.")] = 100,
+    shards: Annotated[int, typer.Option(min=1, help="TFRecord files to spread them over.")] = 1,
+    seed: Annotated[int, typer.Option(min=0, help="Seed: the same seed gives the same bytes.")] = 0,
+    workers: Workers = None,
+    executor: ExecutorKind = "local",
+    scheduler: Scheduler = None,
+):
+    """Generate WOMD-format Scenario TFRecords of synthetic traffic, for demos, tests and benchmarks."""
+    from occsim.executor import default_workers
+    from occsim.synth import synthesize
+
+    try:
+        summary = _run(
+            synthesize,
+            out,
+            scenarios,
+            shards=shards,
+            seed=seed,
+            workers=workers or default_workers(),
+            executor=executor,
+            scheduler=scheduler,
+        )
+    except ValueError as exc:
+        _fail(str(exc))
+    typer.echo(
+        f"wrote {len(summary.files)} file(s) under {out}: {summary.scenarios} scenarios, {summary.tracks} tracks, "
+        f"{_size(summary.bytes)} in {summary.seconds:.1f} s ({summary.scenarios / max(summary.seconds, 1e-9):.0f} "
+        "scenarios/s)"
+    )
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for everything the demo makes.")] = Path("demo"),
     train_scenarios: Annotated[int, typer.Option(min=1, help="Generated scenarios to train on.")] = 240,

@@ -117,3 +117,14 @@ def test_an_unreachable_scheduler_is_refused_within_seconds(tmp_path):
     assert time.time() - start < 15
     with pytest.raises(OccsimError, match="--scheduler needs --executor dask"):
         convert([str(path)], tmp_path / "out2", scheduler="tcp://127.0.0.1:9", progress=False)
+
+
+def test_synth_on_dask_writes_the_same_bytes(cluster, tmp_path):
+    from occsim.synth import synthesize
+
+    synthesize(tmp_path / "local", 6, shards=3, seed=5, workers=1, progress=False)
+    synthesize(
+        tmp_path / "dask", 6, shards=3, seed=5, executor="dask", scheduler=cluster.scheduler_address, progress=False
+    )
+    for path in sorted((tmp_path / "local").iterdir()):
+        assert path.read_bytes() == (tmp_path / "dask" / path.name).read_bytes()

@@ -46,9 +46,18 @@ def queue_scenario(i: int, seed: int = 0):
         track = s.tracks.add(id=10 + k, object_type=1 if k < 12 else 2)
         v = 0.0 if 0 < k < 7 else rng.uniform(1, 8)
         for step in range(91):
-            track.states.add(center_x=x + np.cos(h) * v * 0.1 * step, center_y=y + np.sin(h) * v * 0.1 * step,
-                             center_z=0.0, length=4.5 if k < 12 else 0.6, width=1.9 if k < 12 else 0.6, height=1.5,
-                             heading=h, velocity_x=np.cos(h) * v, velocity_y=np.sin(h) * v, valid=True)
+            track.states.add(
+                center_x=x + np.cos(h) * v * 0.1 * step,
+                center_y=y + np.sin(h) * v * 0.1 * step,
+                center_z=0.0,
+                length=4.5 if k < 12 else 0.6,
+                width=1.9 if k < 12 else 0.6,
+                height=1.5,
+                heading=h,
+                velocity_x=np.cos(h) * v,
+                velocity_y=np.sin(h) * v,
+                valid=True,
+            )
     s.tracks_to_predict.add(track_index=1)
     s.tracks_to_predict.add(track_index=8)
     lane = s.map_features.add(id=1).lane
@@ -148,8 +157,11 @@ def test_samples_hold_what_the_issue_asks(generated_scenes, tmp_path):
 
 
 def test_the_training_variant_has_one_occlusion(generated_scenes, tmp_path):
-    run = subprocess.run([*OCCSIM, "occlude", str(generated_scenes), "--out", str(tmp_path / "s"), "--mode",
-                          "occinf"], capture_output=True, text=True)
+    run = subprocess.run(
+        [*OCCSIM, "occlude", str(generated_scenes), "--out", str(tmp_path / "s"), "--mode", "occinf"],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0, run.stderr
     samples = list(read_samples(tmp_path / "s"))
     assert all(len(s.occluders) == 1 and s.interest_occluder == s.occluders[0] for s in samples)
@@ -167,8 +179,13 @@ def test_egos_times_samplers_and_query(generated_scenes, tmp_path):
         if len(occ) > 1:
             d = np.linalg.norm(occ[:, None] - occ[None], axis=-1) + np.eye(len(occ)) * 1e9
             assert d.min() >= 1.5 - 1e-4
-    uniform = occlude(generated_scenes, tmp_path / "u", OccludeConfig(prob=1.0, anchors="uniform", count=50),
-                      workers=1, progress=False)
+    uniform = occlude(
+        generated_scenes,
+        tmp_path / "u",
+        OccludeConfig(prob=1.0, anchors="uniform", count=50),
+        workers=1,
+        progress=False,
+    )
     assert uniform.tally.occlusion_anchors <= 50 * 12
 
 
@@ -184,6 +201,20 @@ def test_bad_arguments_are_refused(generated_scenes, tmp_path):
     occlude(generated_scenes, tmp_path / "s", workers=1, progress=False)
     with pytest.raises(OccsimError, match="reads a scenes dataset"):
         occlude(tmp_path / "s", tmp_path / "t", workers=1, progress=False)
-    run = subprocess.run([*OCCSIM, "occlude", str(generated_scenes), "--out", str(tmp_path / "x"), "--obs", "partial"],
-                         capture_output=True, text=True)
+    run = subprocess.run(
+        [*OCCSIM, "occlude", str(generated_scenes), "--out", str(tmp_path / "x"), "--obs", "partial"],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode != 0 and "--obs partial needs --prob" in run.stderr
+
+
+def test_generated_traffic_hides_agents_at_every_level_above_zero(tmp_path):
+    from occsim.synth import synthesize
+
+    synthesize(tmp_path / "womd", 8, shards=2, seed=11, workers=1, progress=False)
+    convert([str(tmp_path / "womd")], tmp_path / "scenes", workers=1, progress=False)
+    for p in (0.25, 0.5, 0.75, 1.0):
+        summary = occlude(tmp_path / "scenes", tmp_path / f"p{p}", OccludeConfig(prob=p), workers=1, progress=False)
+        assert summary.tally.hidden_agents > 0, p
+        assert summary.tally.occupied_anchors > 0, p

@@ -1,0 +1,403 @@
+"""Synthetic scenes as WOMD Scenario protos, and ``synthesize``: TFRecord files of them.
+
+A scene is drawn from a numpy generator seeded by ``(seed, scenario index)`` alone, so the bytes
+of a scenario do not depend on the number of shards or workers, nor on which scenarios are made
+with it. Its layout is turned by a random angle and moved to a random place thousands of metres
+from the world origin, as WOMD's coordinates are, so that nothing downstream may lean on axis
+alignment or small numbers.
+
+The protos are the official ones (``waymo_open_dataset.protos``). Their structure (ids, types,
+connectivity) is built with the generated classes; the bulk of a scenario, its thousands of
+``ObjectState`` and ``MapPoint`` messages, is encoded with numpy in the protobuf wire format and
+merged in with ``MergeFromString``, which the protobuf runtime parses in C. Serializing the
+merged message gives the canonical bytes, exactly as if every field had been set one by one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from occsim.config import TIMING
+from occsim.executor import Executor, report, run_tasks
+from occsim.synth.layouts import VARIANTS, Layout, layout
+from occsim.synth.traffic import SIGNAL_CAUTION, SIGNAL_GO, SIGNAL_STOP, Traffic, simulate
+from occsim.types import SignalState
+from occsim.womd.protos import scenario_pb2 as _scenario_pb2
+from occsim.womd.tfrecord import write_records
+
+if TYPE_CHECKING:
+    from waymo_open_dataset.protos import scenario_pb2
+
+WORLD_OFFSET_M = 8000.0
+"""A layout's centre lies uniformly within this distance (m) of the world origin, on each axis."""
+GROUND_Z_M = (-200.0, 200.0)
+"""Range of the ground's elevation (m); the ground is flat."""
+BATCH = 32
+"""Scenes simulated together: enough to amortise numpy's per-call cost, few enough to stay small."""
+
+_SIGNAL_CODES = {
+    False: {SIGNAL_GO: SignalState.GO, SIGNAL_CAUTION: SignalState.CAUTION, SIGNAL_STOP: SignalState.STOP},
+    True: {
+        SIGNAL_GO: SignalState.ARROW_GO,
+        SIGNAL_CAUTION: SignalState.ARROW_CAUTION,
+        SIGNAL_STOP: SignalState.ARROW_STOP,
+    },
+}
+"""The lane state a signal group's state shows: arrows for a protected left turn."""
+
+
+@dataclass(frozen=True)
+class SynthSummary:
+    """What ``synthesize`` wrote: counts, total size (bytes), wall time (s) and the files."""
+
+    scenarios: int
+    tracks: int
+    bytes: int
+    seconds: float
+    files: tuple[Path, ...]
+
+
+def synthesize(
+    out: Path,
+    scenarios: int,
+    shards: int = 1,
+    seed: int = 0,
+    workers: int = 1,
+    progress: bool = True,
+    executor: str = "local",
+    scheduler: str | None = None,
+) -> SynthSummary:
+    """Write ``scenarios`` synthetic WOMD scenarios as Scenario-proto TFRecords.
+
+    With ``shards == 1`` and ``out`` ending in ``.tfrecord``, that file is written; otherwise
+    ``out`` is a folder (created if need be) that receives ``synth-{i:05d}-of-{shards:05d}.tfrecord``,
+    scenarios split evenly and in order among the shards. Existing files of those names are
+    replaced; each appears under its name only when complete. Shards are made by ``workers``
+    processes (or on Dask, with ``executor="dask"`` and an optional ``scheduler`` address), one task
+    per shard; the bytes are the same whatever runs them.
+
+    Raises:
+        ValueError: a count below 1, more shards than scenarios, a negative seed, or a ``.tfrecord``
+            file name given for several shards.
+    """
+    for name, value in (("scenarios", scenarios), ("shards", shards), ("workers", workers)):
+        if int(value) != value or value < 1:
+            raise ValueError(f"{name} must be a whole number of at least 1, got {value!r}")
+    if shards > scenarios:
+        raise ValueError(f"shards ({shards}) cannot exceed scenarios ({scenarios}): a shard would be empty")
+    if int(seed) != seed or seed < 0:
+        raise ValueError(f"seed must be a whole number of at least 0, got {seed!r}")
+    out = Path(out)
+    if shards == 1 and out.suffix == ".tfrecord":
+        out.parent.mkdir(parents=True, exist_ok=True)
+        files = [out]
+    elif out.suffix == ".tfrecord":
+        raise ValueError(f"{out} names one file but shards is {shards}; give a folder for several shards")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        files = [out / f"synth-{i:05d}-of-{shards:05d}.tfrecord" for i in range(shards)]
+    tasks = [(str(path), seed, i * scenarios // shards, (i + 1) * scenarios // shards) for i, path in enumerate(files)]
+    start = time.perf_counter()
+    results = run_tasks(
+        _write_shard,
+        tasks,
+        [hi - lo for *_, lo, hi in tasks],
+        Executor(executor, workers, scheduler),
+        "synth",
+        "scenario",
+        progress,
+    )
+    return SynthSummary(
+        scenarios=scenarios,
+        tracks=sum(tracks for tracks, _ in results),
+        bytes=sum(size for _, size in results),
+        seconds=time.perf_counter() - start,
+        files=tuple(files),
+    )
+
+
+def make_scenario(seed: int, index: int) -> scenario_pb2.Scenario:
+    """Synthetic scenario ``index`` of ``seed``: a ``scenario_pb2.Scenario``, the same one that
+    ``synthesize`` writes for that seed."""
+    return _scenarios(seed, index, index + 1)[0]
+
+
+def scenario_id(seed: int, index: int) -> str:
+    """The 16-hex-digit ``scenario_id`` of scenario ``index`` of ``seed``."""
+    return hashlib.blake2b(f"occsim-synth:{seed}:{index}".encode(), digest_size=8).hexdigest()
+
+
+def _write_shard(task: tuple[str, int, int, int]) -> tuple[int, int]:
+    """Make scenarios ``lo..hi - 1`` of ``seed`` into ``path``; return (tracks, bytes written)."""
+    path, seed, lo, hi = task
+    tracks = 0
+
+    def records():
+        nonlocal tracks
+        for start in range(lo, hi, BATCH):
+            batch = _scenarios(seed, start, min(start + BATCH, hi))
+            for scenario in batch:
+                tracks += len(scenario.tracks)
+                yield scenario.SerializeToString()
+            report(len(batch))
+
+    size = write_records(path, records())
+    return tracks, size
+
+
+def _scenarios(seed: int, lo: int, hi: int) -> list:
+    """Scenarios ``lo..hi - 1`` of ``seed``, simulated together."""
+    rngs = [np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,))) for index in range(lo, hi)]
+    layouts = [layout(VARIANTS[int(rng.integers(len(VARIANTS)))]) for rng in rngs]
+    traffic = simulate(layouts, rngs)
+    return [
+        _assemble(scenario_id(seed, index), lay, scene, rng)
+        for index, lay, scene, rng in zip(range(lo, hi), layouts, traffic, rngs)
+    ]
+
+
+# --- wire encoding -----------------------------------------------------------------------------
+
+
+def _key(number: int, wire_type: int) -> int:
+    """A field's one-byte key; every field encoded here has a number below 16."""
+    if number >= 16:
+        raise AssertionError(f"field number {number} needs a multi-byte key")
+    return (number << 3) | wire_type
+
+
+@cache
+def _state_layout() -> tuple[np.dtype, np.ndarray]:
+    """The wire layout of one valid ``Track.states`` entry: its key, length and every field,
+    as a packed numpy dtype, and a template record with the keys filled in."""
+    pb = _scenario_pb2()
+    fields = pb.ObjectState.DESCRIPTOR.fields_by_name
+    doubles, floats = (
+        ("center_x", "center_y", "center_z"),
+        ("length", "width", "height", "heading", "velocity_x", "velocity_y"),
+    )
+    spec = [("key", "u1"), ("size", "u1")]
+    spec += [item for name in doubles for item in ((f"k_{name}", "u1"), (name, "<f8"))]
+    spec += [item for name in floats for item in ((f"k_{name}", "u1"), (name, "<f4"))]
+    spec += [("k_valid", "u1"), ("valid", "u1")]
+    dtype = np.dtype(spec)
+    template = np.zeros((), dtype)
+    template["key"] = _key(pb.Track.DESCRIPTOR.fields_by_name["states"].number, 2)
+    template["size"] = dtype.itemsize - 2
+    for name in doubles:
+        template[f"k_{name}"] = _key(fields[name].number, 1)
+    for name in floats:
+        template[f"k_{name}"] = _key(fields[name].number, 5)
+    template["k_valid"] = _key(fields["valid"].number, 0)
+    template["valid"] = 1
+    return dtype, template
+
+
+_POINT = np.dtype(
+    [
+        ("key", "u1"),
+        ("size", "u1"),
+        ("k_x", "u1"),
+        ("x", "<f8"),
+        ("k_y", "u1"),
+        ("y", "<f8"),
+        ("k_z", "u1"),
+        ("z", "<f8"),
+    ]
+)
+
+
+def _points(xy: np.ndarray, z: float, keys: np.ndarray) -> bytes:
+    """``MapPoint`` entries of points ``xy`` (K, 2) at height ``z``, each under its parent's field
+    key ``keys`` (K,)."""
+    rec = np.empty(len(xy), _POINT)
+    rec["key"], rec["size"] = keys, _POINT.itemsize - 2
+    rec["k_x"], rec["k_y"], rec["k_z"] = _key(1, 1), _key(2, 1), _key(3, 1)
+    rec["x"], rec["y"], rec["z"] = xy[:, 0], xy[:, 1], z
+    return rec.tobytes()
+
+
+def _states(columns: dict[str, np.ndarray], valid: np.ndarray) -> list[bytes]:
+    """Each track's ``states`` entries, encoded: ``columns`` are ``(A, S)`` arrays named like the
+    ``ObjectState`` fields; an invalid state is an empty message (all fields zero, valid false)."""
+    dtype, template = _state_layout()
+    rec = np.broadcast_to(template, valid.shape).copy()
+    for name, values in columns.items():
+        rec[name] = values
+    raw = rec.view(np.uint8).reshape(*valid.shape, dtype.itemsize)
+    raw[~valid, 1] = 0
+    keep = np.ones(raw.shape, dtype=bool)
+    keep[~valid, 2:] = False
+    data = raw[keep].tobytes()
+    ends = np.cumsum(np.where(valid, dtype.itemsize, 2).sum(axis=1))
+    return [data[a:b] for a, b in zip(np.r_[0, ends[:-1]], ends)]
+
+
+# --- scenario assembly -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _MapTemplate:
+    """A layout's map features without their geometry (serialized ``Scenario`` bytes), with the
+    local points of every polyline, polygon and position in order, their field keys, and for each
+    feature ``(index, oneof field, first point, end point)``."""
+
+    skeleton: bytes
+    points: np.ndarray
+    keys: np.ndarray
+    slices: tuple[tuple[int, str, int, int], ...]
+
+
+_GEOMETRY_OWNER = {
+    "lane": "LaneCenter",
+    "road_line": "RoadLine",
+    "road_edge": "RoadEdge",
+    "crosswalk": "Crosswalk",
+    "stop_sign": "StopSign",
+}
+"""The ``map.proto`` message that holds each kind of feature's points."""
+
+
+@cache
+def _map_template(variant) -> _MapTemplate:
+    scenario = _scenario_pb2().Scenario()
+    # The loader above says how to install the protos when they are missing; now they are there.
+    from waymo_open_dataset.protos import map_pb2
+
+    lay = layout(variant)
+    points, keys, slices = [], [], []
+
+    def geometry(kind: str, field: str, xy: np.ndarray) -> None:
+        start = sum(len(p) for p in points)
+        points.append(np.asarray(xy, dtype=float).reshape(-1, 2))
+        number = getattr(map_pb2, _GEOMETRY_OWNER[kind]).DESCRIPTOR.fields_by_name[field].number
+        keys.append(np.full(len(points[-1]), _key(number, 2)))
+        slices.append((len(scenario.map_features) - 1, kind, start, start + len(points[-1])))
+
+    def boundary(segment) -> map_pb2.BoundarySegment:
+        return map_pb2.BoundarySegment(
+            lane_start_index=segment.start,
+            lane_end_index=segment.end,
+            boundary_feature_id=segment.feature,
+            boundary_type=int(segment.type),
+        )
+
+    def neighbor(n) -> map_pb2.LaneNeighbor:
+        return map_pb2.LaneNeighbor(
+            feature_id=n.feature,
+            self_start_index=n.self_start,
+            self_end_index=n.self_end,
+            neighbor_start_index=n.neighbor_start,
+            neighbor_end_index=n.neighbor_end,
+            boundaries=[boundary(b) for b in n.boundaries],
+        )
+
+    for lane in lay.lanes:
+        feature = scenario.map_features.add(id=lane.id)
+        feature.lane.CopyFrom(
+            map_pb2.LaneCenter(
+                speed_limit_mph=lane.speed_limit_mph,
+                type=int(lane.type),
+                entry_lanes=lane.entry,
+                exit_lanes=lane.exit,
+                left_neighbors=[neighbor(n) for n in lane.left_neighbors],
+                right_neighbors=[neighbor(n) for n in lane.right_neighbors],
+                left_boundaries=[boundary(b) for b in lane.left_boundaries],
+                right_boundaries=[boundary(b) for b in lane.right_boundaries],
+            )
+        )
+        geometry("lane", "polyline", lane.polyline)
+    for kind, lines in (("road_line", lay.road_lines), ("road_edge", lay.road_edges)):
+        for line in lines:
+            feature = scenario.map_features.add(id=line.id)
+            getattr(feature, kind).type = line.type
+            geometry(kind, "polyline", line.polyline)
+    for sign in lay.stop_signs:
+        feature = scenario.map_features.add(id=sign.id)
+        feature.stop_sign.lane.extend(sign.lanes)
+        geometry("stop_sign", "position", sign.position)
+    for crosswalk in lay.crosswalks:
+        feature = scenario.map_features.add(id=crosswalk.id)
+        feature.crosswalk.SetInParent()
+        geometry("crosswalk", "polygon", crosswalk.polygon)
+    return _MapTemplate(scenario.SerializeToString(), np.vstack(points), np.concatenate(keys), tuple(slices))
+
+
+def _assemble(sid: str, lay: Layout, scene: Traffic, rng: np.random.Generator):
+    """The ``Scenario`` proto of a simulated scene, placed in the world frame by draws from ``rng``."""
+    pb = _scenario_pb2()
+    from waymo_open_dataset.protos import map_pb2  # present: the loader above checked
+
+    angle = rng.uniform(-math.pi, math.pi)
+    offset = rng.uniform(-WORLD_OFFSET_M, WORLD_OFFSET_M, 2)
+    ground = rng.uniform(*GROUND_Z_M)
+    first_id = int(rng.integers(1, 10_000))
+    c, s = math.cos(angle), math.sin(angle)
+    turn = np.array([[c, -s], [s, c]])
+
+    def world(xy: np.ndarray) -> np.ndarray:
+        return xy @ turn.T + offset
+
+    template = _map_template(lay.variant)
+    scenario = pb.Scenario()
+    scenario.MergeFromString(template.skeleton)
+    encoded = _points(world(template.points), ground, template.keys)
+    size = _POINT.itemsize
+    for index, kind, a, b in template.slices:
+        getattr(scenario.map_features[index], kind).MergeFromString(encoded[a * size : b * size])
+
+    scenario.scenario_id = sid
+    scenario.timestamps_seconds.extend((np.arange(TIMING.num_steps) * TIMING.step_seconds).tolist())
+    scenario.current_time_index = TIMING.current_index
+    valid = scene.valid
+    xy = world(np.stack([scene.x, scene.y], axis=-1))
+    columns = {
+        "center_x": xy[..., 0],
+        "center_y": xy[..., 1],
+        "center_z": np.broadcast_to((ground + scene.height / 2)[:, None], valid.shape),
+        "length": np.broadcast_to(scene.length[:, None], valid.shape),
+        "width": np.broadcast_to(scene.width[:, None], valid.shape),
+        "height": np.broadcast_to(scene.height[:, None], valid.shape),
+        "heading": (scene.heading + angle + math.pi) % (2 * math.pi) - math.pi,
+        "velocity_x": c * scene.vx - s * scene.vy,
+        "velocity_y": s * scene.vx + c * scene.vy,
+    }
+    for a, states in enumerate(_states(columns, valid)):
+        track = scenario.tracks.add(id=first_id + a, object_type=int(scene.object_type[a]))
+        track.MergeFromString(states)
+    scenario.sdc_track_index = scene.sdc
+    for index, difficulty in scene.predict:
+        scenario.tracks_to_predict.add(track_index=index, difficulty=int(difficulty))
+
+    if lay.signal_lanes:
+        # One encoded lane state per (lane, state), joined per step.
+        fragments = []
+        for lane in lay.signal_lanes:
+            stop = world(lane.stop_point[None])[0]
+            point = map_pb2.MapPoint(x=stop[0], y=stop[1], z=ground)
+            fragments.append(
+                {
+                    code: pb.DynamicMapState(
+                        lane_states=[map_pb2.TrafficSignalLaneState(lane=lane.lane, state=int(state), stop_point=point)]
+                    ).SerializeToString()
+                    for code, state in _SIGNAL_CODES[lane.arrow].items()
+                }
+            )
+        groups = [lay.routes.group[lane.route] for lane in lay.signal_lanes]
+        states = scene.signal_states[groups].tolist()
+        for t in range(TIMING.num_steps):
+            scenario.dynamic_map_states.add().MergeFromString(
+                b"".join(fragment[row[t]] for fragment, row in zip(fragments, states))
+            )
+    else:
+        for _ in range(TIMING.num_steps):
+            scenario.dynamic_map_states.add()
+    return scenario
