@@ -320,7 +320,7 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for everything the demo makes.")] = Path("demo"),
     train_scenarios: Annotated[int, typer.Option(min=1, help="Generated scenarios to train on.")] = 240,
     eval_scenarios: Annotated[int, typer.Option(min=1, help="Generated scenarios to evaluate on.")] = 60,
-    steps: Annotated[int, typer.Option(min=1, help="Training steps of the tiny model.")] = 300,
+    steps: Annotated[int, typer.Option(min=1, help="Training steps of the tiny model.")] = 800,
     workers: Workers = None,
 ):
     """Run the whole pipeline on generated traffic: synth, convert, occlude, render, train, eval."""

@@ -41,7 +41,7 @@ def run_demo(
     out: str | Path = "demo",
     train_scenarios: int = 240,
     eval_scenarios: int = 60,
-    steps: int = 300,
+    steps: int = 800,
     workers: int | None = None,
     overwrite: bool = True,
     progress: bool = True,
@@ -116,6 +116,7 @@ def run_demo(
         import shutil
 
         shutil.rmtree(run)
+    # occupied anchors are about one in a hundred: weigh them up, or the tiny model learns "all free"
     train_on_samples(
         samples / "train-occinf",
         run,
@@ -127,6 +128,7 @@ def run_demo(
         warmup_steps=max(steps // 10, 1),
         lr=1e-3,
         checkpoint_every=max(steps, 1),
+        occupancy_pos_weight=30.0,
     )
     _done(summary, f"train: the tiny Scene Informer, {steps} steps")
 
