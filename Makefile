@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # The official WOMD protos, without the package's own pins (see docs/install.md).
 WAYMO := waymo-open-dataset-tf-2-12-0==1.6.7
 
-.PHONY: setup demo test lint docs
+.PHONY: setup demo test lint docs images
 
 setup: $(VENV)/.installed
 
@@ -29,3 +29,15 @@ lint: setup
 docs: setup
 	$(BIN)/python -m occsim.datasets.schemas
 	$(BIN)/typer occsim.cli utils docs --name occsim --output docs/cli.md
+
+# The previews in docs/images: the real WOMD scene in ../shared/womd/ and a generated one.
+REAL := ../shared/womd/motion_data_one_scenario.tfrecord
+images: setup
+	$(BIN)/occsim convert $(REAL) --out build/real-scenes --overwrite
+	$(BIN)/occsim occlude build/real-scenes --out build/real-limited --prob 1 --overwrite
+	$(BIN)/occsim render build/real-scenes --out docs/images/real-scene.png
+	$(BIN)/occsim render build/real-limited --out docs/images/real-sample-limited.png
+	$(BIN)/occsim render build/real-scenes --compare --out docs/images/real-observability.png
+	$(BIN)/occsim synth --out build/synth.tfrecord --scenarios 4 --seed 1
+	$(BIN)/occsim convert build/synth.tfrecord --out build/synth-scenes --overwrite
+	$(BIN)/occsim render build/synth-scenes --out docs/images/synth-scene.png

@@ -324,7 +324,7 @@ def _legend(fig, axes, columns: int) -> float:
             handles.setdefault(label, h)
     if not handles:
         return 0.0
-    ncol = 3 * columns + 1
+    ncol = 3 if columns == 1 else 3 * columns + 1
     fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=ncol, fontsize=7, frameon=False)
     rows = -(-len(handles) // ncol)
     return min(0.04 + 0.035 * rows / max(fig.get_size_inches()[1] / 4, 1), 0.3)
