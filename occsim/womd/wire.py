@@ -258,6 +258,8 @@ def _matches(records: np.ndarray, steps: list[tuple]) -> np.ndarray:
 
 MAX_LAYOUTS = 8
 """Layouts learnt per record length before the rest are decoded field by field."""
+FEW = 4
+"""Groups of fewer records than this are decoded field by field: learning a layout costs more."""
 
 
 def decode_records(
@@ -294,6 +296,9 @@ def decode_records(
     slow = []
     for length, rows in groups:
         if length == 0:
+            continue
+        if len(rows) < FEW:
+            slow.extend(rows)
             continue
         # one gather of every record of this length: a (rows, length) byte matrix
         records = sliding_window_view(data, length)[starts[rows]]
