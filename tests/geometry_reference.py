@@ -26,6 +26,8 @@ import shapely
 from shapely import affinity
 from shapely.geometry import Point
 
+SLIVER_M2 = 1e-9
+"""Parts of a reference shadow smaller than this (square metres) are rounding slivers."""
 NEAR_CIRCLE_TOLERANCE = 0.02
 """How far the reference's area fraction may be from the engine's for a box that
 reaches the range circle, which both cut with chords of different lengths
@@ -84,7 +86,10 @@ class Shadow:
         if self.hull is None:
             return shapely.Polygon()
         disk = self.ego.buffer(self.range_m, quad_segs=256)
-        return self.hull.intersection(disk, grid_size=GRID).difference(self.box, grid_size=GRID)
+        shadow = self.hull.intersection(disk, grid_size=GRID).difference(self.box, grid_size=GRID)
+        # snap rounding can leave slivers of no area along the box's near edge: they are not shadow
+        parts = shapely.get_parts(shadow)
+        return shapely.union_all(parts[shapely.area(parts) > SLIVER_M2])
 
 
 def in_shadow(ego, point, box, range_m: float, margin: float = 1e-6) -> tuple[bool, bool]:

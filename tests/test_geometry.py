@@ -236,6 +236,18 @@ def test_shadow_of_a_box_across_the_range_circle_stops_at_the_circle():
     assert np.hypot(*np.asarray(shadow.exterior.coords).T).max() <= 60.0 + 1e-9
 
 
+def test_shadow_of_a_box_with_an_edge_in_line_with_the_ego_is_valid():
+    # The ego is in line with the bottom edge of one box and the top edge of the other: the
+    # silhouette ray leaves from the far end of that edge, not back along it from the near end.
+    ego = np.array([0.0, 1.0])
+    boxes = np.array([car(1.5, 1.5, 0, 1, 1), car(1.5, 0.5, 0, 1, 1)])
+    on_ray = np.array([5.0, 1.0])
+    for shadow, box in zip(shadow_polygons(ego, boxes, 12.0), boxes):
+        assert shadow.is_valid and shadow.geom_type == "Polygon"
+        assert shadow.covers(shapely.Point(on_ray)) and in_shadow(ego, on_ray, box, 12.0)
+        assert shapely.symmetric_difference(shadow, ref.shadow_polygon(ego, box, 12.0)).area < 0.01
+
+
 @PROPERTY
 @given(
     ego=arrays(float, 2, elements=st.floats(-5, 5)),

@@ -133,6 +133,9 @@ SCENES_SCHEMA = pa.schema(
 MM_COLUMNS = [f.name for f in SCENES_SCHEMA if f.name.endswith("_mm")]
 """Columns stored with Parquet's delta encoding."""
 
+LINK_COLUMNS = ["lane_boundaries", "lane_neighbors"] + [f.name for f in SCENES_SCHEMA if f.name.startswith("signal_")]
+"""Lane links and signal states: the columns a reader may leave out (see :class:`ScenesDataset`)."""
+
 
 class PositionRangeError(ValueError):
     """A position too far from the origin for the millimetre columns."""
@@ -289,8 +292,11 @@ def _split(values: np.ndarray, lengths: np.ndarray) -> list[np.ndarray]:
 
 def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
     """The scenes of a table in :data:`SCENES_SCHEMA`, decoded column by column."""
-    col = {name: table.column(name) for name in table.schema.names}
     rows = table.num_rows
+    col = {name: table.column(name) for name in table.schema.names}
+    for name in LINK_COLUMNS:
+        if name not in col:  # left out by the reader: no links, no signal steps
+            col[name] = pa.array([[]] * rows, SCENES_SCHEMA.field(name).type)
     ids = col["scenario_id"].to_pylist()
     timestamps, (num_steps,) = flat_numpy(col["timestamps"])
     num_tracks = flat_numpy(col["track_id"])[1][0]
@@ -438,21 +444,22 @@ class ScenesDataset:
 
     Iteration streams row group by row group, so memory stays flat however
     large the dataset is. ``dataset["637f20cafde22ff8"]`` reads only the row
-    group that holds that scenario.
+    group that holds that scenario. With ``links=False`` the lane links and
+    signal states (:data:`LINK_COLUMNS`) are not read, and the scenes have none:
+    faster, for work on geometry alone.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, links: bool = True):
         from occsim.datasets.output import shard_files
 
         self.path = Path(path)
         self.files = shard_files(self.path)
+        self.columns = None if links else [n for n in SCENES_SCHEMA.names if n not in LINK_COLUMNS]
         self._index: dict[str, tuple[int, int, int]] | None = None
 
     def __iter__(self) -> Iterator[Scene]:
         for file in self.files:
-            parquet = pq.ParquetFile(file)
-            for group in range(parquet.num_row_groups):
-                yield from table_to_scenes(parquet.read_row_group(group))
+            yield from iter_shard(file, self.columns)
 
     def __len__(self) -> int:
         return sum(pq.read_metadata(f).num_rows for f in self.files)
@@ -483,10 +490,17 @@ class ScenesDataset:
             raise OccsimError(
                 f"no scenario {scenario_id!r} in {self.path}; `occsim info {self.path} --ids` lists them"
             ) from None
-        table = pq.ParquetFile(self.files[f]).read_row_group(group).slice(row, 1)
+        table = pq.ParquetFile(self.files[f]).read_row_group(group, columns=self.columns).slice(row, 1)
         return table_to_scenes(table)[0]
 
 
-def read_scenes(path: str | Path) -> ScenesDataset:
-    """Open a scenes dataset written by ``occsim convert``."""
-    return ScenesDataset(path)
+def iter_shard(file: str | Path, columns: list[str] | None = None) -> Iterator[Scene]:
+    """The scenes of one shard, row group by row group."""
+    parquet = pq.ParquetFile(file)
+    for group in range(parquet.num_row_groups):
+        yield from table_to_scenes(parquet.read_row_group(group, columns=columns))
+
+
+def read_scenes(path: str | Path, links: bool = True) -> ScenesDataset:
+    """Open a scenes dataset written by ``occsim convert`` (see :class:`ScenesDataset`)."""
+    return ScenesDataset(path, links)

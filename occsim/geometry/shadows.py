@@ -9,8 +9,10 @@ corners, the two silhouette rays, and an arc of the range circle.
 Point tests (:func:`in_shadow`, and :func:`hidden_mask` for the point rules) are
 exact: a point outside B is in its shadow when it lies between the two
 silhouette rays and past the chord joining the silhouette corners, three cross
-products in ego-relative coordinates. The silhouette corners are picked by
-bearings relative to the bearing of B's centre, which never wrap around. Polygons
+products in ego-relative coordinates. The silhouette corners are picked by the
+signs of the same cross products (the farther of two corners in line with the ego,
+so that a silhouette ray never runs back along an edge of B), and the arc between
+them by bearings relative to the bearing of B's centre, which never wrap around. Polygons
 (:func:`shadow_polygons`, and the ``fraction`` rule) sample the arc every
 ``GEOMETRY.arc_step_rad``, so they agree with the point test to within the
 arc's sagitta (about 2 mm at 60 m and 1 degree).
@@ -112,18 +114,34 @@ def _silhouette(
         ``corners`` ``(..., 4, 2)``, counter-clockwise (exactly :func:`box_corners`, so
         that shadows share the box's edges bit for bit); ``right`` and ``left``
         ``(...)`` int, the corner indices at the clockwise-most and the
-        counter-clockwise-most bearing; ``span`` ``(...)``, the angle between them (rad).
+        counter-clockwise-most bearing, the farther one where two corners share
+        that bearing (the ego in line with an edge); ``span`` ``(...)``, the angle
+        between them (rad).
     """
     corners = box_corners(boxes)
     rays = corners - ego_xy[..., None, :]
-    towards = boxes[..., None, :2] - ego_xy[..., None, :]
+    # cross[..., i, j] > 0 where corner j lies counter-clockwise of corner i. Each
+    # corner plays the other three and the one that beats all of them is the
+    # silhouette corner: orientation signs rather than rounded bearings, so that a
+    # corner in line with another (cross exactly 0) gives way to the farther one.
+    # Picking the nearer would send the silhouette ray back along the box's edge,
+    # and the polygon would cross itself there.
+    cross = rays[..., :, None, 0] * rays[..., None, :, 1] - rays[..., :, None, 1] * rays[..., None, :, 0]
+    reach = np.einsum("...i,...i->...", rays, rays)
+    farther = (cross == 0.0) & (reach[..., :, None] > reach[..., None, :])
+    right = np.argmax(((cross > 0.0) | farther).sum(axis=-1), axis=-1)
+    left = np.argmax(((cross < 0.0) | farther).sum(axis=-1), axis=-1)
     # Bearings relative to the bearing of the centre: a box the ego is outside of
     # spans less than pi, so these never wrap around.
+    towards = boxes[..., None, :2] - ego_xy[..., None, :]
     bearing = np.arctan2(
         towards[..., 0] * rays[..., 1] - towards[..., 1] * rays[..., 0],
         np.einsum("...i,...i->...", towards, rays),
     )
-    return corners, np.argmin(bearing, axis=-1), np.argmax(bearing, axis=-1), np.ptp(bearing, axis=-1)
+    span = np.take_along_axis(bearing, left[..., None], axis=-1) - np.take_along_axis(
+        bearing, right[..., None], axis=-1
+    )
+    return corners, right, left, np.maximum(span[..., 0], 0.0)
 
 
 class _Casters:
