@@ -12,7 +12,6 @@ import glob
 import hashlib
 import json
 import os
-import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -113,6 +112,8 @@ class ShardResult:
     rows: int
     bytes_out: int
     tally: Tally
+    crc_digest: str
+    """sha256 of the stored CRC32C of every record the shard read: its inputs' fingerprint."""
 
 
 @dataclass
@@ -163,6 +164,7 @@ def _convert_shard(task: ShardTask) -> ShardResult:
     pool = ThreadPoolExecutor(1)
     pending = None
     batch: list[Scene] = []
+    crcs = hashlib.sha256()
 
     def flush():
         nonlocal pending, batch
@@ -180,7 +182,8 @@ def _convert_shard(task: ShardTask) -> ShardResult:
 
     try:
         try:
-            for index, data in read_records(task.path, task.start, task.stop, recover=task.on_error == "skip"):
+            records = read_records(task.path, task.start, task.stop, recover=task.on_error == "skip", digest=crcs)
+            for index, data in records:
                 if isinstance(data, RecordError):
                     skip(data)
                     continue
@@ -208,7 +211,7 @@ def _convert_shard(task: ShardTask) -> ShardResult:
         if pending is not None:
             pending.result()
         rows = writer.rows
-        bytes_out = writer.close({"occsim.tally": json.dumps(asdict(tally))})
+        bytes_out = writer.close({"occsim.tally": json.dumps(asdict(tally)), "occsim.crc_digest": crcs.hexdigest()})
     except BaseException:
         if pending is not None:
             pending.cancel()
@@ -216,7 +219,7 @@ def _convert_shard(task: ShardTask) -> ShardResult:
         writer.abort()
         raise
     pool.shutdown()
-    return ShardResult(task, rows, bytes_out, tally)
+    return ShardResult(task, rows, bytes_out, tally, crcs.hexdigest())
 
 
 def plan_convert(
@@ -253,15 +256,6 @@ def plan_convert(
             stop = min(start + shard_size, take)
             tasks.append(ShardTask(str(path), start, stop, f"scenes-{i:05d}-{part:05d}.parquet", str(out), on_error))
     return tasks, described, skipped
-
-
-def _digest_inputs(described: list[dict]) -> None:
-    for entry in described:
-        h = hashlib.sha256()
-        with open(entry["path"], "rb") as f:
-            while block := f.read(1 << 22):
-                h.update(block)
-        entry["sha256"] = h.hexdigest()
 
 
 def convert(
@@ -312,8 +306,6 @@ def convert(
     plan = {"config": config, "inputs": [{k: e[k] for k in ("path", "bytes", "records", "used")} for e in described]}
     done = prepare_output(out, plan, [t.shard for t in tasks], resume, overwrite)
     todo = [t for t in tasks if t.shard not in done]
-    digests = threading.Thread(target=_digest_inputs, args=(described,), daemon=True)
-    digests.start()
     results = run_tasks(
         _convert_shard, todo, [t.stop - t.start for t in todo], runner, "convert", " scenarios", progress
     )
@@ -331,13 +323,20 @@ def convert(
                 "input": task.path,
                 "first_record": task.start,
                 "records": task.stop - task.start,
+                "crc_digest": result.crc_digest,
                 "tally": asdict(result.tally),
             }
         else:
             entry = _resumed_entry(out, task)
             tally.merge(Tally(**entry["tally"]))
         shards.append(entry)
-    digests.join()
+    for entry in described:
+        # the input's fingerprint: its shards' digests of record CRCs, in order
+        h = hashlib.sha256()
+        for shard in shards:
+            if shard["input"] == entry["path"]:
+                h.update(bytes.fromhex(shard["crc_digest"]))
+        entry["crc_digest"] = h.hexdigest()
     counts = asdict(tally)
     manifest = Manifest(
         kind="scenes",
@@ -360,7 +359,7 @@ def _resumed_entry(out: Path, task: ShardTask) -> dict:
     path = out / task.shard
     meta = pq.read_metadata(path)
     tally = json.loads(meta.metadata[b"occsim.tally"]) if meta.metadata and b"occsim.tally" in meta.metadata else None
-    if tally is None:
+    if tally is None or b"occsim.crc_digest" not in meta.metadata:
         raise OccsimError(f"{path} was not written by this version of occsim; pass --overwrite to start again")
     return {
         "file": task.shard,
@@ -369,5 +368,6 @@ def _resumed_entry(out: Path, task: ShardTask) -> dict:
         "input": task.path,
         "first_record": task.start,
         "records": task.stop - task.start,
+        "crc_digest": meta.metadata[b"occsim.crc_digest"].decode(),
         "tally": tally,
     }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gzip
+import hashlib
 import json
 import os
 import signal
@@ -100,7 +101,17 @@ def test_limit_shard_size_and_manifest(inputs, tmp_path):
     assert manifest["kind"] == "scenes" and manifest["schema_version"] == 1
     assert [s["rows"] for s in manifest["shards"]] == [2, 2, 1]
     assert manifest["config"]["shard_size"] == 2 and manifest["config"]["limit"] == 5
-    assert all(len(i["sha256"]) == 64 and i["bytes"] > 0 for i in manifest["inputs"])
+    # each input's fingerprint: sha256 over its shards' sha256 of the stored record CRCs
+    first = manifest["inputs"][0]
+    raw = Path(first["path"]).read_bytes()
+    crcs, pos = [], 0
+    while pos < len(raw):
+        length = int.from_bytes(raw[pos : pos + 8], "little")
+        crcs.append(raw[pos + 12 + length : pos + 16 + length])
+        pos += 16 + length
+    used = first["used"]
+    shards = [hashlib.sha256(b"".join(crcs[i : min(i + 2, used)])).digest() for i in range(0, used, 2)]
+    assert first["crc_digest"] == hashlib.sha256(b"".join(shards)).hexdigest()
     assert manifest["counts"]["scenarios"] == 5
     meta = pq.ParquetFile(tmp_path / "out" / manifest["shards"][0]["file"]).metadata
     assert meta.row_group(0).column(0).compression == "ZSTD"

@@ -47,7 +47,7 @@ def _open(path: str | os.PathLike) -> io.BufferedIOBase:
 
 
 def read_records(
-    path: str | os.PathLike, start: int = 0, stop: int | None = None, recover: bool = False
+    path: str | os.PathLike, start: int = 0, stop: int | None = None, recover: bool = False, digest=None
 ) -> Iterator[tuple[int, bytes | RecordError]]:
     """Yield ``(index, data)`` for the records ``start <= index < stop`` of a file.
 
@@ -56,7 +56,9 @@ def read_records(
     truncated one, a corrupted record, or a file that is not a TFRecord. With
     ``recover``, a record whose data CRC does not match is yielded as
     ``(index, RecordError)`` and reading goes on, since its framing still
-    tells where the next record starts.
+    tells where the next record starts. A ``digest`` (a hashlib object) is
+    updated with the stored CRC of each record yielded: a fingerprint of the
+    records' content at no cost beyond the checks.
     """
     path = str(path)
     if os.path.getsize(path) == 0:
@@ -90,6 +92,8 @@ def read_records(
             data = body[:length]
             (data_crc,) = _CRC.unpack_from(body, length)
             if index >= start:
+                if digest is not None:
+                    digest.update(body[length:])
                 if masked_crc(data) != data_crc:
                     error = RecordError(path, index, "corrupted record: the data CRC does not match")
                     if not recover:
