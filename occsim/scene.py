@@ -36,10 +36,6 @@ class Ragged:
         """(R,) int64 number of items in each row."""
         return np.diff(self.offsets)
 
-    def rows(self) -> np.ndarray:
-        """(V,) int64 row index of each item."""
-        return np.repeat(np.arange(len(self)), self.lengths())
-
     @classmethod
     def from_lengths(cls, values: np.ndarray, lengths: np.ndarray) -> Ragged:
         offsets = np.zeros(len(lengths) + 1, np.int64)
@@ -76,10 +72,6 @@ class Tracks:
 
     def __len__(self) -> int:
         return len(self.id)
-
-    def boxes(self) -> np.ndarray:
-        """(A, T, 5) float64 oriented boxes ``[x, y, heading, length, width]``."""
-        return np.stack([self.x, self.y, self.heading, self.length, self.width], axis=-1).astype(np.float64)
 
 
 @dataclass

@@ -83,13 +83,3 @@ class Difficulty(IntEnum):
     NONE = 0
     LEVEL_1 = 1
     LEVEL_2 = 2
-
-
-def type_name(code: int) -> str:
-    """Lower-case name of an object type code, as ``occsim info`` reports it."""
-    return ObjectType(code).name.lower()
-
-
-def kind_name(code: int) -> str:
-    """Lower-case name of a map kind code, as ``occsim info`` reports it."""
-    return MapKind(code).name.lower()
