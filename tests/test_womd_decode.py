@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from occsim.womd.scenario import decode_scenario
 from occsim.womd.wire import WireError
-from tests.womd_reference import from_scene, reference
+from tests.womd_reference import STATE_FIELDS, from_scene, reference
 
 scenario_pb2 = pytest.importorskip("waymo_open_dataset.protos.scenario_pb2")
 map_pb2 = pytest.importorskip("waymo_open_dataset.protos.map_pb2")
@@ -124,17 +124,7 @@ def scenarios(draw):
         t.object_type = draw(st.integers(0, 4))
         for _ in range(steps):
             state = t.states.add()
-            for name in (
-                "center_x",
-                "center_y",
-                "center_z",
-                "length",
-                "width",
-                "height",
-                "heading",
-                "velocity_x",
-                "velocity_y",
-            ):
+            for name in STATE_FIELDS[:-1]:
                 if draw(st.booleans()):
                     setattr(state, name, draw(st.floats(-1e3, 1e3, width=32, allow_nan=False)))
             if draw(st.booleans()):

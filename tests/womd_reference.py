@@ -12,6 +12,11 @@ import numpy as np
 
 from occsim.types import MapKind
 
+STATE_FIELDS = (
+    "center_x", "center_y", "center_z", "length", "width", "height", "heading", "velocity_x", "velocity_y", "valid",
+)
+"""The fields of an ``ObjectState``, in proto order."""
+
 KINDS = {
     "lane": MapKind.LANE,
     "road_line": MapKind.ROAD_LINE,
@@ -36,18 +41,7 @@ def reference(proto) -> dict:
         "track_id": [t.id for t in proto.tracks],
         "track_type": [t.object_type for t in proto.tracks],
     }
-    for name in (
-        "center_x",
-        "center_y",
-        "center_z",
-        "length",
-        "width",
-        "height",
-        "heading",
-        "velocity_x",
-        "velocity_y",
-        "valid",
-    ):
+    for name in STATE_FIELDS:
         out[name] = [[getattr(s, name) for s in row] for row in states]
     feats = []
     for f in proto.map_features:
@@ -130,18 +124,7 @@ def from_scene(scene) -> dict:
         "track_type": t.type.tolist(),
     }
     names = {"center_x": "x", "center_y": "y", "center_z": "z"}
-    for name in (
-        "center_x",
-        "center_y",
-        "center_z",
-        "length",
-        "width",
-        "height",
-        "heading",
-        "velocity_x",
-        "velocity_y",
-        "valid",
-    ):
+    for name in STATE_FIELDS:
         out[name] = getattr(t, names.get(name, name)).tolist()
     feats = []
     for i in range(len(m)):
