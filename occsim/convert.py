@@ -131,6 +131,9 @@ class ConvertSummary:
 def resolve_inputs(inputs: list[str]) -> list[Path]:
     """Files, globs and folders, expanded to a list of files in a stable order.
 
+    A folder contributes the files below it whose names contain ``tfrecord``, as
+    WOMD's do; a file named on its own is always taken.
+
     Raises:
         OccsimError: a path does not exist, a glob matches nothing, or a folder holds no files.
     """
@@ -143,9 +146,15 @@ def resolve_inputs(inputs: list[str]) -> list[Path]:
                 raise OccsimError(f"{text}: the pattern matches no file")
             files.extend(matches)
         elif path.is_dir():
-            found = sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith("."))
+            # WOMD names its shards like training.tfrecord-00000-of-01000; other files (a README,
+            # checksums) in the folder are not inputs
+            found = sorted(
+                p
+                for p in path.rglob("*")
+                if p.is_file() and not p.name.startswith(".") and "tfrecord" in p.name.lower()
+            )
             if not found:
-                raise OccsimError(f"{text}: the folder holds no files")
+                raise OccsimError(f"{text}: the folder holds no TFRecord files (names containing 'tfrecord')")
             files.extend(found)
         elif path.exists():
             files.append(path)

@@ -68,6 +68,17 @@ def test_output_is_at_most_half_the_input(real_tfrecord, tmp_path):
     assert summary.bytes_out <= 0.5 * real_tfrecord.stat().st_size
 
 
+def test_a_folder_gives_its_tfrecord_files_only(inputs, tmp_path):
+    (inputs / "README.md").write_text("not an input")
+    (inputs / "training.tfrecord-00000-of-00001").write_bytes((inputs / "a.tfrecord").read_bytes())
+    summary = convert([str(inputs)], tmp_path / "out", workers=1, progress=False)
+    assert summary.tally.scenarios == 7 + 5 + 7
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "notes.txt").write_text("x")
+    with pytest.raises(OccsimError, match="no TFRecord files"):
+        convert([str(tmp_path / "docs")], tmp_path / "out2", workers=1, progress=False)
+
+
 def test_folders_globs_and_gzip_are_read(inputs, tmp_path):
     a = convert([str(inputs)], tmp_path / "folder", shard_size=3, workers=1, progress=False)
     b = convert(
