@@ -7,6 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from occsim.types import MapKind
 from occsim.womd.scenario import decode_scenario
 from occsim.womd.wire import WireError
 from tests.womd_reference import STATE_FIELDS, from_scene, reference
@@ -16,46 +17,28 @@ map_pb2 = pytest.importorskip("waymo_open_dataset.protos.map_pb2")
 
 
 def test_field_numbers_match_the_official_descriptors():
-    from occsim.womd import scenario as s
+    from occsim.womd import kernel as k
 
     def number(message, name):
         return message.DESCRIPTOR.fields_by_name[name].number
 
-    assert {f.name: n for n, f in s.STATE.items()} == {
-        "x": number(scenario_pb2.ObjectState, "center_x"),
-        "y": number(scenario_pb2.ObjectState, "center_y"),
-        "z": number(scenario_pb2.ObjectState, "center_z"),
-        **{
-            k: number(scenario_pb2.ObjectState, k)
-            for k in ("length", "width", "height", "heading", "velocity_x", "velocity_y", "valid")
-        },
-    }
-    assert {f.name: n for n, f in s.POINT.items()} == {k: number(map_pb2.MapPoint, k) for k in "xyz"}
-    assert {f.name: n for n, f in s.BOUNDARY.items()} == {
-        f.name: f.number for f in map_pb2.BoundarySegment.DESCRIPTOR.fields
-    }
-    assert {f.name: n for n, f in s.NEIGHBOR.items()} == {
-        f.name: f.number for f in map_pb2.LaneNeighbor.DESCRIPTOR.fields
-    }
-    assert {f.name: n for n, f in s.LANE_STATE.items()} == {
-        f.name: f.number for f in map_pb2.TrafficSignalLaneState.DESCRIPTOR.fields
-    }
-    kinds = {f.number: f.name for f in map_pb2.MapFeature.DESCRIPTOR.oneofs_by_name["feature_data"].fields}
-    assert {n: k.name.lower() for n, k in s.FEATURE_KINDS.items()} == kinds
+    def numbers(message):
+        return [f.number for f in message.DESCRIPTOR.fields]
+
     sc = scenario_pb2.Scenario
     assert (
-        s.S_TIMESTAMPS,
-        s.S_TRACKS,
-        s.S_INTEREST,
-        s.S_ID,
-        s.S_SDC,
-        s.S_DYNAMIC,
-        s.S_MAP,
-        s.S_CURRENT,
-        s.S_PREDICT,
+        k.SCENARIO_TIMESTAMPS,
+        k.SCENARIO_TRACKS,
+        k.SCENARIO_INTEREST,
+        k.SCENARIO_ID,
+        k.SCENARIO_SDC,
+        k.SCENARIO_DYNAMIC,
+        k.SCENARIO_MAP,
+        k.SCENARIO_CURRENT,
+        k.SCENARIO_PREDICT,
     ) == tuple(
-        number(sc, k)
-        for k in (
+        number(sc, name)
+        for name in (
             "timestamps_seconds",
             "tracks",
             "objects_of_interest",
@@ -67,21 +50,38 @@ def test_field_numbers_match_the_official_descriptors():
             "tracks_to_predict",
         )
     )
+    track = scenario_pb2.Track
+    assert (k.TRACK_ID, k.TRACK_TYPE, k.TRACK_STATES) == tuple(
+        number(track, n) for n in ("id", "object_type", "states")
+    )
+    state = scenario_pb2.ObjectState
+    assert numbers(state) == list(range(k.STATE_CENTER_X, k.STATE_VALID + 1))
+    assert [number(state, n) for n in ("center_x", "length", "velocity_y", "valid")] == [
+        k.STATE_CENTER_X,
+        k.STATE_LENGTH,
+        k.STATE_HEADING_LAST,
+        k.STATE_VALID,
+    ]
+    assert [number(state, n) for n in STATE_FIELDS] == list(range(k.STATE_CENTER_X, k.STATE_VALID + 1))
+    assert [number(map_pb2.MapPoint, n) for n in "xyz"] == [k.POINT_X, k.POINT_X + 1, k.POINT_X + 2]
+    kinds = {f.number: f.name for f in map_pb2.MapFeature.DESCRIPTOR.oneofs_by_name["feature_data"].fields}
+    assert {n: MapKind(code).name.lower() for n, code in k.FEATURE_KINDS.items()} == kinds
+    assert number(map_pb2.MapFeature, "id") == k.FEATURE_ID
     lane = map_pb2.LaneCenter
     assert (
-        s.L_SPEED,
-        s.L_TYPE,
-        s.L_INTERP,
-        s.L_POLYLINE,
-        s.L_ENTRY,
-        s.L_EXIT,
-        s.L_LEFT_NEIGHBORS,
-        s.L_RIGHT_NEIGHBORS,
-        s.L_LEFT_BOUNDARIES,
-        s.L_RIGHT_BOUNDARIES,
+        k.LANE_SPEED,
+        k.LANE_TYPE,
+        k.LANE_INTERPOLATING,
+        k.LANE_POLYLINE,
+        k.LANE_ENTRY,
+        k.LANE_EXIT,
+        k.LANE_LEFT_NEIGHBORS,
+        k.LANE_RIGHT_NEIGHBORS,
+        k.LANE_LEFT_BOUNDARIES,
+        k.LANE_RIGHT_BOUNDARIES,
     ) == tuple(
-        number(lane, k)
-        for k in (
+        number(lane, n)
+        for n in (
             "speed_limit_mph",
             "type",
             "interpolating",
@@ -94,6 +94,36 @@ def test_field_numbers_match_the_official_descriptors():
             "right_boundaries",
         )
     )
+    for message in (map_pb2.RoadLine, map_pb2.RoadEdge):
+        assert (number(message, "type"), number(message, "polyline")) == (k.LINE_TYPE, k.LINE_POLYLINE)
+    assert (number(map_pb2.StopSign, "lane"), number(map_pb2.StopSign, "position")) == (k.STOP_LANE, k.STOP_POSITION)
+    for message in (map_pb2.Crosswalk, map_pb2.SpeedBump, map_pb2.Driveway):
+        assert number(message, "polygon") == k.POLYGON
+    # the kernel reads these small messages' fields 1..n in declaration order
+    assert [f.name for f in map_pb2.BoundarySegment.DESCRIPTOR.fields] == [
+        "lane_start_index",
+        "lane_end_index",
+        "boundary_feature_id",
+        "boundary_type",
+    ]
+    assert numbers(map_pb2.BoundarySegment) == [1, 2, 3, 4]
+    assert [f.name for f in map_pb2.LaneNeighbor.DESCRIPTOR.fields] == [
+        "feature_id",
+        "self_start_index",
+        "self_end_index",
+        "neighbor_start_index",
+        "neighbor_end_index",
+        "boundaries",
+    ]
+    assert numbers(map_pb2.LaneNeighbor) == [1, 2, 3, 4, 5, k.NEIGHBOR_BOUNDARIES]
+    dynamic = sc.DESCRIPTOR.fields_by_name["dynamic_map_states"].message_type
+    assert dynamic.fields_by_name["lane_states"].number == k.DYNAMIC_LANE_STATES
+    lane_state = map_pb2.TrafficSignalLaneState
+    assert (k.LANE_STATE_LANE, k.LANE_STATE_STATE, k.LANE_STATE_STOP_POINT) == tuple(
+        number(lane_state, n) for n in ("lane", "state", "stop_point")
+    )
+    predict = scenario_pb2.RequiredPrediction
+    assert (k.PREDICT_INDEX, k.PREDICT_DIFFICULTY) == (number(predict, "track_index"), number(predict, "difficulty"))
 
 
 def test_real_scene_decodes_to_exactly_what_the_official_protos_give(real_record):
@@ -252,3 +282,15 @@ def test_decoded_arrays_have_documented_dtypes(real_record):
     assert t.x.dtype == np.float64 and t.length.dtype == np.float32 and t.valid.dtype == bool
     assert t.id.dtype == np.int64 and t.type.dtype == np.int8
     assert scene.map.points.values.dtype == np.float64 and scene.map.points.values.shape[1] == 3
+
+
+def test_a_larger_scenario_than_any_before_still_decodes_whole(real_record, monkeypatch):
+    from occsim.womd import kernel
+    from occsim.womd import scenario as module
+
+    monkeypatch.setattr(module, "_capacity", np.zeros(kernel.COUNTS, np.int64))
+    small = scenario_pb2.Scenario(scenario_id="small", timestamps_seconds=[0.0])
+    small.tracks.add(id=1).states.add(center_x=1.0, valid=True)
+    assert from_scene(decode_scenario(small.SerializeToString())) == reference(small)
+    # the real scene holds far more of every record than the room the small one left
+    assert from_scene(decode_scenario(real_record)) == reference(scenario_pb2.Scenario.FromString(real_record))
