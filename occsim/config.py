@@ -66,7 +66,8 @@ class Storage:
     rows_per_group: int = 16
     """Rows per Parquet row group: small enough that readers stream a shard."""
     compression: str = "zstd"
-    compression_level: int = 3
+    compression_level: int = 1
+    """zstd level 1: a few percent larger than 3, and a quarter less time writing."""
     position_scale: float = 1000.0
     """World positions are stored as integer millimetres (kept to within 0.5 mm)."""
 

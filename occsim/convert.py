@@ -12,7 +12,6 @@ import glob
 import hashlib
 import json
 import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -25,7 +24,6 @@ from occsim.datasets.scenes import (
     MM_COLUMNS,
     SCENES_SCHEMA,
     SCENES_SCHEMA_VERSION,
-    PositionRangeError,
     check_positions,
     scenes_to_table,
 )
@@ -63,12 +61,12 @@ class Tally:
         t, m = scene.tracks, scene.map
         self.scenarios += 1
         self.tracks += len(t)
-        for code, count in zip(*np.unique(t.type, return_counts=True)):
-            self.tracks_by_type[ObjectType(int(code)).name.lower()] += int(count)
+        for code, count in enumerate(np.bincount(t.type, minlength=len(ObjectType)).tolist()):
+            self.tracks_by_type[ObjectType(code).name.lower()] += count
         self.map_features += len(m)
-        for code, count in zip(*np.unique(m.kind, return_counts=True)):
+        for code, count in enumerate(np.bincount(m.kind, minlength=len(MapKind)).tolist()):
             if code != MapKind.NONE:
-                self.map_features_by_kind[MapKind(int(code)).name.lower()] += int(count)
+                self.map_features_by_kind[MapKind(code).name.lower()] += count
         self.no_map += len(m) == 0
         if len(t):
             # a gap: an invalid step between the first and last valid ones
@@ -168,19 +166,12 @@ def _convert_shard(task: ShardTask) -> ShardResult:
     """Decode one shard's records and write them; the unit of work of ``convert``."""
     tally = Tally()
     writer = ShardWriter(Path(task.out) / task.shard, SCENES_SCHEMA, MM_COLUMNS)
-    # Parquet encoding and compression run in a thread (pyarrow releases the GIL)
-    # while the next row group decodes.
-    pool = ThreadPoolExecutor(1)
-    pending = None
     batch: list[Scene] = []
     crcs = hashlib.sha256()
 
     def flush():
-        nonlocal pending, batch
-        table = scenes_to_table(batch)
-        if pending is not None:
-            pending.result()
-        pending = pool.submit(writer.write, table)
+        nonlocal batch
+        writer.write(scenes_to_table(batch))
         report(len(batch))
         batch = []
 
@@ -199,11 +190,12 @@ def _convert_shard(task: ShardTask) -> ShardResult:
                 tally.bytes_in += len(data) + 16
                 try:
                     scene = decode_scenario(data)
+                    scene.validate()
                     check_positions(scene)
                 except WireError as exc:
                     skip(RecordError(task.path, index, describe_bad_record(data, exc)))
                     continue
-                except PositionRangeError as exc:
+                except ValueError as exc:  # an unknown type code, a position beyond millimetre storage
                     skip(RecordError(task.path, index, str(exc)))
                     continue
                 tally.add_scene(scene)
@@ -217,17 +209,11 @@ def _convert_shard(task: ShardTask) -> ShardResult:
             tally.skipped.append({"path": error.path, "record": error.index, "reason": error.reason})
         if batch:
             flush()
-        if pending is not None:
-            pending.result()
         rows = writer.rows
         bytes_out = writer.close({"occsim.tally": json.dumps(asdict(tally)), "occsim.crc_digest": crcs.hexdigest()})
     except BaseException:
-        if pending is not None:
-            pending.cancel()
-        pool.shutdown(wait=True)
         writer.abort()
         raise
-    pool.shutdown()
     return ShardResult(task, rows, bytes_out, tally, crcs.hexdigest())
 
 

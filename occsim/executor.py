@@ -115,7 +115,10 @@ def _run_here(fn, tasks, bar) -> list[Any]:
 
 
 def _run_on_processes(fn, tasks, workers: int, bar) -> list[Any]:
-    ctx = mp.get_context("spawn")
+    # Workers fork from a server that has imported the task's module (and with it numpy, pyarrow
+    # and the compiled decoder) once, rather than each importing them again.
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload([fn.__module__])
     q = ctx.Queue()
     results: list[Any] = [None] * len(tasks)
     with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(q,)) as pool:

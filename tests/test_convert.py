@@ -317,3 +317,17 @@ def test_gzip_is_detected_by_content_not_name(tmp_path):
     path = tmp_path / "plain-name.tfrecord"
     path.write_bytes(gzip.compress(data))
     assert convert([str(path)], tmp_path / "out", workers=1, progress=False).tally.scenarios == 1
+
+
+def test_an_unknown_type_code_is_a_bad_record_not_a_crash(tmp_path):
+    # the protos refuse to set an unknown enum, so the byte is patched: track 0 is id 100, then its type
+    data = bytearray(small_scenario(0).SerializeToString())
+    at = data.index(b"\x08\x64\x10") + 3
+    data[at] = 9  # not a Track.ObjectType
+    path = tmp_path / "odd.tfrecord"
+    path.write_bytes(framed([small_scenario(1).SerializeToString(), bytes(data)]))
+    with pytest.raises(RecordError, match="unknown object type") as info:
+        convert([str(path)], tmp_path / "out", workers=1, progress=False)
+    assert info.value.index == 1
+    summary = convert([str(path)], tmp_path / "skip", workers=1, on_error="skip", progress=False)
+    assert summary.tally.scenarios == 1 and len(summary.tally.skipped) == 1

@@ -87,6 +87,8 @@ def _varint(data, pos, end):
     A varint of more than 10 bytes is not ok; it is checked on the way out, so
     that the loop itself stays as simple as the common one-byte case wants.
     """
+    if pos < end and data[pos] < 0x80:  # the common case: keys, small lengths and values
+        return np.int64(data[pos]), pos + 1, True
     result = 0
     shift = 0
     while pos < end:
@@ -296,11 +298,9 @@ def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
 
 @njit(cache=True, inline="always")
 def _points(data, c, d, pos, wire, sc, fill, cnt, points, point_owner, feature):
-    """One MapPoint record of a polyline or polygon: counted, and read when filling."""
-    if wire != LEN:
-        return _fail(sc, E_WIRE_TYPE, pos)
-    ok = True
-    if fill and cnt[N_POINT] < len(point_owner):
+    """One MapPoint record of a polyline or polygon: counted, and read where there is room."""
+    ok = wire == LEN
+    if ok and fill and cnt[N_POINT] < len(point_owner):
         ok = _point(data, c, d, sc, points, cnt[N_POINT])
         point_owner[cnt[N_POINT]] = feature
     cnt[N_POINT] += 1
