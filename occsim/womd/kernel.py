@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-VARINT, FIXED64, LEN, FIXED32 = 0, 1, 2, 5
+from occsim.womd.wire import FIXED32, FIXED64, LEN, VARINT
 
 # what the counts array holds
 N_TRACK, N_STATE, N_FEATURE, N_POINT, N_DYNAMIC, N_LANE_STATE = 0, 1, 2, 3, 4, 5

@@ -7,6 +7,7 @@ for the odd look at a record that is not one (a tf.Example, say).
 from __future__ import annotations
 
 VARINT, FIXED64, LEN, FIXED32 = 0, 1, 2, 5
+"""Protobuf's wire types."""
 
 
 class WireError(ValueError):
@@ -30,11 +31,6 @@ def read_varint(buf: bytes, pos: int) -> tuple[int, int]:
         shift += 7
         if shift > 63:
             raise WireError("varint longer than 10 bytes")
-
-
-def signed(value: int) -> int:
-    """Two's-complement reading of a varint that holds an int32 or int64."""
-    return value - (1 << 64) if value >= 1 << 63 else value
 
 
 def next_field(buf: bytes, pos: int, end: int) -> tuple[int, int, int, int]:
