@@ -202,12 +202,14 @@ class Scene:
             want = (num_tracks,) if f.name in ("id", "type") else (num_tracks, num_steps)
             if array.shape != want:
                 raise ValueError(f"{self.scenario_id}: tracks.{f.name} has shape {array.shape}, expected {want}")
-        if len(t) and not np.isin(t.type, [c.value for c in ObjectType]).all():
-            raise ValueError(f"{self.scenario_id}: unknown object type code")
+        # WOMD's codes run from 0 up without gaps, so a range check is a membership check
+        if len(t) and not (0 <= t.type.min() and t.type.max() <= max(ObjectType)):
+            bad = t.type[(t.type < 0) | (t.type > max(ObjectType))][0]
+            raise ValueError(f"{self.scenario_id}: unknown object type code {bad}")
         m = self.map
         if len(m.points) != len(m) or m.points.values.shape[1:] != (3,):
             raise ValueError(f"{self.scenario_id}: map points do not match the features")
-        if len(m) and not np.isin(m.kind, [c.value for c in MapKind]).all():
+        if len(m) and not (0 <= m.kind.min() and m.kind.max() <= max(MapKind)):
             raise ValueError(f"{self.scenario_id}: unknown map kind code")
         if len(self.signals.lane) != len(self.signals.lane.offsets) - 1 or len(self.signals.state) != len(
             self.signals.lane.values

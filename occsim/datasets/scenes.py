@@ -146,12 +146,16 @@ _MAX_M = np.iinfo(np.int32).max / STORAGE.position_scale
 
 def check_positions(scene: Scene) -> None:
     """Raise :class:`PositionRangeError` when a position cannot be stored in millimetres."""
+    t = scene.tracks
     for name, values in (
-        ("a track position", np.stack([scene.tracks.x, scene.tracks.y, scene.tracks.z])),
+        ("a track position", t.x),
+        ("a track position", t.y),
+        ("a track position", t.z),
         ("a map point", scene.map.points.values),
         ("a signal stop point", scene.signals.stop_point),
     ):
-        if values.size and not (np.abs(values) < _MAX_M).all():
+        # the largest magnitude is NaN when any value is, and then the comparison fails too
+        if values.size and not np.abs(values).max() < _MAX_M:
             worst = np.nanmax(np.abs(values)) if not np.isnan(values).all() else float("nan")
             raise PositionRangeError(
                 f"{name} lies {worst:.0f} m from the origin (or is not a number); occsim stores positions "
