@@ -13,12 +13,11 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from corpus import REAL, WORK, decode_only, make_corpus, peak_rss_mb
+from corpus import REAL, WORK, decode_only, in_child, make_corpus, peak_rss_mb
 
 
 def child(mode: str, paths: list[str], out: str) -> dict:
@@ -34,13 +33,7 @@ def child(mode: str, paths: list[str], out: str) -> dict:
 
 
 def measure(mode: str, paths: list[Path], out: Path) -> dict:
-    run = subprocess.run(
-        [sys.executable, __file__, "--child", mode, "--out", str(out), *map(str, paths)],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return json.loads(run.stdout.strip().splitlines()[-1])
+    return in_child(__file__, mode, "--out", out, *paths)
 
 
 def main() -> int:

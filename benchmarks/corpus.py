@@ -7,9 +7,11 @@ do not). Corpora are cached under ``OCCSIM_BENCH_DIR`` (default /tmp).
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import resource
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -81,3 +83,11 @@ def peak_rss_mb() -> float:
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return max(own, children) / 1024
+
+
+def in_child(script: str, *args) -> dict:
+    """Run ``script --child ARGS`` in a fresh Python, so its time and peak RSS are its own; it prints JSON last."""
+    run = subprocess.run(
+        [sys.executable, script, "--child", *map(str, args)], capture_output=True, text=True, check=True
+    )
+    return json.loads(run.stdout.strip().splitlines()[-1])

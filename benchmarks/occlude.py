@@ -20,7 +20,6 @@ import argparse
 import json
 import shutil
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -37,7 +36,7 @@ from occsim.womd.tfrecord import read_records  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from corpus import REAL as REAL_SCENE  # noqa: E402
-from corpus import WORK, decode_only, make_corpus, peak_rss_mb  # noqa: E402
+from corpus import WORK, decode_only, in_child, make_corpus, peak_rss_mb  # noqa: E402
 
 RULES = ["center", "all-corners", "any-corner", "fraction:0.5"]
 
@@ -131,10 +130,7 @@ def child(mode: str, args: list[str]) -> dict:
 
 
 def measure(mode: str, args: list) -> dict:
-    run = subprocess.run(
-        [sys.executable, __file__, "--child", mode, *map(str, args)], capture_output=True, text=True, check=True
-    )
-    return json.loads(run.stdout.strip().splitlines()[-1])
+    return in_child(__file__, mode, *args)
 
 
 def scenes_of(paths: list[Path], name: str) -> Path:

@@ -13,11 +13,10 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import subprocess
 import sys
 import time
 
-from corpus import REAL, WORK, make_corpus
+from corpus import REAL, WORK, in_child, make_corpus
 
 RUNS = (("local", 1), ("local", 2), ("dask", 1), ("dask", 2))
 
@@ -65,13 +64,7 @@ def main() -> int:
     paths = [str(p) for p in make_corpus(args.scenarios, 4)]
     rates = {}
     for executor, workers in RUNS:
-        run = subprocess.run(
-            [sys.executable, __file__, "--child", executor, str(workers), *paths],
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-        result = json.loads(run.stdout.strip().splitlines()[-1])
+        result = in_child(__file__, executor, workers, *paths)
         rates[executor, workers] = result["scenarios"] / result["seconds"]
     print(f"convert, {args.scenarios} scenarios")
     print(f"{'executor':10}{'workers':>8}{'scenarios/s':>13}{'vs 1 worker':>13}")

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from occsim.config import STORAGE
-from occsim.datasets.manifest import Manifest
+from occsim.datasets.manifest import Manifest, add_counts
 from occsim.datasets.output import ShardWriter, finish, prepare_output
 from occsim.datasets.scenes import (
     MM_COLUMNS,
@@ -81,15 +81,7 @@ class Tally:
         self.sdc_invalid_at_current += not sdc_ok
 
     def merge(self, other: Tally) -> None:
-        for name, value in asdict(other).items():
-            mine = getattr(self, name)
-            if isinstance(value, dict):
-                for key, count in value.items():
-                    mine[key] += count
-            elif isinstance(value, list):
-                mine.extend(value)
-            else:
-                setattr(self, name, mine + value)
+        add_counts(self, other)
 
 
 @dataclass(frozen=True)

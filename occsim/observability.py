@@ -20,6 +20,7 @@ from occsim.anchors import corridor, grid_anchors, label_footprint, label_neares
 from occsim.config import ANCHORS, GEOMETRY, TIMING
 from occsim.errors import OccsimError
 from occsim.geometry import hidden_mask, in_shadow, parse_visibility, shadow_polygons
+from occsim.geometry.frames import rotate, to_ego
 from occsim.geometry.polylines import thin
 from occsim.sample import Sample
 from occsim.scene import Ragged, Scene
@@ -118,17 +119,6 @@ def egos_of(scene: Scene, config: OccludeConfig) -> list[int]:
     return [int(i) for i in scene.predict_index if 0 <= i < len(scene.tracks)]
 
 
-def _to_ego(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    d = xy - pose[:2]
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
-def _rotate(v: np.ndarray, angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
-
-
 def map_in_range(scene: Scene, pose: np.ndarray, range_m: float, spacing: float):
     """The map polylines within range, in the ego frame, thinned.
 
@@ -144,7 +134,7 @@ def map_in_range(scene: Scene, pose: np.ndarray, range_m: float, spacing: float)
     world = m.points.values[:, :2]
     # a square around the ego first: the rotation and the circle then touch only what is near
     box = np.flatnonzero((np.abs(world[:, 0] - pose[0]) <= range_m) & (np.abs(world[:, 1] - pose[1]) <= range_m))
-    near = _to_ego(world[box], pose)
+    near = to_ego(world[box], pose)
     inside = (near**2).sum(axis=1) <= range_m**2
     idx = box[inside]
     xy = near[inside]
@@ -172,7 +162,7 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample
     future = slice(t + 1, t + 1 + TIMING.future_steps)
     pose = np.array([tr.x[ego, t], tr.y[ego, t], tr.heading[ego, t]], np.float64)
     world = np.stack([tr.x[:, steps], tr.y[:, steps]], axis=-1)  # (all, H, 2)
-    xy = _to_ego(world, pose)
+    xy = to_ego(world, pose)
     valid_all = tr.valid[:, steps]
     ego_xy = xy[ego]
     ego_seen = valid_all[ego]
@@ -215,7 +205,7 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample
     else:
         interest = shapely.Polygon()
     if config.query == "corridor" and not interest.is_empty:
-        path = _to_ego(np.stack([tr.x[ego, future], tr.y[ego, future]], axis=-1), pose)
+        path = to_ego(np.stack([tr.x[ego, future], tr.y[ego, future]], axis=-1), pose)
         path = path[tr.valid[ego, future]]
         interest = shapely.intersection(interest, corridor(np.vstack([[0.0, 0.0], path]), config.corridor_width_m))
 
@@ -242,12 +232,12 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample
     last_seen = TIMING.history_steps - 1 - np.argmax(observed[seen_idx, ::-1], axis=1)
     obs_anchors = boxes[seen_idx, last_seen, :2]
 
-    velocity = _rotate(np.stack([tr.velocity_x[agents, steps], tr.velocity_y[agents, steps]], -1), pose[2])
+    velocity = rotate(np.stack([tr.velocity_x[agents, steps], tr.velocity_y[agents, steps]], -1), pose[2])
     history = np.concatenate([boxes[..., :3], velocity], axis=-1)
     history = np.where(valid[..., None], history, 0.0).astype(np.float32)
     last_valid = TIMING.history_steps - 1 - np.argmax(valid[:, ::-1], axis=1)
     size = np.stack([tr.length[agents, steps], tr.width[agents, steps]], -1)[np.arange(n), last_valid]
-    fut = _to_ego(np.stack([tr.x[agents, future], tr.y[agents, future]], axis=-1), pose)
+    fut = to_ego(np.stack([tr.x[agents, future], tr.y[agents, future]], axis=-1), pose)
     future_valid = tr.valid[agents, future]
     map_points, map_kind, map_subtype, map_id = map_in_range(scene, pose, config.range_m, config.map_spacing_m)
 

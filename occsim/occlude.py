@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from occsim.config import STORAGE
-from occsim.datasets.manifest import Manifest, file_digest
+from occsim.datasets.manifest import Manifest, add_counts, file_digest
 from occsim.datasets.output import ShardWriter, finish, prepare_output, shard_files
 from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
 from occsim.datasets.scenes import LINK_COLUMNS, SCENES_SCHEMA, iter_shard
@@ -57,13 +57,7 @@ class SampleTally:
         self.occluded_targets += len(np.unique(sample.anchor_agent[sample.anchor_is_occlusion & sample.occupied]))
 
     def merge(self, other: SampleTally) -> None:
-        for name, value in asdict(other).items():
-            if isinstance(value, dict):
-                mine = getattr(self, name)
-                for key, count in value.items():
-                    mine[key] = mine.get(key, 0) + count
-            else:
-                setattr(self, name, getattr(self, name) + value)
+        add_counts(self, other)
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ import shapely
 
 from occsim.config import GEOMETRY, TIMING
 from occsim.errors import OccsimError
+from occsim.geometry.frames import to_ego
 from occsim.sample import Sample
 from occsim.scene import Scene
 from occsim.types import MapKind, ObjectType
@@ -100,11 +101,8 @@ def _pyplot():
 
 
 def _to_frame(xy: np.ndarray, pose: np.ndarray | None) -> np.ndarray:
-    if pose is None:
-        return xy
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    d = xy - pose[:2]
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+    """World positions in the ego frame, or as they are when there is no ego."""
+    return xy if pose is None else to_ego(xy, pose)
 
 
 def _draw_map(ax, points, lengths, kind, frame_pose=None) -> None:

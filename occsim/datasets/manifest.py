@@ -35,6 +35,19 @@ def file_digest(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
+def add_counts(total, part) -> None:
+    """Add the counts of a shard's tally (a dataclass of numbers, dicts of numbers and lists) into ``total``."""
+    for name, value in asdict(part).items():
+        mine = getattr(total, name)
+        if isinstance(value, dict):
+            for key, count in value.items():
+                mine[key] = mine.get(key, 0) + count
+        elif isinstance(value, list):
+            mine.extend(value)
+        else:
+            setattr(total, name, mine + value)
+
+
 @dataclass
 class Manifest:
     """The provenance and counts of a dataset.
