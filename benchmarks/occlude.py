@@ -134,11 +134,13 @@ def measure(mode: str, args: list) -> dict:
 
 
 def scenes_of(paths: list[Path], name: str) -> Path:
-    """The corpus converted once to a scenes dataset."""
+    """The corpus converted once to a scenes dataset (again when an older occsim made it)."""
     from occsim.convert import convert
+    from occsim.datasets.scenes import SCENES_SCHEMA_VERSION
 
     out = WORK / name
-    if not (out / "manifest.json").exists():
+    made = out / "manifest.json"
+    if not made.exists() or json.loads(made.read_text())["schema_version"] != SCENES_SCHEMA_VERSION:
         convert([str(p) for p in paths], out, shard_size=125, overwrite=True, progress=False)
     return out
 

@@ -20,7 +20,7 @@ from occsim.config import STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
 from occsim.datasets.output import ShardWriter, finish, prepare_output, shard_files
 from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
-from occsim.datasets.scenes import LINK_COLUMNS, SCENES_SCHEMA, iter_shard
+from occsim.datasets.scenes import LINK_COLUMNS, SCENES_SCHEMA, SCENES_SCHEMA_VERSION, iter_shard
 from occsim.errors import OccsimError
 from occsim.executor import Executor, report, run_tasks
 from occsim.observability import OccludeConfig, egos_of, make_sample
@@ -142,9 +142,7 @@ def occlude(
     scenes, out = Path(scenes), Path(out)
     if not scenes.is_dir():
         raise OccsimError(f"{scenes}: no such scenes dataset")
-    source = Manifest.read(scenes)
-    if source.kind != "scenes":
-        raise OccsimError(f"{scenes} is a {source.kind} dataset; occlude reads a scenes dataset (occsim convert)")
+    source = Manifest.require(scenes, "scenes", SCENES_SCHEMA_VERSION, "occlude")
     runner = Executor(executor, workers, scheduler)
     files = shard_files(scenes)
     inputs = [

@@ -109,7 +109,7 @@ def test_limit_shard_size_and_manifest(inputs, tmp_path):
     summary = convert([str(inputs)], tmp_path / "out", shard_size=2, limit=5, workers=1, progress=False)
     assert summary.tally.scenarios == 5
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
-    assert manifest["kind"] == "scenes" and manifest["schema_version"] == 1
+    assert manifest["kind"] == "scenes" and manifest["schema_version"] == 2
     assert [s["rows"] for s in manifest["shards"]] == [2, 2, 1]
     assert manifest["config"]["shard_size"] == 2 and manifest["config"]["limit"] == 5
     # each input's fingerprint: sha256 over its shards' sha256 of the stored record CRCs
@@ -126,6 +126,35 @@ def test_limit_shard_size_and_manifest(inputs, tmp_path):
     assert manifest["counts"]["scenarios"] == 5
     meta = pq.ParquetFile(tmp_path / "out" / manifest["shards"][0]["file"]).metadata
     assert meta.row_group(0).column(0).compression == "ZSTD"
+
+
+def test_the_documented_duckdb_and_polars_queries_read_the_real_scene(real_tfrecord, tmp_path):
+    import duckdb
+    import polars as pl
+
+    convert([str(real_tfrecord)], tmp_path / "scenes", workers=1, progress=False)
+    scenario = protos().Scenario.FromString(real_tfrecord.read_bytes()[12:-4])
+    sdc = scenario.tracks[scenario.sdc_track_index]
+    now = sdc.states[scenario.current_time_index]
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "format.md").read_text()
+    sql = docs.split("```sql")[1].split("```")[0].replace("'scenes/*.parquet'", f"'{tmp_path}/scenes/*.parquet'")
+    counts, where = [duckdb.sql(query).fetchall() for query in sql.split(";") if query.strip()]
+    pedestrians = sum(t.object_type == 2 for t in scenario.tracks)
+    assert counts == [(scenario.scenario_id, len(scenario.tracks), pedestrians, len(scenario.map_features))]
+    (scenario_id, sdc_id, x_m, y_m), = where
+    assert (scenario_id, sdc_id) == (scenario.scenario_id, sdc.id)
+    assert abs(x_m - now.center_x) <= HALF_MM and abs(y_m - now.center_y) <= HALF_MM
+    polars_code = docs.split("```python")[1].split("```")[0].replace("scenes/*.parquet", f"{tmp_path}/scenes/*.parquet")
+    lanes = eval(polars_code.split("\n\n", 1)[1], {"pl": pl}).row(0)[2]
+    assert lanes == sum(f.WhichOneof("feature_data") == "lane" for f in scenario.map_features)
+
+
+def test_a_dataset_in_another_schema_version_is_refused_with_what_to_do(inputs, tmp_path):
+    convert([str(inputs / "a.tfrecord")], tmp_path / "out", workers=1, progress=False)
+    manifest = tmp_path / "out" / "manifest.json"
+    manifest.write_text(manifest.read_text().replace('"schema_version": 2', '"schema_version": 1'))
+    with pytest.raises(OccsimError, match="schema version 1.*occsim convert"):
+        read_scenes(tmp_path / "out")
 
 
 def test_row_groups_are_small_enough_to_stream(inputs, tmp_path):

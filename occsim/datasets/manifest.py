@@ -95,3 +95,19 @@ class Manifest:
             return cls(**data)
         except (json.JSONDecodeError, TypeError) as exc:
             raise OccsimError(f"{path} is damaged: {exc}") from None
+
+    @classmethod
+    def require(cls, folder: str | os.PathLike, kind: str, schema_version: int, reader: str) -> Manifest:
+        """The manifest of a dataset that ``reader`` can read: of ``kind``, in ``schema_version``."""
+        from occsim.errors import OccsimError
+
+        manifest = cls.read(folder)
+        making = {"scenes": "occsim convert", "samples": "occsim occlude"}[kind]
+        if manifest.kind != kind:
+            raise OccsimError(f"{folder} is a {manifest.kind} dataset; {reader} reads a {kind} dataset ({making})")
+        if manifest.schema_version != schema_version:
+            raise OccsimError(
+                f"{folder} holds {kind} in schema version {manifest.schema_version}, made by occsim "
+                f"{manifest.occsim_version}; this occsim reads version {schema_version}: make it again with {making}"
+            )
+        return manifest

@@ -88,6 +88,14 @@ def finish(folder: Path, manifest: Manifest) -> Path:
     return path
 
 
+def _leaf(schema: pa.Schema, name: str) -> str:
+    """The Parquet path of a list column's values (``x.list.element``), which is what an encoding applies to."""
+    path, type_ = name, schema.field(name).type
+    while pa.types.is_list(type_):
+        path, type_ = f"{path}.list.element", type_.value_type
+    return path
+
+
 class ShardWriter:
     """Writes one Parquet shard, row group by row group, under a temporary name.
 
@@ -105,7 +113,7 @@ class ShardWriter:
             compression=STORAGE.compression,
             compression_level=STORAGE.compression_level,
             use_dictionary=["scenario_id"] if "scenario_id" in schema.names else False,
-            column_encoding={name: "DELTA_BINARY_PACKED" for name in delta_columns} or None,
+            column_encoding={_leaf(schema, name): "DELTA_BINARY_PACKED" for name in delta_columns} or None,
             write_statistics=["scenario_id"] if "scenario_id" in schema.names else False,
         )
 

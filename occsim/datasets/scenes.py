@@ -1,10 +1,12 @@
 """The scenes dataset: one Parquet row per WOMD scenario, and its reader.
 
 World positions are stored as integer millimetres (``*_mm`` columns), which
-keeps them to within 0.5 mm and lets Parquet's delta encoding and zstd shrink
-them well below the TFRecords' size. Everything else is stored as WOMD holds
-it. :data:`SCENES_SCHEMA` is the one definition of the layout: ``schemas/`` and
-``docs/format.md`` are generated from it.
+keeps them to within 0.5 mm; Parquet's delta encoding and zstd then shrink them
+well below the TFRecords' size. The per-step track states and the map points are
+stored flat, one list per scenario (track by track, feature by feature), which
+is cheaper to write and to read than a list per track or per feature. Everything
+else is stored as WOMD holds it. :data:`SCENES_SCHEMA` is the one definition of
+the layout: ``schemas/`` and ``docs/format.md`` are generated from it.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from occsim.datasets.arrow import flat, flat_numpy, list_array, nested_list_arra
 from occsim.errors import OccsimError
 from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Ragged, Scene, Signals, Tracks
 
-SCENES_SCHEMA_VERSION = 1
+SCENES_SCHEMA_VERSION = 2
 
 
 def _field(name: str, type_: pa.DataType, doc: str) -> pa.Field:
@@ -57,6 +59,7 @@ LANE_NEIGHBOR_TYPE = pa.struct(
 )
 
 _STATE_FLOATS = ("length", "width", "height", "heading", "velocity_x", "velocity_y")
+_STATES = " Track by track (item a*T + s)."
 
 SCENES_SCHEMA = pa.schema(
     [
@@ -72,16 +75,16 @@ SCENES_SCHEMA = pa.schema(
             "track_type", pa.list_(pa.int8()), "(A,) object type: 0 unset, 1 vehicle, 2 pedestrian, 3 cyclist, 4 other."
         ),
         *[
-            _field(f"{axis}_mm", _lists(pa.int32(), 2), f"(A, T) box centre {axis}, world frame, millimetres.")
+            _field(f"{axis}_mm", pa.list_(pa.int32()), f"(A*T,) box centre {axis}, world frame, millimetres.{_STATES}")
             for axis in "xyz"
         ],
-        _field("length", _lists(pa.float32(), 2), "(A, T) box length, metres."),
-        _field("width", _lists(pa.float32(), 2), "(A, T) box width, metres."),
-        _field("height", _lists(pa.float32(), 2), "(A, T) box height, metres."),
-        _field("heading", _lists(pa.float32(), 2), "(A, T) yaw, radians, world frame."),
-        _field("velocity_x", _lists(pa.float32(), 2), "(A, T) velocity x, m/s, world frame."),
-        _field("velocity_y", _lists(pa.float32(), 2), "(A, T) velocity y, m/s, world frame."),
-        _field("valid", _lists(pa.bool_(), 2), "(A, T) whether the state was observed."),
+        _field("length", pa.list_(pa.float32()), f"(A*T,) box length, metres.{_STATES}"),
+        _field("width", pa.list_(pa.float32()), f"(A*T,) box width, metres.{_STATES}"),
+        _field("height", pa.list_(pa.float32()), f"(A*T,) box height, metres.{_STATES}"),
+        _field("heading", pa.list_(pa.float32()), f"(A*T,) yaw, radians, world frame.{_STATES}"),
+        _field("velocity_x", pa.list_(pa.float32()), f"(A*T,) velocity x, m/s, world frame.{_STATES}"),
+        _field("velocity_y", pa.list_(pa.float32()), f"(A*T,) velocity y, m/s, world frame.{_STATES}"),
+        _field("valid", pa.list_(pa.bool_()), f"(A*T,) whether the state was observed.{_STATES}"),
         _field("map_id", pa.list_(pa.int64()), "(F,) WOMD map feature ids."),
         _field(
             "map_kind",
@@ -91,11 +94,13 @@ SCENES_SCHEMA = pa.schema(
         _field(
             "map_subtype", pa.list_(pa.int8()), "(F,) lane, road line or road edge type code (WOMD's); 0 otherwise."
         ),
+        _field("map_point_count", pa.list_(pa.int32()), "(F,) number of points of each feature."),
         *[
             _field(
                 f"map_{axis}_mm",
-                _lists(pa.int32(), 2),
-                f"(F, P) {axis} of each feature's polyline, polygon or stop-sign position, world frame, millimetres.",
+                pa.list_(pa.int32()),
+                f"(P,) {axis} of every feature's points (polyline, polygon or stop-sign position), feature by "
+                "feature, world frame, millimetres.",
             )
             for axis in "xyz"
         ],
@@ -132,6 +137,11 @@ SCENES_SCHEMA = pa.schema(
 
 MM_COLUMNS = [f.name for f in SCENES_SCHEMA if f.name.endswith("_mm")]
 """Columns stored with Parquet's delta encoding."""
+
+_STATE_COLUMNS = [f"{axis}_mm" for axis in "xyz"] + [*_STATE_FLOATS, "valid"]
+_POINT_COLUMNS = [f"map_{axis}_mm" for axis in "xyz"]
+_FLAT_LISTS = [f.name for f in SCENES_SCHEMA if pa.types.is_list(f.type) and not pa.types.is_nested(f.type.value_type)]
+"""Columns of one list per scene of plain values."""
 
 LINK_COLUMNS = ["lane_boundaries", "lane_neighbors"] + [f.name for f in SCENES_SCHEMA if f.name.startswith("signal_")]
 """Lane links and signal states: the columns a reader may leave out (see :class:`ScenesDataset`)."""
@@ -178,8 +188,8 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
     sig = [s.signals for s in scenes]
     num_tracks = np.array([len(t) for t in tracks])
     num_steps = np.array([len(s.timestamps) for s in scenes])
-    per_track_steps = np.repeat(num_steps, num_tracks)
     num_features = np.array([len(m) for m in maps])
+    num_points = np.array([len(m.points.values) for m in maps])
     points = np.concatenate([m.points.values for m in maps]) if scenes else np.zeros((0, 3))
     point_lengths = np.concatenate([m.points.lengths() for m in maps]) if scenes else np.zeros(0, int)
     signal_points = np.concatenate([g.stop_point for g in sig]) if scenes else np.zeros((0, 3))
@@ -189,8 +199,9 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
     def cat(arrays, dtype):
         return np.concatenate([np.asarray(a, dtype).ravel() for a in arrays]) if arrays else np.zeros(0, dtype)
 
-    def state(name, dtype, type_):
-        return nested_list_array(cat([getattr(t, name) for t in tracks], dtype), per_track_steps, num_tracks, type_)
+    def state(name, dtype, type_, transform=None):
+        values = cat([getattr(t, name) for t in tracks], dtype)
+        return list_array(values if transform is None else transform(values), num_tracks * num_steps, type_)
 
     def ragged(name, dtype, type_, source=maps):
         rows = [getattr(m, name) for m in source]
@@ -228,17 +239,16 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
         "track_type": per_scene(cat([t.type for t in tracks], np.int8), num_tracks, pa.int8()),
     }
     for axis in "xyz":
-        columns[f"{axis}_mm"] = nested_list_array(
-            _to_mm(cat([getattr(t, axis) for t in tracks], np.float64)), per_track_steps, num_tracks, pa.int32()
-        )
+        columns[f"{axis}_mm"] = state(axis, np.float64, pa.int32(), _to_mm)
     for name in _STATE_FLOATS:
         columns[name] = state(name, np.float32, pa.float32())
     columns["valid"] = state("valid", bool, pa.bool_())
     columns["map_id"] = per_scene(cat([m.id for m in maps], np.int64), num_features, pa.int64())
     columns["map_kind"] = per_scene(cat([m.kind for m in maps], np.int8), num_features, pa.int8())
     columns["map_subtype"] = per_scene(cat([m.subtype for m in maps], np.int8), num_features, pa.int8())
+    columns["map_point_count"] = per_scene(point_lengths.astype(np.int32), num_features, pa.int32())
     for i, axis in enumerate("xyz"):
-        columns[f"map_{axis}_mm"] = nested_list_array(_to_mm(points[:, i]), point_lengths, num_features, pa.int32())
+        columns[f"map_{axis}_mm"] = per_scene(_to_mm(points[:, i]), num_points, pa.int32())
     columns["lane_speed_limit_mph"] = per_scene(
         cat([m.speed_limit_mph for m in maps], np.float64), num_features, pa.float64()
     )
@@ -290,116 +300,115 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
     return pa.Table.from_pydict(columns, schema=SCENES_SCHEMA)
 
 
-def _split(values: np.ndarray, lengths: np.ndarray) -> list[np.ndarray]:
-    return np.split(values, np.cumsum(lengths)[:-1]) if len(lengths) else []
+def _lists(column: pa.Array | pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
+    """``(values, offsets)`` of a list column: its items as numpy, and where each row's begin, (rows + 1,)."""
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    offsets = np.asarray(column.offsets, np.int64)
+    values = numpy_of(column.values.slice(offsets[0], offsets[-1] - offsets[0]))
+    return values, offsets - offsets[0]
 
 
 def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
-    """The scenes of a table in :data:`SCENES_SCHEMA`, decoded column by column."""
+    """The scenes of a table in :data:`SCENES_SCHEMA`, decoded column by column.
+
+    Raises:
+        OccsimError: a row whose columns disagree on its number of tracks, steps or points.
+    """
     rows = table.num_rows
     col = {name: table.column(name) for name in table.schema.names}
     for name in LINK_COLUMNS:
         if name not in col:  # left out by the reader: no links, no signal steps
             col[name] = pa.array([[]] * rows, SCENES_SCHEMA.field(name).type)
     ids = col["scenario_id"].to_pylist()
-    timestamps, (num_steps,) = flat_numpy(col["timestamps"])
-    num_tracks = flat_numpy(col["track_id"])[1][0]
+    lists = {name: _lists(col[name]) for name in _FLAT_LISTS if name in col}
+    step_of, track_of = lists["timestamps"][1], lists["track_id"][1]
+    feature_of, point_of = lists["map_id"][1], lists["map_x_mm"][1]
+    point_counts = lists["map_point_count"][0].astype(np.int64)
+    point_sums = np.concatenate([[0], np.cumsum(point_counts)])
+    expected = {
+        "state": np.diff(step_of) * np.diff(track_of),
+        "feature": np.diff(feature_of),
+        "point": point_sums[feature_of[1:]] - point_sums[feature_of[:-1]],
+    }
+    for unit, names in (("state", _STATE_COLUMNS), ("feature", ["map_point_count"]), ("point", _POINT_COLUMNS)):
+        for name in names:
+            if name in lists and not np.array_equal(np.diff(lists[name][1]), expected[unit]):
+                bad = int(np.flatnonzero(np.diff(lists[name][1]) != expected[unit])[0])
+                raise OccsimError(f"scenario {ids[bad]}: column {name} does not hold one item per {unit}")
 
-    def per_scene(name):
-        values, (lengths,) = flat_numpy(col[name])
-        return _split(values, lengths)
+    def per_row(name, r):
+        values, offsets = lists[name]
+        return values[offsets[r] : offsets[r + 1]]
 
-    def nested(name, transform=None):
-        values, (outer, inner) = flat_numpy(col[name], 2)
-        if transform is not None:
-            values = transform(values)
-        return values, outer, inner
-
-    track_arrays = {}
-    for name, key in [("x", "x_mm"), ("y", "y_mm"), ("z", "z_mm")]:
-        track_arrays[name] = nested(key, _from_mm)[0]
+    track_values = {name: lists[f"{name}_mm"][0] for name in "xyz"}
+    for name in track_values:
+        track_values[name] = _from_mm(track_values[name])
     for name in (*_STATE_FLOATS, "valid"):
-        track_arrays[name] = nested(name)[0]
-    track_ids, track_types = per_scene("track_id"), per_scene("track_type")
-    map_ids, map_kinds, map_subtypes = per_scene("map_id"), per_scene("map_kind"), per_scene("map_subtype")
-    speed, interp = per_scene("lane_speed_limit_mph"), per_scene("lane_interpolating")
-    px, features_per_scene, point_lengths = nested("map_x_mm", _from_mm)
-    py, pz = nested("map_y_mm", _from_mm)[0], nested("map_z_mm", _from_mm)[0]
-    points_all = np.stack([px, py, pz], axis=1)
-    ragged_cols = {name: nested(name) for name in ("lane_entry_lanes", "lane_exit_lanes", "stop_sign_lanes")}
-    sig_lane, sig_steps, sig_lengths = nested("signal_lane")
-    sig_state = nested("signal_state")[0]
-    sig_points = np.stack([nested(f"signal_stop_{a}_mm", _from_mm)[0] for a in "xyz"], axis=1)
+        track_values[name] = lists[name][0]
+    state_offsets = np.concatenate([[0], np.cumsum(expected["state"])])
+    points_all = np.stack([_from_mm(lists[f"map_{a}_mm"][0]) for a in "xyz"], axis=1)
+    ragged_cols = {}
+    for name in ("lane_entry_lanes", "lane_exit_lanes", "stop_sign_lanes"):
+        values, (outer, inner) = flat_numpy(col[name], 2)
+        ragged_cols[name] = (values.astype(np.int64), np.cumsum([0, *outer]), np.cumsum([0, *inner]))
+    sig_lane, (sig_steps, sig_lengths) = flat_numpy(col["signal_lane"], 2)
+    sig_lane = sig_lane.astype(np.int64)
+    sig_state = flat_numpy(col["signal_state"], 2)[0]
+    sig_points = np.stack([_from_mm(flat_numpy(col[f"signal_stop_{a}_mm"], 2)[0]) for a in "xyz"], axis=1)
+    sig_step_offsets = np.cumsum([0, *sig_steps])
+    sig_offsets = np.cumsum([0, *sig_lengths])
     boundaries = _StructRows(col["lane_boundaries"])
     neighbors = _StructRows(col["lane_neighbors"])
+    current = col["current_time_index"].to_numpy()
+    sdc = col["sdc_index"].to_numpy()
+
+    def ragged(values, offsets, first, last):
+        return Ragged(values[offsets[first] : offsets[last]], offsets[first : last + 1] - offsets[first])
 
     scenes = []
-    offs = {"track": 0, "step": 0, "feature": 0, "point": 0, "sig_step": 0, "sig": 0}
-    cursor = {name: 0 for name in ragged_cols}
-    cursor_rows = {name: 0 for name in ragged_cols}
-    step_offsets = np.concatenate([[0], np.cumsum(num_steps)])
-    predict_index, predict_difficulty = per_scene("predict_index"), per_scene("predict_difficulty")
-    interest = per_scene("objects_of_interest")
     for r in range(rows):
-        a, steps = int(num_tracks[r]), int(num_steps[r])
-        n_states = a * steps
-        s0 = offs["step"]
+        shape = (int(track_of[r + 1] - track_of[r]), int(step_of[r + 1] - step_of[r]))
+        states = slice(state_offsets[r], state_offsets[r + 1])
         tracks = Tracks(
-            id=track_ids[r].astype(np.int64),
-            type=track_types[r].astype(np.int8),
-            **{name: values[s0 : s0 + n_states].reshape(a, steps) for name, values in track_arrays.items()},
+            id=per_row("track_id", r).astype(np.int64),
+            type=per_row("track_type", r).astype(np.int8),
+            **{name: values[states].reshape(shape) for name, values in track_values.items()},
         )
-        offs["track"] += a
-        offs["step"] += n_states
-        f = int(features_per_scene[r])
-        f0 = offs["feature"]
-        lengths = point_lengths[f0 : f0 + f]
-        p0 = offs["point"]
-        npts = int(lengths.sum())
         raggeds = {}
         for name, (values, outer, inner) in ragged_cols.items():
-            count = int(outer[r])
-            row_lengths = inner[cursor_rows[name] : cursor_rows[name] + count]
-            total = int(row_lengths.sum())
-            raggeds[name] = Ragged.from_lengths(
-                values[cursor[name] : cursor[name] + total].astype(np.int64), row_lengths.astype(np.int64)
-            )
-            cursor[name] += total
-            cursor_rows[name] += count
+            raggeds[name] = ragged(values, inner, outer[r], outer[r + 1])
         map_features = MapFeatures(
-            id=map_ids[r].astype(np.int64),
-            kind=map_kinds[r].astype(np.int8),
-            subtype=map_subtypes[r].astype(np.int8),
-            points=Ragged.from_lengths(points_all[p0 : p0 + npts], lengths.astype(np.int64)),
-            speed_limit_mph=speed[r].astype(np.float64),
-            interpolating=interp[r].astype(bool),
+            id=per_row("map_id", r).astype(np.int64),
+            kind=per_row("map_kind", r).astype(np.int8),
+            subtype=per_row("map_subtype", r).astype(np.int8),
+            points=Ragged.from_lengths(
+                points_all[point_of[r] : point_of[r + 1]], point_counts[feature_of[r] : feature_of[r + 1]]
+            ),
+            speed_limit_mph=per_row("lane_speed_limit_mph", r).astype(np.float64),
+            interpolating=per_row("lane_interpolating", r).astype(bool),
             entry_lanes=raggeds["lane_entry_lanes"],
             exit_lanes=raggeds["lane_exit_lanes"],
             stop_sign_lanes=raggeds["stop_sign_lanes"],
             boundaries=LaneLinks(**boundaries.row(r)),
             neighbors=LaneNeighbors(**neighbors.row(r)),
         )
-        offs["feature"] += f
-        offs["point"] += npts
-        g_steps = int(sig_steps[r])
-        g_lengths = sig_lengths[offs["sig_step"] : offs["sig_step"] + g_steps]
-        g0, g_total = offs["sig"], int(g_lengths.sum())
+        g0, g1 = sig_step_offsets[r], sig_step_offsets[r + 1]
+        signal_items = slice(sig_offsets[g0], sig_offsets[g1])
         signals = Signals(
-            lane=Ragged.from_lengths(sig_lane[g0 : g0 + g_total].astype(np.int64), g_lengths.astype(np.int64)),
-            state=sig_state[g0 : g0 + g_total].astype(np.int8),
-            stop_point=sig_points[g0 : g0 + g_total],
+            lane=ragged(sig_lane, sig_offsets, g0, g1),
+            state=sig_state[signal_items].astype(np.int8),
+            stop_point=sig_points[signal_items],
         )
-        offs["sig_step"] += g_steps
-        offs["sig"] += g_total
         scenes.append(
             Scene(
                 scenario_id=ids[r],
-                timestamps=timestamps[step_offsets[r] : step_offsets[r + 1]],
-                current_time_index=int(col["current_time_index"][r].as_py()),
-                sdc_index=int(col["sdc_index"][r].as_py()),
-                predict_index=predict_index[r].astype(np.int32),
-                predict_difficulty=predict_difficulty[r].astype(np.int8),
-                objects_of_interest=interest[r].astype(np.int64),
+                timestamps=per_row("timestamps", r),
+                current_time_index=int(current[r]),
+                sdc_index=int(sdc[r]),
+                predict_index=per_row("predict_index", r).astype(np.int32),
+                predict_difficulty=per_row("predict_difficulty", r).astype(np.int8),
+                objects_of_interest=per_row("objects_of_interest", r).astype(np.int64),
                 tracks=tracks,
                 map=map_features,
                 signals=signals,
@@ -454,9 +463,11 @@ class ScenesDataset:
     """
 
     def __init__(self, path: str | Path, links: bool = True):
+        from occsim.datasets.manifest import Manifest
         from occsim.datasets.output import shard_files
 
         self.path = Path(path)
+        Manifest.require(self.path, "scenes", SCENES_SCHEMA_VERSION, "read_scenes")
         self.files = shard_files(self.path)
         self.columns = None if links else [n for n in SCENES_SCHEMA.names if n not in LINK_COLUMNS]
         self._index: dict[str, tuple[int, int, int]] | None = None

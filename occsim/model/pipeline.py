@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from occsim.datasets.manifest import MANIFEST, Manifest
-from occsim.datasets.samples import read_samples
+from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION, read_samples
 from occsim.errors import OccsimError
 from occsim.model import backend, metrics
 from occsim.model.prior import OccupancyPrior
@@ -31,9 +31,7 @@ SAMPLES_MANIFEST = "samples-manifest.json"
 
 
 def _samples(path: str | Path):
-    manifest = Manifest.read(path)
-    if manifest.kind != "samples":
-        raise OccsimError(f"{path} is a {manifest.kind} dataset; train and eval read samples (occsim occlude)")
+    Manifest.require(path, "samples", SAMPLES_SCHEMA_VERSION, "train and eval")
     return read_samples(path)
 
 
