@@ -21,7 +21,7 @@ from occsim.config import ANCHORS, GEOMETRY, TIMING
 from occsim.errors import OccsimError
 from occsim.geometry import hidden_mask, in_shadow, parse_visibility, shadow_polygons
 from occsim.geometry.frames import rotate, to_ego
-from occsim.geometry.polylines import thin
+from occsim.geometry.polylines import polylines_in_range
 from occsim.sample import Sample
 from occsim.scene import Ragged, Scene
 
@@ -131,26 +131,8 @@ def map_in_range(scene: Scene, pose: np.ndarray, range_m: float, spacing: float)
         float32 in the ego frame; and (M,) codes and WOMD ids of the features.
     """
     m = scene.map
-    world = m.points.values[:, :2]
-    # a square around the ego first: the rotation and the circle then touch only what is near
-    box = np.flatnonzero((np.abs(world[:, 0] - pose[0]) <= range_m) & (np.abs(world[:, 1] - pose[1]) <= range_m))
-    near = to_ego(world[box], pose)
-    inside = (near**2).sum(axis=1) <= range_m**2
-    idx = box[inside]
-    xy = near[inside]
-    feature = np.searchsorted(m.points.offsets, idx, side="right") - 1
-    starts = np.ones(len(idx), bool)
-    starts[1:] = (feature[1:] != feature[:-1]) | (np.diff(idx) != 1)
-    piece = np.cumsum(starts) - 1
-    lengths = np.bincount(piece, minlength=int(starts.sum()))
-    keep = thin(xy, lengths, spacing)
-    owner = feature[starts]
-    return (
-        Ragged.from_lengths(xy[keep].astype(np.float32), np.bincount(piece[keep], minlength=len(lengths))),
-        m.kind[owner],
-        m.subtype[owner],
-        m.id[owner],
-    )
+    points, starts, feature = polylines_in_range(m.points.values, m.points.offsets, pose, range_m, spacing)
+    return Ragged(points, starts), m.kind[feature], m.subtype[feature], m.id[feature]
 
 
 def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample | str:

@@ -1,69 +1,98 @@
-"""Map thinning: the points of every polyline that a sample keeps.
+"""The map polylines a sample keeps: the map within range, in the ego frame, thinned.
 
-A polyline keeps its first and last points and every point at least
-``spacing`` metres from the last point kept before it (DESIGN.md, "Map").
-The rule is greedy along each polyline, so it is computed for all polylines
-at once by pointer doubling: each point's successor is the first point far
-enough from it, and the kept points are those reachable from the polyline's
-first point through successors.
+Each run of consecutive points of a feature within range of the ego is one
+polyline. A polyline keeps its first and last points and every point at least
+``spacing`` metres from the last point kept before it (DESIGN.md, "Map"). The
+rule is greedy along each polyline, so one compiled pass over the map's points
+crops, moves to the ego frame, splits and thins them all.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-from occsim.config import GEOMETRY
-
-
-def _successors(xy: np.ndarray, last: np.ndarray, spacing: float) -> np.ndarray:
-    """(P,) index of the first later point of the same polyline at least ``spacing`` away (or its last point)."""
-    n = len(xy)
-    x, y = xy[:, 0], xy[:, 1]
-    nxt = np.arange(n)
-    todo = np.flatnonzero(nxt < last)
-    limit = spacing * spacing
-    step = 1
-    # points lie well under ``spacing`` apart, so a few steps ahead settle almost every point
-    while len(todo):
-        ahead = todo + step
-        end = ahead >= last[todo]
-        far = (x[ahead] - x[todo]) ** 2 + (y[ahead] - y[todo]) ** 2 >= limit
-        settled = far | end
-        nxt[todo[settled]] = ahead[settled]
-        todo = todo[~settled]
-        step += 1
-    return nxt
+from numba import njit
 
 
-def thin(points: np.ndarray, lengths: np.ndarray, spacing: float = GEOMETRY.map_spacing_m) -> np.ndarray:
-    """(P,) bool: which points of the concatenated polylines are kept.
+@njit(cache=True)
+def _in_range(world, offsets, x0, y0, c, s, range_m, range2, spacing2):
+    """The kept points, their polylines' offsets and features; arguments as :func:`polylines_in_range`'s.
+
+    The ego frame's arithmetic is :func:`occsim.geometry.frames.to_ego`'s, in its order, so that
+    the points and the range test agree with it to the bit.
+    """
+    n = len(world)
+    kept = np.empty((n, 2), np.float32)
+    starts = np.zeros(n + 1, np.int64)
+    feature = np.empty(n, np.int64)
+    k = 0
+    runs = 0
+    f = 0
+    previous = -2  # the last point within range
+    kx = ky = 0.0  # the last point kept
+    lx = ly = 0.0  # the last point of the run, while it is not kept
+    pending = False
+    for i in range(n):
+        while offsets[f + 1] <= i:
+            f += 1
+        dx = world[i, 0] - x0
+        dy = world[i, 1] - y0
+        if not (abs(dx) <= range_m and abs(dy) <= range_m):
+            continue
+        x = c * dx + s * dy
+        y = -s * dx + c * dy
+        if not (x * x + y * y <= range2):
+            continue
+        if previous == i - 1 and feature[runs - 1] == f:
+            ex, ey = x - kx, y - ky
+            pending = not (ex * ex + ey * ey >= spacing2)
+            if pending:
+                lx, ly = x, y
+        else:
+            if pending:
+                kept[k, 0], kept[k, 1] = lx, ly
+                k += 1
+                starts[runs] = k
+                pending = False
+            feature[runs] = f
+            runs += 1
+        if not pending:
+            kept[k, 0], kept[k, 1] = x, y
+            k += 1
+            starts[runs] = k
+            kx, ky = x, y
+        previous = i
+    if pending:
+        kept[k, 0], kept[k, 1] = lx, ly
+        k += 1
+        starts[runs] = k
+    return kept[:k].copy(), starts[: runs + 1].copy(), feature[:runs].copy()
+
+
+def polylines_in_range(
+    points: np.ndarray, offsets: np.ndarray, pose: np.ndarray, range_m: float, spacing: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The thinned runs of the features' points within ``range_m`` of ``pose``, in its frame.
 
     Args:
-        points: (P, 2 or 3) the points of all polylines, concatenated, metres.
-        lengths: (F,) number of points of each polyline.
+        points: (P, 2 or 3) float64 world positions of every feature's points, concatenated, metres.
+        offsets: (F + 1,) int64; feature f's points are ``points[offsets[f]:offsets[f + 1]]``.
+        pose: (3,) the ego's x, y (m) and heading (rad), world frame.
+        range_m: radius around the ego, metres; points at exactly that distance are in range.
         spacing: minimum distance from the last kept point, metres.
+
+    Returns:
+        ``(kept, starts, feature)``: (K, 2) float32 kept points in the ego frame; (R + 1,) int64
+        offsets of the R polylines into them; (R,) int64 feature of each polyline.
     """
-    n = len(points)
-    keep = np.zeros(n, bool)
-    if n == 0:
-        return keep
-    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-    nonempty = lengths > 0
-    first, last_of = offsets[:-1][nonempty], offsets[1:][nonempty] - 1
-    last = np.repeat(last_of, lengths[nonempty])
-    jump = _successors(points[:, :2].astype(np.float64), last, spacing)
-    reached = np.zeros(n, bool)
-    reached[first] = True
-    members = first
-    # round k marks the points 2**k to 2**(k+1) - 1 successor steps from a first point
-    while True:
-        step = jump[members]
-        new = np.unique(step[~reached[step]])
-        if not len(new):
-            break
-        reached[new] = True
-        members = np.concatenate([members, new])
-        jump = jump[jump]
-    keep |= reached
-    keep[last_of] = True
-    return keep
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return _in_range(
+        points,
+        np.asarray(offsets, np.int64),
+        float(pose[0]),
+        float(pose[1]),
+        float(c),
+        float(s),
+        float(range_m),
+        float(range_m**2),
+        float(spacing * spacing),
+    )
