@@ -78,6 +78,8 @@ FEATURE_KINDS = {
 _KIND_OF = np.zeros(16, np.int64)
 for _number, _kind in FEATURE_KINDS.items():
     _KIND_OF[_number] = _kind
+_POINTS_OF = np.array([-1, LANE_POLYLINE, LINE_POLYLINE, LINE_POLYLINE, STOP_POSITION, POLYGON, POLYGON, POLYGON])
+"""Each kind's field of MapPoints (its polyline, polygon or position), by kind code."""
 
 
 @njit(cache=True, inline="always")
@@ -169,9 +171,15 @@ def _wrong(sc, wire, want, pos):
     return False
 
 
-@njit(cache=True, inline="always")
+_X_KEY, _Y_KEY, _Z_KEY = ((POINT_X + i) << 3 | FIXED64 for i in range(3))
+_POINT_BYTES = 27
+"""A MapPoint with all three coordinates in field order, as WOMD's writers put them: three one-byte keys,
+each with its double."""
+
+
+@njit(cache=True)
 def _point(data, a, b, sc, out, row):
-    """A MapPoint into ``out[row]`` (x, y, z)."""
+    """A MapPoint into ``out[row]`` (x, y, z), however its fields are laid out."""
     out[row, 0] = 0.0
     out[row, 1] = 0.0
     out[row, 2] = 0.0
@@ -233,41 +241,14 @@ def _repeated_ints(data, wire, c, d, pos, sc, fill, cnt, slot, values, owners, o
     return True
 
 
-@njit(cache=True, inline="always")
-def _state(data, a, b, sc, row, xyz, f32, valid):
-    """An ObjectState: center x, y, z (2-4), sizes, heading and velocity (5-10), valid (11)."""
-    for i in range(3):
-        xyz[row, i] = 0.0
-    for i in range(6):
-        f32[row, i] = 0.0
-    valid[row] = 0
-    bad = False
-    pos = a
-    while pos < b:
-        number, wire, c, d, pos = _field(data, pos, b)
-        if number < 0:
-            return _fail(sc, wire, pos)
-        if STATE_CENTER_X <= number < STATE_CENTER_X + 3:
-            if wire == FIXED64:
-                xyz[row, number - STATE_CENTER_X] = _f64(data, c)
-            else:
-                bad = True
-        elif STATE_LENGTH <= number <= STATE_HEADING_LAST:
-            if wire == FIXED32:
-                f32[row, number - STATE_LENGTH] = _f32(data, c)
-            else:
-                bad = True
-        elif number == STATE_VALID:
-            if wire == VARINT:
-                valid[row] = 1 if c != 0 else 0
-            else:
-                bad = True
-    return not bad or _fail(sc, E_WIRE_TYPE, a)
-
-
 @njit(cache=True)
 def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
-    """A Track: id (1), object type (2), and its states (3)."""
+    """A Track: id (1), object type (2), and its states (3).
+
+    An ObjectState holds center x, y, z (2-4), sizes, heading and velocity (5-10)
+    and valid (11). Its fields are read here, not in a call: a call that takes
+    arrays costs more than the state's ten fields.
+    """
     row = cnt[N_TRACK]
     if fill and row < len(tracks):
         tracks[row, 0] = 0
@@ -279,13 +260,32 @@ def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
         if number < 0:
             return _fail(sc, wire, pos)
         if number == TRACK_STATES:
-            if wire == LEN:
-                if fill and cnt[N_STATE] < len(valid):
-                    ok &= _state(data, c, d, sc, cnt[N_STATE], xyz, f32, valid)
-                    owner[cnt[N_STATE]] = row
-                cnt[N_STATE] += 1
-            else:
+            at = cnt[N_STATE]
+            cnt[N_STATE] = at + 1
+            if wire != LEN:
                 ok = False
+                continue
+            if not fill or at >= len(valid):
+                continue
+            for i in range(3):
+                xyz[at, i] = 0.0
+            for i in range(6):
+                f32[at, i] = 0.0
+            valid[at] = 0
+            owner[at] = row
+            p = c
+            while p < d:
+                k, w, e, f, p = _field(data, p, d)
+                if k < 0:
+                    return _fail(sc, w, p)
+                if STATE_CENTER_X <= k < STATE_CENTER_X + 3 and w == FIXED64:
+                    xyz[at, k - STATE_CENTER_X] = _f64(data, e)
+                elif STATE_LENGTH <= k <= STATE_HEADING_LAST and w == FIXED32:
+                    f32[at, k - STATE_LENGTH] = _f32(data, e)
+                elif k == STATE_VALID and w == VARINT:
+                    valid[at] = 1 if e != 0 else 0
+                elif STATE_CENTER_X <= k <= STATE_VALID:
+                    ok = False
         elif number == TRACK_ID or number == TRACK_TYPE:
             if wire == VARINT:
                 if fill and row < len(tracks):
@@ -294,17 +294,6 @@ def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
                 ok = False
     cnt[N_TRACK] += 1
     return ok or _fail(sc, E_WIRE_TYPE, a)
-
-
-@njit(cache=True, inline="always")
-def _points(data, c, d, pos, wire, sc, fill, cnt, points, point_owner, feature):
-    """One MapPoint record of a polyline or polygon: counted, and read where there is room."""
-    ok = wire == LEN
-    if ok and fill and cnt[N_POINT] < len(point_owner):
-        ok = _point(data, c, d, sc, points, cnt[N_POINT])
-        point_owner[cnt[N_POINT]] = feature
-    cnt[N_POINT] += 1
-    return ok
 
 
 @njit(cache=True)
@@ -392,15 +381,30 @@ def _feature(
             continue
         if fill and row < len(feat_f):
             feat_i[row, 1] = kind
+        points_field = _POINTS_OF[kind]
         inner = c
         while inner < d:
             k, w, e, f, inner = _field(data, inner, d)
             if k < 0:
                 return _fail(sc, w, inner)
+            if k == points_field:
+                # The hot loop: tens of thousands of points. It is written out here, not called,
+                # because each call that takes arrays costs more than reading the point.
+                at = cnt[N_POINT]
+                if w != LEN:
+                    ok = False
+                elif fill and at < len(point_owner):
+                    if f - e == _POINT_BYTES and data[e] == _X_KEY and data[e + 9] == _Y_KEY and data[e + 18] == _Z_KEY:
+                        points[at, 0] = _f64(data, e + 1)
+                        points[at, 1] = _f64(data, e + 10)
+                        points[at, 2] = _f64(data, e + 19)
+                    else:
+                        ok &= _point(data, e, f, sc, points, at)
+                    point_owner[at] = row
+                cnt[N_POINT] = at + 1
+                continue
             if kind == 1:  # LaneCenter
-                if k == LANE_POLYLINE:
-                    ok &= _points(data, e, f, inner, w, sc, fill, cnt, points, point_owner, row)
-                elif k == LANE_SPEED:
+                if k == LANE_SPEED:
                     if w == FIXED64:
                         if fill and row < len(feat_f):
                             feat_f[row] = _f64(data, e)
@@ -445,9 +449,7 @@ def _feature(
                     else:
                         ok = False
             elif kind == 2 or kind == 3:  # RoadLine, RoadEdge
-                if k == LINE_POLYLINE:
-                    ok &= _points(data, e, f, inner, w, sc, fill, cnt, points, point_owner, row)
-                elif k == LINE_TYPE:
+                if k == LINE_TYPE:
                     if w == VARINT:
                         if fill and row < len(feat_f):
                             feat_i[row, 2] = e
@@ -456,10 +458,6 @@ def _feature(
             elif kind == 4:  # StopSign
                 if k == STOP_LANE:
                     ok &= _repeated_ints(data, w, e, f, inner, sc, fill, cnt, N_STOP_LANE, lists[2], list_owner[2], row)
-                elif k == STOP_POSITION:
-                    ok &= _points(data, e, f, inner, w, sc, fill, cnt, points, point_owner, row)
-            elif k == POLYGON:  # Crosswalk, SpeedBump, Driveway
-                ok &= _points(data, e, f, inner, w, sc, fill, cnt, points, point_owner, row)
     cnt[N_FEATURE] += 1
     return ok or _fail(sc, E_WIRE_TYPE, a)
 
