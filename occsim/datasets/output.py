@@ -99,11 +99,14 @@ def _leaf(schema: pa.Schema, name: str) -> str:
 class ShardWriter:
     """Writes one Parquet shard, row group by row group, under a temporary name.
 
+    ``split_columns`` are stored with Parquet's byte-stream-split encoding, which
+    puts each byte of the values together and so lets zstd shrink positions well.
+
     ``close()`` renames it into place; a writer dropped without ``close()``
     (an error, a killed process) leaves only the temporary file behind.
     """
 
-    def __init__(self, path: Path, schema: pa.Schema, delta_columns: list[str] = ()):
+    def __init__(self, path: Path, schema: pa.Schema, split_columns: list[str] = ()):
         self.path = path
         self.tmp = path.with_name(f".{path.name}.tmp")
         self.rows = 0
@@ -113,7 +116,7 @@ class ShardWriter:
             compression=STORAGE.compression,
             compression_level=STORAGE.compression_level,
             use_dictionary=["scenario_id"] if "scenario_id" in schema.names else False,
-            column_encoding={_leaf(schema, name): "DELTA_BINARY_PACKED" for name in delta_columns} or None,
+            column_encoding={_leaf(schema, name): "BYTE_STREAM_SPLIT" for name in split_columns} or None,
             write_statistics=["scenario_id"] if "scenario_id" in schema.names else False,
         )
 

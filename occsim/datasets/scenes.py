@@ -1,11 +1,11 @@
 """The scenes dataset: one Parquet row per WOMD scenario, and its reader.
 
 World positions are stored as integer millimetres (``*_mm`` columns), which
-keeps them to within 0.5 mm; Parquet's delta encoding and zstd then shrink them
-well below the TFRecords' size. The per-step track states and the map points are
-stored flat, one list per scenario (track by track, feature by feature), which
-is cheaper to write and to read than a list per track or per feature. Everything
-else is stored as WOMD holds it. :data:`SCENES_SCHEMA` is the one definition of
+keeps them to within 0.5 mm; Parquet's byte-stream-split encoding and zstd then
+shrink them well below the TFRecords' size. The per-step track states and the
+map points are stored flat, one list per scenario (track by track, feature by
+feature), which is cheaper to write and to read than a list per track or per
+feature. Everything else is stored as WOMD holds it. :data:`SCENES_SCHEMA` is the one definition of
 the layout: ``schemas/`` and ``docs/format.md`` are generated from it.
 """
 
@@ -136,7 +136,7 @@ SCENES_SCHEMA = pa.schema(
 )
 
 MM_COLUMNS = [f.name for f in SCENES_SCHEMA if f.name.endswith("_mm")]
-"""Columns stored with Parquet's delta encoding."""
+"""Columns stored with Parquet's byte-stream-split encoding."""
 
 _STATE_COLUMNS = [f"{axis}_mm" for axis in "xyz"] + [*_STATE_FLOATS, "valid"]
 _POINT_COLUMNS = [f"map_{axis}_mm" for axis in "xyz"]
