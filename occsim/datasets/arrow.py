@@ -30,7 +30,7 @@ def nested_list_array(values: np.ndarray, inner: np.ndarray, outer: np.ndarray, 
 def flat(array: pa.Array) -> tuple[np.ndarray, np.ndarray]:
     """``(values, lengths)`` of a list array: its items and how many each row holds."""
     if isinstance(array, pa.ChunkedArray):
-        array = array.combine_chunks()
+        array = array.chunk(0) if array.num_chunks == 1 else array.combine_chunks()
     offsets = np.asarray(array.offsets)
     return array.values.slice(offsets[0], offsets[-1] - offsets[0]), np.diff(offsets)
 

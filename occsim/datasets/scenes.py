@@ -178,7 +178,9 @@ def _to_mm(values: np.ndarray) -> np.ndarray:
 
 
 def _from_mm(values: np.ndarray) -> np.ndarray:
-    return values.astype(np.float64) / STORAGE.position_scale
+    metres = values.astype(np.float64)
+    metres /= STORAGE.position_scale
+    return metres
 
 
 def scenes_to_table(scenes: list[Scene]) -> pa.Table:
@@ -303,7 +305,7 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
 def _lists(column: pa.Array | pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
     """``(values, offsets)`` of a list column: its items as numpy, and where each row's begin, (rows + 1,)."""
     if isinstance(column, pa.ChunkedArray):
-        column = column.combine_chunks()
+        column = column.chunk(0) if column.num_chunks == 1 else column.combine_chunks()
     offsets = np.asarray(column.offsets, np.int64)
     values = numpy_of(column.values.slice(offsets[0], offsets[-1] - offsets[0]))
     return values, offsets - offsets[0]
@@ -347,11 +349,11 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
     for name in (*_STATE_FLOATS, "valid"):
         track_values[name] = lists[name][0]
     state_offsets = np.concatenate([[0], np.cumsum(expected["state"])])
-    points_all = np.stack([_from_mm(lists[f"map_{a}_mm"][0]) for a in "xyz"], axis=1)
+    points_all = _from_mm(np.stack([lists[f"map_{a}_mm"][0] for a in "xyz"], axis=1))
     ragged_cols = {}
     for name in ("lane_entry_lanes", "lane_exit_lanes", "stop_sign_lanes"):
         values, (outer, inner) = flat_numpy(col[name], 2)
-        ragged_cols[name] = (values.astype(np.int64), np.cumsum([0, *outer]), np.cumsum([0, *inner]))
+        ragged_cols[name] = (values.astype(np.int64, copy=False), np.cumsum([0, *outer]), np.cumsum([0, *inner]))
     sig_lane, (sig_steps, sig_lengths) = flat_numpy(col["signal_lane"], 2)
     sig_lane = sig_lane.astype(np.int64)
     sig_state = flat_numpy(col["signal_state"], 2)[0]
