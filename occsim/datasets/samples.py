@@ -78,6 +78,15 @@ def _cat(arrays, dtype) -> np.ndarray:
     return np.concatenate([np.asarray(a, dtype).ravel() for a in arrays]) if arrays else np.zeros(0, dtype)
 
 
+def _wkb(geometries) -> np.ndarray:
+    """WKB of each geometry, and empty bytes for an empty one."""
+    geometries = np.asarray(geometries, dtype=object)
+    out = np.full(len(geometries), b"", dtype=object)
+    present = ~shapely.is_empty(geometries) if len(geometries) else np.zeros(0, bool)
+    out[present] = shapely.to_wkb(geometries[present])
+    return out
+
+
 def samples_to_table(samples: list[Sample]) -> pa.Table:
     """One row per sample, in :data:`SAMPLES_SCHEMA`."""
     n_agents = np.array([len(s.agent_ids) for s in samples])
@@ -86,7 +95,6 @@ def samples_to_table(samples: list[Sample]) -> pa.Table:
     )
     n_anchors = np.array([len(s.anchors) for s in samples])
     n_maps = np.array([len(s.map_points) for s in samples])
-    wkb = lambda g: shapely.to_wkb(g) if not g.is_empty else b""  # noqa: E731
     cols = {
         "scenario_id": pa.array([s.scenario_id for s in samples], pa.string()),
         "ego_id": pa.array([s.ego_id for s in samples], pa.int64()),
@@ -116,9 +124,12 @@ def samples_to_table(samples: list[Sample]) -> pa.Table:
     cols["occluders"] = list_array(
         _cat([s.occluders for s in samples], np.int32), np.array([len(s.occluders) for s in samples]), pa.int32()
     )
-    cols["shadows_wkb"] = pa.array([[wkb(g) for g in s.shadows] for s in samples], pa.list_(pa.binary()))
-    cols["occlusion_wkb"] = pa.array([wkb(s.occlusion) for s in samples], pa.binary())
-    cols["interest_wkb"] = pa.array([wkb(s.interest) for s in samples], pa.binary())
+    shadows = [s.shadows for s in samples]
+    cols["shadows_wkb"] = list_array(
+        _wkb(np.concatenate(shadows) if samples else []), np.array([len(g) for g in shadows]), pa.binary()
+    )
+    cols["occlusion_wkb"] = pa.array(_wkb([s.occlusion for s in samples]), pa.binary())
+    cols["interest_wkb"] = pa.array(_wkb([s.interest for s in samples]), pa.binary())
     cols["interest_occluder"] = pa.array([s.interest_occluder for s in samples], pa.int32())
     cols["anchor_x"] = list_array(_cat([s.anchors[:, 0] for s in samples], np.float32), n_anchors, pa.float32())
     cols["anchor_y"] = list_array(_cat([s.anchors[:, 1] for s in samples], np.float32), n_anchors, pa.float32())
