@@ -30,6 +30,11 @@ _MIN_ACCEPTANCE = 1e-6
 # Uniform draws tried for a new seed before a Poisson-disk sample counts as full:
 # a gap of under about 0.5 % of the region's area may stay empty.
 _RESEED_CANDIDATES = 1024
+# Grid points nearer than this, times the region's largest coordinate (at least 1 m),
+# to where a ring edge crosses their row are left to an exact test: the scanline's
+# own rounding is some 1e-15 of the coordinates.
+_SCAN_TOLERANCE = 1e-9
+_SCANNED_TYPES = (shapely.GeometryType.POLYGON, shapely.GeometryType.MULTIPOLYGON)
 
 
 def _empty_points() -> np.ndarray:
@@ -83,11 +88,85 @@ def grid_anchors(
             f"a {spacing} m grid over the region's {max_x - min_x:.0f} x {max_y - min_y:.0f} m bounds has "
             f"{columns.size * rows.size} points; use a larger spacing or a smaller region"
         )
-    x, y = np.meshgrid(columns, rows)
-    x, y = x.ravel(), y.ravel()
-    shapely.prepare(region)
-    inside = shapely.intersects_xy(region, x, y)
-    return _subset(np.stack([x[inside], y[inside]], axis=-1), cap, rng)
+    if columns.size == 0 or rows.size == 0:
+        return _empty_points()
+    found = _scan_grid(region, columns, rows)
+    if found is None:
+        x, y = np.meshgrid(columns, rows)
+        x, y = x.ravel(), y.ravel()
+        shapely.prepare(region)
+        inside = shapely.intersects_xy(region, x, y)
+        return _subset(np.stack([x[inside], y[inside]], axis=-1), cap, rng)
+    row, column = found
+    return _subset(np.stack([columns[column], rows[row]], axis=-1), cap, rng)
+
+
+def _scan_grid(region: shapely.Geometry, columns: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Row and column indices of the points of the grid ``rows`` x ``columns`` (m) that ``region`` covers.
+
+    A scanline: an edge crosses row y where exactly one of its ends lies at or below
+    y, and a point lies inside where an odd number of crossings of its row (over
+    all rings, as shapely's prepared point test counts them) lie to its left. The
+    points that may lie on the boundary (near a crossing, at the upper end of an
+    edge on their row, or along a horizontal edge on it) are settled by
+    ``shapely.intersects_xy``.
+
+    Returns:
+        ``(K,)`` int row and column indices, in grid order; None for a geometry
+        other than a Polygon or MultiPolygon, or one with coordinates that are not finite.
+    """
+    if shapely.get_type_id(region) not in _SCANNED_TYPES:
+        return None
+    parts = shapely.get_parts(region)
+    if shapely.get_num_interior_rings(parts).any():
+        parts = shapely.get_rings(parts)
+    xy, ring = shapely.get_coordinates(parts, return_index=True)  # ring: the polygon or ring of each vertex
+    if not np.isfinite(xy).all():
+        return None
+    x0, y0, x1, y1 = xy[:-1, 0], xy[:-1, 1], xy[1:, 0], xy[1:, 1]
+    high = np.maximum(y0, y1)
+    joined = ring[1:] == ring[:-1]  # not the step from one ring to the next
+
+    # One crossing per edge and row with low <= y < high.
+    first = np.searchsorted(rows, np.minimum(y0, y1), "left")
+    stop = np.searchsorted(rows, high, "left")
+    count = np.where(joined, stop - first, 0)
+    edge = np.repeat(np.arange(count.size), count)
+    row = np.repeat(first - np.cumsum(count) + count, count) + np.arange(edge.size)
+    y = rows[row]
+    at = x0[edge] + (y - y0[edge]) * (x1[edge] - x0[edge]) / (y1[edge] - y0[edge])
+
+    # Each crossing flips the points of its row from the first column right of it on.
+    # Flips sorted by row, then column, pair up into the spans inside: rows hold even counts.
+    width = columns.size + 1
+    flips = np.sort(row * width + np.searchsorted(columns, at, "right"))
+    length = flips[1::2] - flips[::2]
+    inside = np.repeat(flips[::2] - np.cumsum(length) + length, length) + np.arange(length.sum())
+
+    # Unsure: within the tolerance of a crossing (whose rounding is some 1e-15 of the
+    # coordinates), or of the upper end of an edge on a row (a horizontal edge: all of it).
+    tolerance = _SCAN_TOLERANCE * max(1.0, float(np.abs(xy).max(initial=0.0)))
+    lower = np.searchsorted(columns, at - tolerance, "left")
+    upper = np.searchsorted(columns, at + tolerance, "right")
+    interval_row = row
+    top = np.flatnonzero(joined & (np.take(rows, stop, mode="clip") == high))
+    if top.size:
+        upper_0, upper_1 = y0[top] == high[top], y1[top] == high[top]  # both for a horizontal edge
+        lo = np.minimum(np.where(upper_0, x0[top], np.inf), np.where(upper_1, x1[top], np.inf))
+        hi = np.maximum(np.where(upper_0, x0[top], -np.inf), np.where(upper_1, x1[top], -np.inf))
+        lower = np.concatenate([lower, np.searchsorted(columns, lo - tolerance, "left")])
+        upper = np.concatenate([upper, np.searchsorted(columns, hi + tolerance, "right")])
+        interval_row = np.concatenate([row, stop[top]])
+    keep = np.flatnonzero(upper > lower)
+    if keep.size:
+        size = upper[keep] - lower[keep]
+        base = interval_row[keep] * width + lower[keep] - np.cumsum(size) + size
+        unsure = np.unique(np.repeat(base, size) + np.arange(size.sum()))
+        unsure_row, unsure_column = np.divmod(unsure, width)
+        shapely.prepare(region)
+        covered = shapely.intersects_xy(region, columns[unsure_column], rows[unsure_row])
+        inside = np.union1d(np.setdiff1d(inside, unsure, assume_unique=True), unsure[covered])
+    return np.divmod(inside, width)
 
 
 def uniform_anchors(region: shapely.Geometry, count: int, rng: np.random.Generator) -> np.ndarray:

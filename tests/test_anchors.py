@@ -74,10 +74,7 @@ def test_grid_defaults_come_from_the_configuration():
     np.testing.assert_allclose(np.round(points / ANCHORS.grid_spacing_m), points / ANCHORS.grid_spacing_m)
 
 
-@PROPERTY
-@given(region=regions(), spacing=st.sampled_from([0.7, 1.5, 2.0]))
-def test_grid_matches_a_brute_force_scan(region, spacing):
-    points = grid_anchors(region, spacing, cap=10**6, rng=rng())
+def brute_force_grid(region, spacing):
     min_x, min_y, max_x, max_y = region.bounds
     expected = [
         (i * spacing, j * spacing)
@@ -85,7 +82,46 @@ def test_grid_matches_a_brute_force_scan(region, spacing):
         for i in range(math.floor(min_x / spacing) - 1, math.ceil(max_x / spacing) + 2)
         if region.covers(shapely.Point(i * spacing, j * spacing))
     ]
-    np.testing.assert_allclose(points, np.reshape(expected, (-1, 2)))
+    return np.reshape(expected, (-1, 2))
+
+
+@PROPERTY
+@given(region=regions(), spacing=st.sampled_from([0.7, 1.5, 2.0]))
+def test_grid_matches_a_brute_force_scan(region, spacing):
+    points = grid_anchors(region, spacing, cap=10**6, rng=rng())
+    np.testing.assert_allclose(points, brute_force_grid(region, spacing))
+
+
+# Regions with vertices, edges and holes on the grid's points and rows, where the scanline
+# hands points to the exact test, and geometries it leaves to shapely altogether.
+GRID_CASES = {
+    "box on the grid": shapely.box(-3.0, -1.5, 4.5, 6.0),
+    "triangle with corners on grid points": shapely.Polygon([(0, 0), (9, 3), (3, 7.5)]),
+    "horizontal edges along rows": shapely.Polygon([(0, 0), (6, 0), (6, 3), (3, 3), (3, 6), (0, 6)]),
+    "local extremes on rows": shapely.Polygon([(0, 0), (3, 3), (6, 0), (6, 6), (3, 4.5), (0, 6)]),
+    "holes touching grid points": shapely.Polygon(
+        shapely.box(-9, -9, 9, 9).exterior.coords,
+        [shapely.box(-6, -6, -1.5, 3).exterior.coords, shapely.Point(3, 3).buffer(2.9).exterior.coords],
+    ),
+    "pieces touching at a grid point": shapely.MultiPolygon([shapely.box(0, 0, 3, 3), shapely.box(3, 3, 6, 6)]),
+    "disk in a hole": shapely.union(
+        shapely.difference(shapely.Point(0, 0).buffer(20), shapely.Point(0, 0).buffer(10)),
+        shapely.Point(0, 0).buffer(4.5),
+    ),
+    "sliver": shapely.Polygon([(0, 0), (30, 1e-12), (30, 0)]),
+    "far from the origin": shapely.Point(1e5 + 0.3, -2e5).buffer(25),
+    "collection": shapely.GeometryCollection(
+        [shapely.box(0, 0, 6, 6), shapely.LineString([(-3, -3), (-3, 9)]), shapely.Point(9, 9)]
+    ),
+    "line": shapely.LineString([(-6, 0), (6, 0), (6, 6)]),
+}
+
+
+@pytest.mark.parametrize("region", GRID_CASES.values(), ids=GRID_CASES.keys())
+@pytest.mark.parametrize("spacing", [0.75, 1.5])
+def test_grid_takes_the_boundary_of_any_region(region, spacing):
+    points = grid_anchors(region, spacing, cap=10**6, rng=rng())
+    np.testing.assert_array_equal(points, brute_force_grid(region, spacing))
 
 
 def test_grid_beyond_the_cap_is_a_sorted_seeded_subset():
