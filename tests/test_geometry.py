@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import numpy as np
 import pytest
@@ -25,6 +26,9 @@ from occsim.geometry import (
 )
 from tests import geometry_reference as ref
 
+# Subnormal coordinates (below 1e-308) are no position a scene has, and the reference's shapely transforms fail on them.
+metres = partial(st.floats, allow_subnormal=False)
+
 PROPERTY = settings(max_examples=150, deadline=None)
 RULES = ["center", "all-corners", "any-corner", "fraction:0.3", "fraction:0.7", "fraction:1"]
 
@@ -44,15 +48,15 @@ def scene(boxes, ego=(0.0, 0.0), valid=None, active=None):
 
 # --- strategies -------------------------------------------------------------------------------
 
-coords = st.floats(-20.0, 20.0)
+coords = metres(-20.0, 20.0)
 
 
 @st.composite
 def box_arrays(draw, shape):
     xy = draw(arrays(float, (*shape, 2), elements=coords))
-    heading = draw(arrays(float, shape, elements=st.floats(-math.pi, math.pi)))
-    length = draw(arrays(float, shape, elements=st.floats(0.5, 8.0)))
-    width = draw(arrays(float, shape, elements=st.floats(0.5, 3.0)))
+    heading = draw(arrays(float, shape, elements=metres(-math.pi, math.pi)))
+    length = draw(arrays(float, shape, elements=metres(0.5, 8.0)))
+    width = draw(arrays(float, shape, elements=metres(0.5, 3.0)))
     return np.concatenate([xy, heading[..., None], length[..., None], width[..., None]], axis=-1)
 
 
@@ -62,11 +66,11 @@ def scenes(draw):
     agents = draw(st.integers(2, 8))
     steps = draw(st.integers(1, 3))
     boxes = draw(box_arrays((agents, steps)))
-    ego = draw(arrays(float, (steps, 2), elements=st.floats(-5.0, 5.0)))
-    wedges = draw(arrays(float, 2, elements=st.floats(-math.pi, math.pi)))
+    ego = draw(arrays(float, (steps, 2), elements=metres(-5.0, 5.0)))
+    wedges = draw(arrays(float, 2, elements=metres(-math.pi, math.pi)))
     wedge = draw(arrays(int, agents, elements=st.integers(0, 1)))
-    bearing = wedges[wedge, None] + draw(arrays(float, (agents, steps), elements=st.floats(-0.2, 0.2)))
-    distance = draw(arrays(float, (agents, steps), elements=st.floats(1.0, 40.0)))
+    bearing = wedges[wedge, None] + draw(arrays(float, (agents, steps), elements=metres(-0.2, 0.2)))
+    distance = draw(arrays(float, (agents, steps), elements=metres(1.0, 40.0)))
     # Headings and sizes stay as drawn; the positions move into the wedges.
     boxes[..., 0] = ego[:, 0] + distance * np.cos(bearing)
     boxes[..., 1] = ego[:, 1] + distance * np.sin(bearing)
@@ -191,9 +195,9 @@ def test_a_box_containing_the_ego_casts_no_shadow():
 
 @PROPERTY
 @given(
-    ego=arrays(float, 2, elements=st.floats(-5, 5)),
+    ego=arrays(float, 2, elements=metres(-5, 5)),
     box=box_arrays(()),
-    points=arrays(float, (20, 2), elements=st.floats(-30, 30)),
+    points=arrays(float, (20, 2), elements=metres(-30, 30)),
     range_m=st.sampled_from([12.0, 25.0, 60.0]),
 )
 def test_in_shadow_matches_the_reference(ego, box, points, range_m):
@@ -250,7 +254,7 @@ def test_shadow_of_a_box_with_an_edge_in_line_with_the_ego_is_valid():
 
 @PROPERTY
 @given(
-    ego=arrays(float, 2, elements=st.floats(-5, 5)),
+    ego=arrays(float, 2, elements=metres(-5, 5)),
     boxes=box_arrays((3,)),
     range_m=st.sampled_from([12.0, 25.0, 60.0]),
 )
@@ -272,9 +276,9 @@ def test_shadow_polygons_match_the_reference(ego, boxes, range_m):
 
 @PROPERTY
 @given(
-    ego=arrays(float, 2, elements=st.floats(-5, 5)),
+    ego=arrays(float, 2, elements=metres(-5, 5)),
     box=box_arrays(()),
-    points=arrays(float, (20, 2), elements=st.floats(-30, 30)),
+    points=arrays(float, (20, 2), elements=metres(-30, 30)),
 )
 def test_shadow_polygon_agrees_with_the_point_test(ego, box, points):
     range_m = 25.0
