@@ -14,6 +14,7 @@ import resource
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,6 +84,22 @@ def peak_rss_mb() -> float:
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return max(own, children) / 1024
+
+
+def fastest_of(runs: int, measurements: dict[str, Callable[[], dict]]) -> dict[str, dict]:
+    """Each measurement ``runs`` times, taking turns so that a noisy spell on the machine hits them alike.
+
+    Returns the fastest run of each, with ``spread``: its slowest run's time over its fastest.
+    """
+    times: dict[str, list[dict]] = {name: [] for name in measurements}
+    for _ in range(runs):
+        for name, measure in measurements.items():
+            times[name].append(measure())
+    best = {}
+    for name, results in times.items():
+        seconds = [r["seconds"] for r in results]
+        best[name] = {**min(results, key=lambda r: r["seconds"]), "spread": max(seconds) / min(seconds)}
+    return best
 
 
 def in_child(script: str, *args) -> dict:

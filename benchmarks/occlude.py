@@ -8,10 +8,12 @@
    milliseconds per sample and the speed-up, for each visibility rule.
 2. On the corpus of ``corpus.py`` (converted once), it times ``occsim occlude``
    with one worker (p = 0.5, SDC, t = 10: one sample per scenario) against
-   decode-only time of the same scenarios, each in a fresh process, and compares
-   the peak RSS of a quarter of the corpus with the whole.
+   decode-only time of the same scenarios, each in a fresh process, ``--runs``
+   times in turn (the fastest of each counts; the spread, slowest over fastest,
+   shows how noisy the machine was), and compares the peak RSS of a quarter of
+   the corpus with the whole.
 
-    python benchmarks/occlude.py [--repeat N] [--scenarios 1000]
+    python benchmarks/occlude.py [--repeat N] [--scenarios 1000] [--runs 3]
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from occsim.womd.tfrecord import read_records  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from corpus import REAL as REAL_SCENE  # noqa: E402
-from corpus import WORK, decode_only, in_child, make_corpus, peak_rss_mb  # noqa: E402
+from corpus import WORK, decode_only, fastest_of, in_child, make_corpus, peak_rss_mb  # noqa: E402
 
 RULES = ["center", "all-corners", "any-corner", "fraction:0.5"]
 
@@ -145,18 +147,27 @@ def scenes_of(paths: list[Path], name: str) -> Path:
     return out
 
 
-def end_to_end(scenarios: int) -> None:
+def end_to_end(scenarios: int, runs: int) -> None:
     paths = make_corpus(scenarios, 4)
     scenes = scenes_of(paths, f"scenes-{scenarios}")
-    decode = measure("decode", paths)
-    occ = measure("occlude", [scenes, WORK / "occlude-out"])
+    best = fastest_of(
+        runs,
+        {
+            "decode": lambda: measure("decode", paths),
+            "occlude": lambda: measure("occlude", [scenes, WORK / "occlude-out"]),
+        },
+    )
+    decode, occ = best["decode"], best["occlude"]
     small = scenes_of(make_corpus(scenarios // 4, 1), f"scenes-{scenarios // 4}")
     small_rss = measure("occlude", [small, WORK / "occlude-out-small"])["peak_rss_mb"]
     d_ms = 1000 * decode["seconds"] / decode["scenarios"]
     o_ms = 1000 * occ["seconds"] / occ["scenarios"]
-    print(f"\nend to end, {occ['scenarios']} samples (one per scenario, p = 0.5), one worker:")
-    print(f"  decode-only (tf.data + FromString)  {d_ms:8.2f} ms/scenario")
-    print(f"  occsim occlude                      {o_ms:8.2f} ms/sample ({1000 / o_ms:.0f} samples/s)")
+    print(f"\nend to end, {occ['scenarios']} samples (one per scenario, p = 0.5), one worker, fastest of {runs} runs:")
+    print(f"  decode-only (tf.data + FromString)  {d_ms:8.2f} ms/scenario      (spread {decode['spread']:.2f})")
+    print(
+        f"  occsim occlude                      {o_ms:8.2f} ms/sample "
+        f"({1000 / o_ms:.0f} samples/s, spread {occ['spread']:.2f})"
+    )
     print(f"  occlude / decode-only               {o_ms / d_ms:8.2f}     (target <= 2)")
     print(
         f"  peak RSS, {scenarios // 4} vs {scenarios} scenarios     {small_rss:.0f} vs {occ['peak_rss_mb']:.0f} MB "
@@ -169,6 +180,7 @@ def main() -> int:
     parser.add_argument("scene", nargs="?", type=Path, default=REAL_SCENE)
     parser.add_argument("--repeat", type=int, default=20, help="engine runs per rule (the baseline runs 3)")
     parser.add_argument("--scenarios", type=int, default=1000, help="scenarios of the end-to-end corpus (0: skip)")
+    parser.add_argument("--runs", type=int, default=3, help="end-to-end runs of each measurement; the fastest counts")
     parser.add_argument("--child", nargs="+")
     args = parser.parse_args()
     if args.child:
@@ -194,7 +206,7 @@ def main() -> int:
         speed_up = f"{plain_ms / engine_ms:.0f}x"
         print(f"{rule:<14}{engine_ms:>11.2f}{plain_ms:>11.1f}{speed_up:>10}{int(engine.sum()):>8}  {verdict}")
     if args.scenarios:
-        end_to_end(args.scenarios)
+        end_to_end(args.scenarios, args.runs)
     return 0 if agree else 1
 
 
