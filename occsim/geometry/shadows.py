@@ -27,7 +27,7 @@ import numpy as np
 import shapely
 
 from occsim.config import GEOMETRY
-from occsim.geometry.boxes import box_corners, box_polygons, in_box, in_range, to_box_frame
+from occsim.geometry.boxes import box_corners, box_polygons, in_range, to_box_frame
 
 _POINT_KINDS = ("center", "all-corners", "any-corner")
 _VALID_FORMS = "'center' (the default), 'all-corners', 'any-corner', or 'fraction:F' with 0 < F <= 1"
@@ -112,11 +112,11 @@ def _silhouette(
 
     Returns:
         ``corners`` ``(..., 4, 2)``, counter-clockwise (exactly :func:`box_corners`, so
-        that shadows share the box's edges bit for bit); ``right`` and ``left``
-        ``(...)`` int, the corner indices at the clockwise-most and the
-        counter-clockwise-most bearing, the farther one where two corners share
-        that bearing (the ego in line with an edge); ``span`` ``(...)``, the angle
-        between them (rad).
+        that shadows share the box's edges bit for bit); ``rays`` ``(..., 4, 2)``,
+        the corners relative to the ego; ``right`` and ``left`` ``(...)`` int, the
+        corner indices at the clockwise-most and the counter-clockwise-most
+        bearing, the farther one where two corners share that bearing (the ego in
+        line with an edge).
     """
     corners = box_corners(boxes)
     rays = corners - ego_xy[..., None, :]
@@ -131,6 +131,13 @@ def _silhouette(
     farther = (cross == 0.0) & (reach[..., :, None] > reach[..., None, :])
     right = np.argmax(((cross > 0.0) | farther).sum(axis=-1), axis=-1)
     left = np.argmax(((cross < 0.0) | farther).sum(axis=-1), axis=-1)
+    return corners, rays, right, left
+
+
+def _span(
+    ego_xy: np.ndarray, boxes: np.ndarray, rays: np.ndarray, right: np.ndarray, left: np.ndarray
+) -> np.ndarray:
+    """``(...)`` the angle (rad) from the clockwise-most silhouette corner to the other (see :func:`_silhouette`)."""
     # Bearings relative to the bearing of the centre: a box the ego is outside of
     # spans less than pi, so these never wrap around.
     towards = boxes[..., None, :2] - ego_xy[..., None, :]
@@ -141,7 +148,7 @@ def _silhouette(
     span = np.take_along_axis(bearing, left[..., None], axis=-1) - np.take_along_axis(
         bearing, right[..., None], axis=-1
     )
-    return corners, right, left, np.maximum(span[..., 0], 0.0)
+    return np.maximum(span[..., 0], 0.0)
 
 
 class _Casters:
@@ -161,12 +168,18 @@ class _Casters:
     @classmethod
     def of(cls, ego_xy: np.ndarray, boxes: np.ndarray) -> _Casters:
         """From ``(..., 2)`` egos and ``(..., 5)`` boxes of the same leading shape."""
-        corners, right, left, _ = _silhouette(ego_xy, boxes)
-        right_ray = np.take_along_axis(corners, right[..., None, None], axis=-2)[..., 0, :] - ego_xy
-        left_ray = np.take_along_axis(corners, left[..., None, None], axis=-2)[..., 0, :] - ego_xy
+        _, rays, right, left = _silhouette(ego_xy, boxes)
+        right_ray = np.take_along_axis(rays, right[..., None, None], axis=-2)[..., 0, :]
+        left_ray = np.take_along_axis(rays, left[..., None, None], axis=-2)[..., 0, :]
         chord = left_ray - right_ray
         offset = chord[..., 0] * right_ray[..., 1] - chord[..., 1] * right_ray[..., 0]
         centre = boxes[..., :2] - ego_xy
+        cos, sin = np.cos(boxes[..., 2]), np.sin(boxes[..., 2])
+        half_length, half_width = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
+        # the ego in the box's frame is minus the centre there: the test of :func:`in_box`
+        inside = (np.abs(cos * centre[..., 0] + sin * centre[..., 1]) <= half_length) & (
+            np.abs(cos * centre[..., 1] - sin * centre[..., 0]) <= half_width
+        )
         rows = [
             *np.moveaxis(ego_xy, -1, 0),
             *np.moveaxis(right_ray, -1, 0),
@@ -174,17 +187,13 @@ class _Casters:
             *np.moveaxis(chord, -1, 0),
             offset,
             *np.moveaxis(centre, -1, 0),
-            np.cos(boxes[..., 2]),
-            np.sin(boxes[..., 2]),
-            0.5 * boxes[..., 3],
-            0.5 * boxes[..., 4],
-            ~in_box(ego_xy, boxes),
+            cos,
+            sin,
+            half_length,
+            half_width,
+            ~inside,
         ]
         return cls(np.stack(rows))
-
-    def take(self, index: np.ndarray) -> _Casters:
-        """The casters at ``index`` along their first axis, with an axis added for the test points."""
-        return _Casters(np.take(self.table, index, axis=1)[..., None])
 
     def cover(self, points: np.ndarray, range_m: float) -> np.ndarray:
         """Whether ``(..., 2)`` points, broadcast against the casters, lie in their shadows."""
@@ -260,8 +269,8 @@ def shadow_polygons(ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOM
     if casting.size == 0:
         return out
     ego, boxes = ego[casting], boxes[casting]
-    corners, right, left, span = _silhouette(ego, boxes)
-    rays = corners - ego[:, None, :]
+    corners, rays, right, left = _silhouette(ego, boxes)
+    span = _span(ego, boxes, rays, right, left)
     rows = np.arange(len(boxes))
     start = np.arctan2(rays[rows, right, 1], rays[rows, right, 0])
 
@@ -395,19 +404,22 @@ def _hidden_points(
     Only valid agent states with a point in range are tested: no other can be hidden.
     """
     agents, steps, per_agent = points.shape[:3]
+    hidden = np.zeros((agents, steps, per_agent), dtype=bool)
+    if step.size == 0:
+        return hidden
     tested = valid & in_range(ego_xy[None, :, None, :], points, range_m).any(axis=-1)
-    casters = _Casters.of(ego_xy[step], boxes[agent, step])  # (K,)
-    hidden = np.zeros(agents * steps * per_agent, dtype=bool)
+    table = _Casters.of(ego_xy[step], boxes[agent, step]).table  # (16, K)
     chunk = max(1, _PAIRS_PER_CHUNK // max(1, agents * per_agent))
     for begin in range(0, step.size, chunk):
         window = slice(begin, begin + chunk)
-        occluder, target = np.nonzero(tested[:, step[window]].T & (agent[window, None] != np.arange(agents)))
-        occluder += begin
-        at = step[occluder]
-        shadowed = casters.take(occluder).cover(points[target, at], range_m)  # (pairs, P)
-        flat = (target * steps + at)[:, None] * per_agent + np.arange(per_agent)
-        hidden[flat[shadowed]] = True
-    return hidden.reshape(agents, steps, per_agent)
+        at = step[window]
+        # every agent against every occluder state of the window, at that state's step: (A, k, P)
+        shadowed = _Casters(table[:, None, window, None]).cover(points[:, at], range_m)
+        shadowed &= (tested[:, at] & (agent[None, window] != np.arange(agents)[:, None]))[..., None]
+        # the states are sorted by step: fold each step's run of them into that step
+        first = np.flatnonzero(np.concatenate([[True], at[1:] != at[:-1]]))
+        hidden[:, at[first]] |= np.logical_or.reduceat(shadowed, first, axis=1)
+    return hidden
 
 
 def hidden_mask(
