@@ -95,7 +95,7 @@ def samples_of(scene, config: OccludeConfig) -> tuple[list[Sample], dict[str, in
 
 def _occlude_shard(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
     tally = SampleTally()
-    writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA)
+    writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA, behind=True)
     batch: list[Sample] = []
     try:
         for scene in iter_shard(task.scenes, GEOMETRY_COLUMNS):

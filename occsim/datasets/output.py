@@ -8,8 +8,10 @@ only, and a folder holding anything else is refused.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import pyarrow as pa
@@ -102,14 +104,20 @@ class ShardWriter:
     ``split_columns`` are stored with Parquet's byte-stream-split encoding, which
     puts each byte of the values together and so lets zstd shrink positions well.
 
+    With ``behind``, each row group is encoded and written in a background thread
+    while the caller makes the next (Parquet encoding releases the GIL), for
+    callers whose own work is mostly Python, as occlude's is.
+
     ``close()`` renames it into place; a writer dropped without ``close()``
     (an error, a killed process) leaves only the temporary file behind.
     """
 
-    def __init__(self, path: Path, schema: pa.Schema, split_columns: list[str] = ()):
+    def __init__(self, path: Path, schema: pa.Schema, split_columns: list[str] = (), behind: bool = False):
         self.path = path
         self.tmp = path.with_name(f".{path.name}.tmp")
         self.rows = 0
+        self._behind = ThreadPoolExecutor(1, thread_name_prefix="occsim-write") if behind else None
+        self._pending: Future | None = None
         self._writer = pq.ParquetWriter(
             self.tmp,
             schema,
@@ -121,20 +129,39 @@ class ShardWriter:
         )
 
     def write(self, table: pa.Table) -> None:
-        self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
+        if self._behind is None:
+            self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
+        else:
+            self._finish_pending()
+            self._pending = self._behind.submit(self._writer.write_table, table, row_group_size=max(table.num_rows, 1))
         self.rows += table.num_rows
+
+    def _finish_pending(self) -> None:
+        """Wait for the row group being written, and raise what its writing raised."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
 
     def close(self, metadata: dict[str, str] | None = None) -> int:
         """Finish the shard, with ``metadata`` in its footer, and make it visible; return its size in bytes."""
+        self._finish_pending()
         if metadata:
             self._writer.add_key_value_metadata(metadata)
         self._writer.close()
         os.replace(self.tmp, self.path)
+        self._stop()
         return self.path.stat().st_size
 
     def abort(self) -> None:
+        with contextlib.suppress(Exception):  # the shard is dropped: why its last write failed matters no more
+            self._finish_pending()
         self._writer.close()
         self.tmp.unlink(missing_ok=True)
+        self._stop()
+
+    def _stop(self) -> None:
+        if self._behind is not None:
+            self._behind.shutdown()
 
 
 def shard_files(folder: str | os.PathLike) -> list[Path]:

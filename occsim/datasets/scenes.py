@@ -12,6 +12,7 @@ the layout: ``schemas/`` and ``docs/format.md`` are generated from it.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -512,10 +513,21 @@ class ScenesDataset:
 
 
 def iter_shard(file: str | Path, columns: list[str] | None = None) -> Iterator[Scene]:
-    """The scenes of one shard, row group by row group."""
+    """The scenes of one shard, row group by row group.
+
+    The next row group is read in a background thread while the caller works
+    on this one's scenes (Parquet decoding releases the GIL), so reading costs
+    little wall time when a core is free.
+    """
     parquet = pq.ParquetFile(file)
-    for group in range(parquet.num_row_groups):
-        yield from table_to_scenes(parquet.read_row_group(group, columns=columns))
+    groups = parquet.num_row_groups
+    with ThreadPoolExecutor(1, thread_name_prefix="occsim-read") as reader:
+        ahead = reader.submit(parquet.read_row_group, 0, columns=columns) if groups else None
+        for group in range(groups):
+            table = ahead.result()
+            if group + 1 < groups:
+                ahead = reader.submit(parquet.read_row_group, group + 1, columns=columns)
+            yield from table_to_scenes(table)
 
 
 def read_scenes(path: str | Path, links: bool = True) -> ScenesDataset:
