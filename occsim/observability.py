@@ -25,6 +25,9 @@ from occsim.geometry.polylines import polylines_in_range
 from occsim.sample import Sample
 from occsim.scene import Ragged, Scene
 
+_NOTHING = shapely.Polygon()
+"""The empty region: no shadow, no occlusion."""
+
 INTERESTS = ("union", "single", "none")
 EGOS = ("sdc", "predict")
 SAMPLERS = ("grid", "uniform", "poisson")
@@ -175,17 +178,17 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample
     observed = valid & ~hidden
 
     occluders = np.flatnonzero(active).astype(np.int32)
-    casting = occluders[valid[occluders, at_t]]
-    shadows = np.full(len(occluders), shapely.Polygon(), dtype=object)
-    polys = shadow_polygons(ego_xy[at_t], boxes[casting, at_t], config.range_m)
-    shadows[np.isin(occluders, casting)] = polys
-    occlusion = shapely.union_all(polys) if len(polys) else shapely.Polygon()
+    casts = valid[occluders, at_t]
+    shadows = np.full(len(occluders), _NOTHING, dtype=object)
+    polys = shadow_polygons(ego_xy[at_t], boxes[occluders[casts], at_t], config.range_m)
+    shadows[casts] = polys
+    occlusion = shapely.union_all(polys) if len(polys) else _NOTHING
     if config.interest == "union":
         interest = occlusion
     elif config.interest == "single" and interest_occluder >= 0:
         interest = shadows[np.flatnonzero(occluders == interest_occluder)[0]]
     else:
-        interest = shapely.Polygon()
+        interest = _NOTHING
     if config.query == "corridor" and not interest.is_empty:
         path = to_ego(np.stack([tr.x[ego, future], tr.y[ego, future]], axis=-1), pose)
         path = path[tr.valid[ego, future]]

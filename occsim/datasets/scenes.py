@@ -515,19 +515,24 @@ class ScenesDataset:
 def iter_shard(file: str | Path, columns: list[str] | None = None) -> Iterator[Scene]:
     """The scenes of one shard, row group by row group.
 
-    The next row group is read in a background thread while the caller works
-    on this one's scenes (Parquet decoding releases the GIL), so reading costs
-    little wall time when a core is free.
+    The next row group is read and decoded in a background thread while the
+    caller works on this one's scenes (Parquet decoding and numpy's work on
+    whole columns release the GIL), so reading costs little wall time when a
+    core is free.
     """
     parquet = pq.ParquetFile(file)
     groups = parquet.num_row_groups
+
+    def scenes_of(group: int) -> list[Scene]:
+        return table_to_scenes(parquet.read_row_group(group, columns=columns))
+
     with ThreadPoolExecutor(1, thread_name_prefix="occsim-read") as reader:
-        ahead = reader.submit(parquet.read_row_group, 0, columns=columns) if groups else None
+        ahead = reader.submit(scenes_of, 0) if groups else None
         for group in range(groups):
-            table = ahead.result()
+            scenes = ahead.result()
             if group + 1 < groups:
-                ahead = reader.submit(parquet.read_row_group, group + 1, columns=columns)
-            yield from table_to_scenes(table)
+                ahead = reader.submit(scenes_of, group + 1)
+            yield from scenes
 
 
 def read_scenes(path: str | Path, links: bool = True) -> ScenesDataset:
