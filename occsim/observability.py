@@ -19,7 +19,7 @@ import shapely
 from occsim.anchors import corridor, grid_anchors, label_footprint, label_nearest, poisson_anchors, uniform_anchors
 from occsim.config import ANCHORS, GEOMETRY, TIMING
 from occsim.errors import OccsimError
-from occsim.geometry import hidden_mask, in_shadow, parse_visibility, shadow_polygons
+from occsim.geometry import hidden_mask, in_shadow, parse_visibility, shadow_polygons, shadow_union
 from occsim.geometry.frames import rotate, to_ego
 from occsim.geometry.polylines import polylines_in_range
 from occsim.sample import Sample
@@ -180,9 +180,9 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample
     occluders = np.flatnonzero(active).astype(np.int32)
     casts = valid[occluders, at_t]
     shadows = np.full(len(occluders), _NOTHING, dtype=object)
-    polys = shadow_polygons(ego_xy[at_t], boxes[occluders[casts], at_t], config.range_m)
-    shadows[casts] = polys
-    occlusion = shapely.union_all(polys) if len(polys) else _NOTHING
+    casters = boxes[occluders[casts], at_t]
+    shadows[casts] = shadow_polygons(ego_xy[at_t], casters, config.range_m)
+    occlusion = shadow_union(ego_xy[at_t], casters, config.range_m)
     if config.interest == "union":
         interest = occlusion
     elif config.interest == "single" and interest_occluder >= 0:

@@ -290,11 +290,12 @@ def test_shadow_polygon_agrees_with_the_point_test(ego, box, points):
 
 
 def test_shadow_union_merges_and_handles_no_boxes():
-    boxes = np.array([car(10, 0), car(10, 3)])
+    boxes = np.array([car(10, 0), car(20, 1)])  # the second car stands partly in the first one's shadow
     union = shadow_union(np.zeros(2), boxes, 60.0)
     parts = shadow_polygons(np.zeros(2), boxes, 60.0)
-    assert union.area == pytest.approx(shapely.union_all(parts).area)
-    assert union.area < parts[0].area + parts[1].area
+    # the two sample the range circle at different bearings: the areas differ by slivers of square millimetres
+    assert union.area == pytest.approx(shapely.union_all(parts).area, rel=1e-5)
+    assert union.area < parts[0].area + parts[1].area - 10.0
     assert shadow_union(np.zeros(2), np.zeros((0, 5)), 60.0).is_empty
 
 

@@ -1,7 +1,8 @@
 """Line of sight: oriented boxes, the shadows they cast from the ego, and who is hidden.
 
 Everything here is numpy over whole ``(agents, steps)`` arrays, with shapely 2's
-vectorized functions where polygons are needed (shadow areas, unions).
+vectorized functions where polygons are needed (shadow areas, the fraction rule).
+The union of a sample's shadows is built from their polar envelope (``union.py``).
 """
 
 from occsim.geometry.boxes import box_corners, box_polygons, in_box, in_range, to_box_frame
@@ -12,8 +13,8 @@ from occsim.geometry.shadows import (
     in_shadow,
     parse_visibility,
     shadow_polygons,
-    shadow_union,
 )
+from occsim.geometry.union import shadow_union
 
 __all__ = [
     "VisibilityRule",

@@ -303,22 +303,6 @@ def shadow_polygons(ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOM
     return out
 
 
-def shadow_union(
-    ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOMETRY.range_m
-) -> shapely.Geometry:
-    """Union of the shadows of boxes seen from one ego.
-
-    Args:
-        ego_xy: ``(2,)`` float, the ego centre (m).
-        boxes: ``(N, 5)`` float, ``[x, y, heading, length, width]``, same frame.
-        range_m: how far shadows reach (m).
-
-    Returns:
-        A shapely geometry (empty when ``N == 0`` or no box casts a shadow).
-    """
-    return shapely.union_all(shadow_polygons(ego_xy, boxes, range_m))
-
-
 def _check_scene(
     ego_xy: np.ndarray, boxes: np.ndarray, valid: np.ndarray, active: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

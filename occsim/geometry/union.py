@@ -1,0 +1,279 @@
+"""Union of the shadows of boxes seen from one ego, built from their polar envelope.
+
+Along the ray from the ego at bearing t, a box's shadow is ``(far(t), R]``, beyond the point where
+the ray leaves the box through its far-side chain, so the union of all shadows along it is
+``(min far(t), R]``: the union is bounded by the lower envelope of the far chains, radial segments
+where coverage starts or ends or the nearest chain changes, and arcs of the range circle. The
+bearings of every chain vertex and of every crossing of a chain with the range circle or with
+another box's chain cut the circle into elementary intervals, on each of which one chain edge is
+nearest and stays on one side of the circle; it is found by evaluating every chain at the
+interval's middle bearing (dense numpy, intervals x boxes). Each run of covered intervals becomes a
+polygon, the envelope one way and the arc back with vertices at every breakpoint and at most
+``GEOMETRY.arc_step_rad`` apart (so no chord of the arc cuts the envelope); coverage all the way
+round gives the disk with a hole. The few configurations this does not build cleanly (the envelope
+touching the circle inside a run, boxes of zero size, a result GEOS finds invalid) go to
+``shapely.union_all(shadow_polygons(...))``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import shapely
+
+from occsim.config import GEOMETRY
+from occsim.geometry.shadows import shadow_polygons
+
+_EMPTY = shapely.Polygon()
+_TWO_PI = 2.0 * math.pi
+# Breakpoints closer than this (rad) are merged, so that every interval has room for a middle
+# bearing and rays on either side of it are told apart; it moves the envelope by < 1e-8 m at 60 m.
+_MERGE_RAD = 1e-10
+# Envelope points within this share of the range of the circle are put on it, bit for bit where the
+# arc has a vertex at the same bearing (< 1e-7 m at 60 m).
+_SNAP = 1e-9
+# The two envelope points at a breakpoint within this share of their distance from the ego are one
+# point (the same chain, or two that cross there), not a spike of rounding.
+_JOIN = 1e-9
+# Box corners in units of the half length and half width, counter-clockwise (as box_corners).
+_UNIT = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+# Indexed by 3 * (sx + 1) + (sy + 1), where sx, sy in {-1, 0, 1} place the ego in the box frame
+# (behind, beside, ahead of the box; right of, between, left of its sides): the clockwise-most
+# silhouette corner, and how many far-side edges run counter-clockwise from it to the other one.
+# An ego in line with an edge counts as in the corner region, which picks the farther of the two
+# corners in line with it, as shadows.py does. Index 4 (inside) casts nothing.
+_RIGHT = np.array([3, 2, 2, 3, 0, 1, 0, 0, 1])
+_EDGES = np.array([2, 3, 2, 3, 0, 3, 2, 3, 2])
+_CHAIN = _UNIT[(_RIGHT[:, None] + np.arange(4)) % 4]  # (9, 4, 2): chain corners, then the near one
+_CHAIN_X, _CHAIN_Y = _CHAIN[..., 0], _CHAIN[..., 1]
+_IS_VERTEX = np.arange(4) <= _EDGES[:, None]  # (9, 4)
+_IS_FAR = np.arange(3) < _EDGES[:, None]  # (9, 3)
+_PLUS_MINUS = np.array([-1.0, 1.0])[:, None, None]
+_any, _all = np.logical_or.reduce, np.logical_and.reduce  # without the wrappers of .any(), .all()
+_min, _max = np.minimum.reduce, np.maximum.reduce
+_ZERO_ONE = np.array([0, 1])
+_TRUE = np.array([True])
+_UPPER = np.triu(np.ones((64, 64), dtype=bool), 1)  # pairs i < j, for up to 64 boxes
+
+
+def shadow_union(ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOMETRY.range_m) -> shapely.Geometry:
+    """Union of the shadows of boxes seen from one ego; ``union_all(shadow_polygons(...))``, faster.
+
+    Args:
+        ego_xy: ``(2,)`` float, the ego centre (m).
+        boxes: ``(N, 5)`` float, ``[x, y, heading, length, width]`` (m, rad), same frame as ``ego_xy``.
+        range_m: radius of the range circle (m).
+
+    Returns:
+        A valid ``Polygon`` (with a hole where shadows surround the ego), ``MultiPolygon``, or empty
+        ``Polygon``. A box that contains the ego or lies wholly beyond the range casts nothing. Arc
+        vertices lie on the circle, at most ``GEOMETRY.arc_step_rad`` apart.
+    """
+    ego = np.asarray(ego_xy, dtype=float).reshape(2)
+    boxes = np.asarray(boxes, dtype=float).reshape(-1, 5)
+    if len(boxes) == 0:
+        return _EMPTY
+    with np.errstate(divide="ignore", invalid="ignore"):
+        union = _envelope_union(ego, boxes, float(range_m))
+    if union is None:
+        return shapely.union_all(shadow_polygons(ego, boxes, range_m))
+    return union
+
+
+def _envelope_union(ego: np.ndarray, boxes: np.ndarray, range_m: float) -> shapely.Geometry | None:
+    """The union for ``(2,)`` ego and ``(N, 5)`` boxes, or ``None`` where it must fall back to shapely.
+
+    Points are complex numbers ``x + iy`` relative to the ego: ``cross(a, b) = (conj(a) b).imag``.
+    """
+    # The ego in each box's frame (as to_box_frame) and its distance to the box, as shadow_polygons.
+    cos, sin = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
+    cx, cy = boxes[:, 0] - ego[0], boxes[:, 1] - ego[1]
+    lx, ly = -(cos * cx + sin * cy), sin * cx - cos * cy
+    hl, hw = 0.5 * boxes[:, 3], 0.5 * boxes[:, 4]
+    distance = np.hypot(np.maximum(np.abs(lx) - hl, 0.0), np.maximum(np.abs(ly) - hw, 0.0))
+    casting = (distance > 0.0) & (distance < range_m)
+    if not _all(casting):
+        if not _any(casting):
+            return _EMPTY
+        cos, sin, cx, cy, lx, ly, hl, hw = (a[casting] for a in (cos, sin, cx, cy, lx, ly, hl, hw))
+    if not _all(np.minimum(hl, hw) > 0.0):
+        return None
+    count = len(cx)
+    rows = np.arange(count)
+
+    # Far chains, (M, 4): from the clockwise-most silhouette corner counter-clockwise to the other,
+    # padded with the near corner; their bearings in [0, 2 pi), and relative to the first corner.
+    sx = (lx >= hl).view(np.int8) - (lx <= -hl).view(np.int8)
+    region = 3 * sx + ((ly >= hw).view(np.int8) - (ly <= -hw).view(np.int8) + 4)
+    centre = cx + 1j * cy
+    along = (cos + 1j * sin) * hl
+    across = 1j * (hw / hl) * along
+    corner = centre[:, None] + (_CHAIN_X[region] * along[:, None] + _CHAIN_Y[region] * across[:, None])
+    bearing = np.arctan2(corner.imag, corner.real) % _TWO_PI
+    turn = corner * corner[:, :1].conj()
+    rel = np.arctan2(turn.imag, turn.real)
+    span = rel[rows, _EDGES[region]]
+    # Chain edges, (M, 3): start and step (NaN for the near edge that pads a two-edge chain).
+    start = corner[:, :3]
+    step = np.where(_IS_FAR[region], corner[:, 1:] - start, np.nan)
+    start_flat, step_flat = start.ravel(), step.ravel()
+    offset_flat = (start_flat.conj() * step_flat).imag  # cross(start, step): where the edge's line is
+
+    breaks = [bearing[_IS_VERTEX[region]]]
+    # Crossings with the range circle, of the chains with a corner beyond it.
+    reach = np.abs(corner)
+    beyond = _any(reach > range_m, axis=1)
+    if _any(beyond):
+        s, d = start[beyond], step[beyond]
+        a, b = (d * d.conj()).real, (s.conj() * d).real
+        root = np.sqrt(b * b - a * (reach[beyond, :3] ** 2 - range_m * range_m))  # NaN where it misses
+        lam = (_PLUS_MINUS * root - b) / a  # (2, m, 3)
+        hits = (s + lam * d)[np.abs(lam - 0.5) < 0.5]
+        breaks.append(np.arctan2(hits.imag, hits.real) % _TWO_PI)
+    # Crossings of two chains, which needs the boxes to overlap: of pairs whose circumcircles meet.
+    reach = np.hypot(hl, hw) * (1.0 + 1e-9) + 1e-9
+    near = np.abs(centre[:, None] - centre) <= reach[:, None] + reach
+    near &= _UPPER[:count, :count] if count <= len(_UPPER) else np.triu(near, 1)
+    first, second = near.nonzero()
+    if first.size:
+        a, da = start[first, :, None], step[first, :, None]  # (P, 3, 1)
+        b, db = start[second, None, :], step[second, None, :]  # (P, 1, 3)
+        det = (da.conj() * db).imag
+        gap = (b - a).conj()
+        t, u = (gap * db).imag / det, (gap * da).imag / det
+        hit = (np.minimum(t, u) >= 0.0) & (np.maximum(t, u) <= 1.0)
+        if _any(hit, axis=None):
+            hits = (a + t * da)[hit]
+            breaks.append(np.arctan2(hits.imag, hits.real) % _TWO_PI)
+
+    # Elementary intervals [phi[k], phi[k + 1]), cyclic.
+    phi = np.concatenate(breaks)
+    phi.sort()
+    gaps = phi[1:] - phi[:-1]
+    if _any(gaps <= _MERGE_RAD):
+        phi = phi[np.concatenate(([True], gaps > _MERGE_RAD))]
+        gaps = phi[1:] - phi[:-1]
+    if len(phi) > 1 and phi[-1] - phi[0] >= _TWO_PI - _MERGE_RAD:
+        phi, gaps = phi[:-1], gaps[:-1]
+    intervals = len(phi)
+    width = np.concatenate((gaps, (phi[0] + _TWO_PI - phi[-1],)))
+    middle = phi + 0.5 * width
+    if middle[-1] >= _TWO_PI:
+        middle[-1] -= _TWO_PI
+
+    # The nearest chain edge at each middle bearing, (K, M) dense.
+    at = middle[:, None] - bearing[:, 0]
+    np.add(at, _TWO_PI, out=at, where=at < 0.0)  # from each chain's first corner, [0, 2 pi)
+    flat = np.add(rel[:, 1] < at, rel[:, 2] < at, dtype=np.intp)
+    flat += 3 * rows
+    r = offset_flat[flat] / (np.exp(-1j * middle)[:, None] * step_flat[flat]).imag
+    r[at >= span] = np.inf
+    nearest = r.argmin(axis=1)
+    covered = _min(r, axis=1) < range_m
+    if not _any(covered):
+        return _EMPTY
+
+    # Covered intervals run by run (a run starts after an uncovered interval), S of them.
+    starts = covered.copy()
+    starts[1:] &= ~covered[:-1]
+    starts[0] &= not covered[-1]
+    whole = not _any(starts)
+    if whole:
+        sel = np.arange(intervals)
+    else:
+        begin = int(starts.argmax())
+        order = np.arange(begin, begin + intervals)
+        order[intervals - begin :] -= intervals
+        sel = order[covered[order]]
+    ends = sel[:, None] + _ZERO_ONE  # the interval's start and end breakpoints
+    ends[ends == intervals] = 0
+    after = ends[:, 1]
+    first_of_run = starts[sel]
+    inner = ~first_of_run[1:]  # breakpoints inside a run
+
+    # The envelope at both ends of each covered interval, (S, 2), on the breakpoints' rays.
+    chosen = flat[sel, nearest[sel]]
+    s, d = start_flat[chosen, None], step_flat[chosen, None]
+    ray = np.exp(1j * phi)
+    rays = ray[ends]
+    lam = np.fmin(np.fmax((s.conj() * rays).imag / (rays.conj() * d).imag, 0.0), 1.0)  # NaN -> 0
+    radius = np.abs(s + lam * d)
+    snapped = radius >= range_m * (1.0 - _SNAP)
+    any_snapped = _any(snapped, axis=None)
+    if any_snapped:
+        if whole or _any((snapped[:-1, 1] | snapped[1:, 0]) & inner):
+            return None  # the envelope touches the circle inside a run, or the hole touches it
+        radius[snapped] = range_m
+    if whole:
+        inner = np.ones(len(sel) - 1, dtype=bool)
+    end, begin_ = radius[:-1, 1], radius[1:, 0]
+    jump = np.abs(begin_ - end)
+    join = inner & (jump <= _JOIN * end)
+    radius[1:, 0][join] = end[join]
+    jumps = jump[inner & ~join]  # the radial segments between two chains
+    if whole:  # the hole's ring closes at the first breakpoint
+        wrap = abs(radius[0, 0] - radius[-1, 1])
+        if wrap <= _JOIN * radius[-1, 1]:
+            radius[0, 0] = radius[-1, 1]
+        else:
+            jumps = np.concatenate((jumps, (wrap,)))
+    steps = np.ceil(width[sel] * (1.0 / GEOMETRY.arc_step_rad)).astype(np.intp)
+    last_of_run = np.concatenate((first_of_run[1:], _TRUE))
+    if any_snapped:
+        # A run of one interval whose envelope is the chord of its arc has no area.
+        flat_run = first_of_run & last_of_run & _all(snapped, axis=1) & (steps == 1)
+        if _any(flat_run):
+            if _all(flat_run):
+                return _EMPTY
+            keep = ~flat_run
+            sel, after, steps, rays, radius = sel[keep], after[keep], steps[keep], rays[keep], radius[keep]
+            first_of_run, last_of_run, snapped = first_of_run[keep], last_of_run[keep], snapped[keep]
+    lower = (radius * rays).ravel()  # (2S,), ascending bearing
+
+    # The arc over each interval, ascending: equal steps from its start, and its end where a run ends.
+    closing = last_of_run if not whole else np.zeros(len(sel), dtype=bool)
+    arc_count = steps + closing
+    arc_end = arc_count.cumsum()
+    owner = np.arange(len(sel)).repeat(arc_count)
+    theta = (np.arange(arc_end[-1]) - (arc_end - arc_count)[owner]) * (width[sel] / steps)[owner] + phi[sel][owner]
+    theta[arc_end[closing] - 1] = phi[after[closing]]
+    arc = range_m * np.exp(1j * theta)
+    origin = complex(ego[0], ego[1])
+
+    # Rounding can only break the polygon where two of its features come within a few ulps: check
+    # with GEOS only where the narrowest wedge, the smallest radial jump or the closest approach of
+    # the envelope to the circle is under a million ulps of the coordinates.
+    inside = _max(np.where(snapped, 0.0, radius), axis=None) if any_snapped else _max(radius, axis=None)
+    fine = min(_min(width) * _min(radius, axis=None), range_m - inside, _min(jumps) if jumps.size else np.inf)
+    check = fine < 2e-10 * (abs(origin) + range_m)
+
+    if whole:  # the disk, less the envelope's hole (rings close themselves)
+        coords = np.concatenate([arc, lower]) + origin
+        return _polygons(coords, (np.array([0, len(arc), len(coords)]), np.array([0, 2])), check)
+
+    # One ring per run: its envelope out and its arc back (rings close themselves).
+    run_start = first_of_run.nonzero()[0]
+    runs = len(run_start)
+    run_arc = np.add.reduceat(arc_count, run_start)
+    arc_before = run_arc.cumsum() - run_arc
+    run_end = np.concatenate((run_start[1:], (len(sel),)))
+    ring_end = 2 * run_end + arc_before + run_arc
+    coords = np.empty(ring_end[-1], dtype=complex)
+    coords[np.arange(len(lower)) + arc_before.repeat(2 * (run_end - run_start))] = lower
+    coords[(ring_end + arc_before - 1).repeat(run_arc) - np.arange(len(arc))] = arc  # the arc runs back
+    coords += origin
+    rings = np.concatenate(([0], ring_end))
+    if runs == 1:
+        return _polygons(coords, (rings, np.array([0, 1])), check)
+    return _polygons(coords, (rings, np.arange(runs + 1), np.array([0, runs])), check)
+
+
+def _polygons(coords: np.ndarray, offsets: tuple[np.ndarray, ...], check: bool) -> shapely.Geometry | None:
+    """A ``Polygon`` (two offset arrays) or ``MultiPolygon`` (three) from complex ``coords``.
+
+    ``None`` where ``check`` and GEOS finds it invalid.
+    """
+    kind = shapely.GeometryType.POLYGON if len(offsets) == 2 else shapely.GeometryType.MULTIPOLYGON
+    union = shapely.from_ragged_array(kind, coords.view(float).reshape(-1, 2), offsets)[0]
+    return None if check and not shapely.is_valid(union) else union
