@@ -80,8 +80,13 @@ def decode_only(paths: list[str]) -> dict:
 
 
 def peak_rss_mb() -> float:
-    """The largest resident set of this process or any of its children, in MB."""
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    """The largest resident set of this process or any of its children, in MB.
+
+    This process's own comes from ``VmHWM``, which starts afresh at exec: ``ru_maxrss``
+    would also count the benchmark's process that it was forked from.
+    """
+    status = Path("/proc/self/status").read_text()
+    own = int(status.split("VmHWM:")[1].split()[0])  # kB
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return max(own, children) / 1024
 
