@@ -392,17 +392,19 @@ def _hidden_points(
     if step.size == 0:
         return hidden
     tested = valid & in_range(ego_xy[None, :, None, :], points, range_m).any(axis=-1)
+    seen = np.flatnonzero(tested.any(axis=1))  # the agents with a state that may be hidden
+    tested, points = tested[seen], points[seen]
     table = _Casters.of(ego_xy[step], boxes[agent, step]).table  # (16, K)
-    chunk = max(1, _PAIRS_PER_CHUNK // max(1, agents * per_agent))
+    chunk = max(1, _PAIRS_PER_CHUNK // max(1, seen.size * per_agent))
     for begin in range(0, step.size, chunk):
         window = slice(begin, begin + chunk)
         at = step[window]
-        # every agent against every occluder state of the window, at that state's step: (A, k, P)
+        # every such agent against every occluder state of the window, at that state's step: (A', k, P)
         shadowed = _Casters(table[:, None, window, None]).cover(points[:, at], range_m)
-        shadowed &= (tested[:, at] & (agent[None, window] != np.arange(agents)[:, None]))[..., None]
+        shadowed &= (tested[:, at] & (agent[None, window] != seen[:, None]))[..., None]
         # the states are sorted by step: fold each step's run of them into that step
         first = np.flatnonzero(np.concatenate([[True], at[1:] != at[:-1]]))
-        hidden[:, at[first]] |= np.logical_or.reduceat(shadowed, first, axis=1)
+        hidden[seen[:, None], at[first]] |= np.logical_or.reduceat(shadowed, first, axis=1)
     return hidden
 
 
