@@ -6,10 +6,16 @@ import numpy as np
 import pyarrow as pa
 
 
+def starts_of(lengths: np.ndarray) -> np.ndarray:
+    """(n + 1,) int64: where each of n rows with the given lengths begins, and where the last ends."""
+    starts = np.zeros(len(lengths) + 1, np.int64)
+    np.cumsum(lengths, out=starts[1:])
+    return starts
+
+
 def offsets_of(lengths: np.ndarray) -> np.ndarray:
-    """(n + 1,) int32 offsets of rows with the given lengths."""
-    offsets = np.zeros(len(lengths) + 1, np.int64)
-    np.cumsum(lengths, out=offsets[1:])
+    """(n + 1,) int32 offsets of rows with the given lengths, as Arrow's lists hold them."""
+    offsets = starts_of(lengths)
     if offsets[-1] > np.iinfo(np.int32).max:
         raise ValueError("a row group holds more than 2**31 list items; use smaller row groups")
     return offsets.astype(np.int32)
@@ -27,12 +33,18 @@ def nested_list_array(values: np.ndarray, inner: np.ndarray, outer: np.ndarray, 
     return list_array(list_array(values, inner, type_), outer)
 
 
-def flat(array: pa.Array) -> tuple[np.ndarray, np.ndarray]:
-    """``(values, lengths)`` of a list array: its items and how many each row holds."""
+def items(array: pa.Array | pa.ChunkedArray) -> tuple[pa.Array, np.ndarray]:
+    """``(values, starts)`` of a list array: its items, and where each row's begin, (rows + 1,) from 0."""
     if isinstance(array, pa.ChunkedArray):
         array = array.chunk(0) if array.num_chunks == 1 else array.combine_chunks()
-    offsets = np.asarray(array.offsets)
-    return array.values.slice(offsets[0], offsets[-1] - offsets[0]), np.diff(offsets)
+    offsets = np.asarray(array.offsets, np.int64)
+    return array.values.slice(offsets[0], offsets[-1] - offsets[0]), offsets - offsets[0]
+
+
+def flat(array: pa.Array) -> tuple[pa.Array, np.ndarray]:
+    """``(values, lengths)`` of a list array: its items and how many each row holds."""
+    values, starts = items(array)
+    return values, np.diff(starts)
 
 
 def numpy_of(array: pa.Array) -> np.ndarray:

@@ -15,7 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
-from occsim.datasets.arrow import flat_numpy, list_array, nested_list_array
+from occsim.datasets.arrow import flat_numpy, list_array, nested_list_array, starts_of
 from occsim.sample import Sample
 from occsim.scene import Ragged
 
@@ -151,7 +151,7 @@ def table_to_samples(table: pa.Table) -> list[Sample]:
 
     def split(name, depth=1):
         values, lengths = flat_numpy(col[name], depth)
-        return values, [np.concatenate([[0], np.cumsum(level)]) for level in lengths]
+        return values, [starts_of(level) for level in lengths]
 
     agent_ids, (agent_off,) = split("agent_ids")
     per_agent = {}

@@ -20,7 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from occsim.config import STORAGE
-from occsim.datasets.arrow import flat, flat_numpy, list_array, nested_list_array, numpy_of
+from occsim.datasets.arrow import flat, flat_numpy, items, list_array, nested_list_array, numpy_of, starts_of
 from occsim.errors import OccsimError
 from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Ragged, Scene, Signals, Tracks
 
@@ -303,15 +303,6 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
     return pa.Table.from_pydict(columns, schema=SCENES_SCHEMA)
 
 
-def _lists(column: pa.Array | pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
-    """``(values, offsets)`` of a list column: its items as numpy, and where each row's begin, (rows + 1,)."""
-    if isinstance(column, pa.ChunkedArray):
-        column = column.chunk(0) if column.num_chunks == 1 else column.combine_chunks()
-    offsets = np.asarray(column.offsets, np.int64)
-    values = numpy_of(column.values.slice(offsets[0], offsets[-1] - offsets[0]))
-    return values, offsets - offsets[0]
-
-
 def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
     """The scenes of a table in :data:`SCENES_SCHEMA`, decoded column by column.
 
@@ -324,11 +315,15 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
         if name not in col:  # left out by the reader: no links, no signal steps
             col[name] = pa.array([[]] * rows, SCENES_SCHEMA.field(name).type)
     ids = col["scenario_id"].to_pylist()
-    lists = {name: _lists(col[name]) for name in _FLAT_LISTS if name in col}
+    lists = {}
+    for name in _FLAT_LISTS:
+        if name in col:
+            values, starts = items(col[name])
+            lists[name] = numpy_of(values), starts
     step_of, track_of = lists["timestamps"][1], lists["track_id"][1]
     feature_of, point_of = lists["map_id"][1], lists["map_x_mm"][1]
     point_counts = lists["map_point_count"][0].astype(np.int64)
-    point_sums = np.concatenate([[0], np.cumsum(point_counts)])
+    point_sums = starts_of(point_counts)
     expected = {
         "state": np.diff(step_of) * np.diff(track_of),
         "feature": np.diff(feature_of),
@@ -349,18 +344,18 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
         track_values[name] = _from_mm(track_values[name])
     for name in (*_STATE_FLOATS, "valid"):
         track_values[name] = lists[name][0]
-    state_offsets = np.concatenate([[0], np.cumsum(expected["state"])])
+    state_offsets = starts_of(expected["state"])
     points_all = _from_mm(np.stack([lists[f"map_{a}_mm"][0] for a in "xyz"], axis=1))
     ragged_cols = {}
     for name in ("lane_entry_lanes", "lane_exit_lanes", "stop_sign_lanes"):
         values, (outer, inner) = flat_numpy(col[name], 2)
-        ragged_cols[name] = (values.astype(np.int64, copy=False), np.cumsum([0, *outer]), np.cumsum([0, *inner]))
+        ragged_cols[name] = (values.astype(np.int64, copy=False), starts_of(outer), starts_of(inner))
     sig_lane, (sig_steps, sig_lengths) = flat_numpy(col["signal_lane"], 2)
     sig_lane = sig_lane.astype(np.int64)
     sig_state = flat_numpy(col["signal_state"], 2)[0]
     sig_points = np.stack([_from_mm(flat_numpy(col[f"signal_stop_{a}_mm"], 2)[0]) for a in "xyz"], axis=1)
-    sig_step_offsets = np.cumsum([0, *sig_steps])
-    sig_offsets = np.cumsum([0, *sig_lengths])
+    sig_step_offsets = starts_of(sig_steps)
+    sig_offsets = starts_of(sig_lengths)
     boundaries = _StructRows(col["lane_boundaries"])
     neighbors = _StructRows(col["lane_neighbors"])
     current = col["current_time_index"].to_numpy()
@@ -429,7 +424,7 @@ class _StructRows:
 
     def __init__(self, column):
         values, lengths = flat(column)
-        self.offsets = np.concatenate([[0], np.cumsum(lengths)])
+        self.offsets = starts_of(lengths)
         self.fields = {}
         for field, child in zip(values.type, values.flatten()):
             if pa.types.is_list(field.type):
@@ -437,7 +432,7 @@ class _StructRows:
                 table = np.stack([numpy_of(c).astype(np.int64) for c in rows.flatten()], axis=1)
                 self.fields[field.name] = (
                     table.reshape(len(rows), rows.type.num_fields),
-                    np.concatenate([[0], np.cumsum(inner)]),
+                    starts_of(inner),
                 )
             else:
                 self.fields[field.name] = numpy_of(child).astype(field.type.to_pandas_dtype())

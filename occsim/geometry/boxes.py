@@ -15,7 +15,7 @@ from occsim.config import GEOMETRY
 
 # Corners in units of the half length and half width: front-left, rear-left,
 # rear-right, front-right, which is counter-clockwise.
-_UNIT_CORNERS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+UNIT_CORNERS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -32,7 +32,7 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
     if boxes.shape[-1:] != (5,):
         raise ValueError(f"boxes must have shape (..., 5) [x, y, heading, length, width], got {boxes.shape}")
     cos, sin = np.cos(boxes[..., 2]), np.sin(boxes[..., 2])
-    half = 0.5 * boxes[..., None, 3:5] * _UNIT_CORNERS  # (..., 4, 2) along (length, width)
+    half = 0.5 * boxes[..., None, 3:5] * UNIT_CORNERS  # (..., 4, 2) along (length, width)
     along, across = half[..., 0], half[..., 1]
     x = boxes[..., None, 0] + cos[..., None] * along - sin[..., None] * across
     y = boxes[..., None, 1] + sin[..., None] * along + cos[..., None] * across

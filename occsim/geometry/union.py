@@ -23,6 +23,7 @@ import numpy as np
 import shapely
 
 from occsim.config import GEOMETRY
+from occsim.geometry.boxes import UNIT_CORNERS
 from occsim.geometry.shadows import shadow_polygons
 
 _EMPTY = shapely.Polygon()
@@ -36,8 +37,6 @@ _SNAP = 1e-9
 # The two envelope points at a breakpoint within this share of their distance from the ego are one
 # point (the same chain, or two that cross there), not a spike of rounding.
 _JOIN = 1e-9
-# Box corners in units of the half length and half width, counter-clockwise (as box_corners).
-_UNIT = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
 # Indexed by 3 * (sx + 1) + (sy + 1), where sx, sy in {-1, 0, 1} place the ego in the box frame
 # (behind, beside, ahead of the box; right of, between, left of its sides): the clockwise-most
 # silhouette corner, and how many far-side edges run counter-clockwise from it to the other one.
@@ -45,7 +44,7 @@ _UNIT = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
 # corners in line with it, as shadows.py does. Index 4 (inside) casts nothing.
 _RIGHT = np.array([3, 2, 2, 3, 0, 1, 0, 0, 1])
 _EDGES = np.array([2, 3, 2, 3, 0, 3, 2, 3, 2])
-_CHAIN = _UNIT[(_RIGHT[:, None] + np.arange(4)) % 4]  # (9, 4, 2): chain corners, then the near one
+_CHAIN = UNIT_CORNERS[(_RIGHT[:, None] + np.arange(4)) % 4]  # (9, 4, 2): chain corners, then the near one
 _CHAIN_X, _CHAIN_Y = _CHAIN[..., 0], _CHAIN[..., 1]
 _IS_VERTEX = np.arange(4) <= _EDGES[:, None]  # (9, 4)
 _IS_FAR = np.arange(3) < _EDGES[:, None]  # (9, 3)
@@ -54,7 +53,6 @@ _any, _all = np.logical_or.reduce, np.logical_and.reduce  # without the wrappers
 _min, _max = np.minimum.reduce, np.maximum.reduce
 _ZERO_ONE = np.array([0, 1])
 _TRUE = np.array([True])
-_UPPER = np.triu(np.ones((64, 64), dtype=bool), 1)  # pairs i < j, for up to 64 boxes
 
 
 def shadow_union(ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOMETRY.range_m) -> shapely.Geometry:
@@ -134,7 +132,7 @@ def _envelope_union(ego: np.ndarray, boxes: np.ndarray, range_m: float) -> shape
     # Crossings of two chains, which needs the boxes to overlap: of pairs whose circumcircles meet.
     reach = np.hypot(hl, hw) * (1.0 + 1e-9) + 1e-9
     near = np.abs(centre[:, None] - centre) <= reach[:, None] + reach
-    near &= _UPPER[:count, :count] if count <= len(_UPPER) else np.triu(near, 1)
+    near = np.triu(near, 1)  # each pair once
     first, second = near.nonzero()
     if first.size:
         a, da = start[first, :, None], step[first, :, None]  # (P, 3, 1)

@@ -170,8 +170,20 @@ class SignalLane:
     arrow: bool
 
 
+class _Tabulated:
+    """Routes or paths tabulated alike: ``xy`` ``(count, samples, 2)`` and ``length`` ``(count,)``."""
+
+    @property
+    def count(self) -> int:
+        return len(self.length)
+
+    @property
+    def samples(self) -> int:
+        return self.xy.shape[1]
+
+
 @dataclass(frozen=True)
-class Routes:
+class Routes(_Tabulated):
     """Vehicle routes: chains of lanes from one map edge through the layout to another.
 
     ``R`` routes, each tabulated at ``P`` samples ``STEP_M`` apart in arc length ``s`` (m) from
@@ -233,17 +245,9 @@ class Routes:
     cross_q: np.ndarray
     cross_cw: np.ndarray
 
-    @property
-    def count(self) -> int:
-        return len(self.length)
-
-    @property
-    def samples(self) -> int:
-        return self.xy.shape[1]
-
 
 @dataclass(frozen=True)
-class Paths:
+class Paths(_Tabulated):
     """Pedestrian paths: along a sidewalk, possibly across one crosswalk, along a sidewalk.
 
     ``Q`` paths tabulated like ``Routes``, at ``P`` samples ``PATH_STEP_M`` apart.
@@ -268,14 +272,6 @@ class Paths:
     cw: np.ndarray
     q: np.ndarray
     direction: np.ndarray
-
-    @property
-    def count(self) -> int:
-        return len(self.length)
-
-    @property
-    def samples(self) -> int:
-        return self.xy.shape[1]
 
 
 @dataclass(frozen=True)
