@@ -39,7 +39,8 @@ def overlay(operation, *geometries):
 
 
 def reference(ego, boxes, range_m=GEOMETRY.range_m):
-    shadows = shadow_polygons(ego, boxes, range_m)
+    # GEOS's union can drop a shadow when the same polygon comes twice; a union needs each box once
+    shadows = shadow_polygons(ego, np.unique(np.asarray(boxes, float).reshape(-1, 5), axis=0), range_m)
     # With the ego in line with an edge to within rounding, a shadow polygon can come out folded: mend it.
     broken = ~shapely.is_valid(shadows)
     shadows[broken] = shapely.make_valid(shadows[broken])

@@ -75,7 +75,8 @@ def shadow_union(ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOMETR
     with np.errstate(divide="ignore", invalid="ignore"):
         union = _envelope_union(ego, boxes, float(range_m))
     if union is None:
-        return shapely.union_all(shadow_polygons(ego, boxes, range_m))
+        # GEOS's union can drop a shadow when the same polygon comes twice: give it each box once
+        return shapely.union_all(shadow_polygons(ego, np.unique(boxes, axis=0), range_m))
     return union
 
 
