@@ -13,6 +13,8 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue
+import sys
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -92,17 +94,18 @@ def run_tasks(
     task to raise stops the run: the others are cancelled and the error
     propagates, so a stage never carries on past a failure it was told to stop at.
     """
-    bar = tqdm(total=sum(sizes), desc=desc, unit=unit, disable=not progress, dynamic_ncols=True, smoothing=0.1)
-    try:
-        if executor.kind == "dask":
-            from occsim.cluster import run_on_dask
+    def new_bar():
+        return tqdm(total=sum(sizes), desc=desc, unit=unit, disable=not progress, dynamic_ncols=True, smoothing=0.1)
 
+    if executor.kind == "dask":
+        from occsim.cluster import run_on_dask
+
+        with new_bar() as bar:
             return run_on_dask(fn, tasks, sizes, executor, bar)
-        if executor.count <= 1 or len(tasks) <= 1:
+    if executor.count <= 1 or len(tasks) <= 1:
+        with new_bar() as bar:
             return _run_here(fn, tasks, bar)
-        return _run_on_processes(fn, tasks, executor.count, bar)
-    finally:
-        bar.close()
+    return _run_on_processes(fn, tasks, executor.count, new_bar)
 
 
 def _run_here(fn, tasks, bar) -> list[Any]:
@@ -114,27 +117,45 @@ def _run_here(fn, tasks, bar) -> list[Any]:
         _report = None
 
 
-def _run_on_processes(fn, tasks, workers: int, bar) -> list[Any]:
-    # Workers fork from a server that has imported the task's module (and with it numpy, pyarrow
-    # and the compiled decoder) once, rather than each importing them again.
+def _start_method(fn) -> mp.context.BaseContext:
+    """Fork this process's workers from itself where that is safe, or else from a fork server.
+
+    A forked worker starts in milliseconds with everything this process has
+    imported and compiled; a fork server's workers first import the task's
+    module (numpy, pyarrow, the compiled decoder), a fixed half second or so
+    that a short run feels. Forking is safe while no other Python thread runs
+    (tqdm's monitor only sleeps between bar refreshes) and no library that
+    keeps its own threads busy (TensorFlow, in a training session that calls
+    the API) is loaded; in any other case the fork server starts the workers.
+    """
+    others = [t for t in threading.enumerate() if t is not threading.current_thread() and t is not tqdm.monitor]
+    if "fork" in mp.get_all_start_methods() and not others and "tensorflow" not in sys.modules:
+        return mp.get_context("fork")
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload([fn.__module__])
+    return ctx
+
+
+def _run_on_processes(fn, tasks, workers: int, new_bar) -> list[Any]:
+    ctx = _start_method(fn)
     q = ctx.Queue()
     results: list[Any] = [None] * len(tasks)
     with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(q,)) as pool:
+        # the workers start at the first submit, before the bar's own thread does
         pending = {pool.submit(fn, task): i for i, task in enumerate(tasks)}
-        try:
-            while pending:
-                done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                _drain(q, bar)
-                for future in done:
-                    results[pending.pop(future)] = future.result()
-        except BaseException:
-            for future in pending:
-                future.cancel()
-            pool.shutdown(wait=True, cancel_futures=True)
-            raise
-    _drain(q, bar)
+        with new_bar() as bar:
+            try:
+                while pending:
+                    done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                    _drain(q, bar)
+                    for future in done:
+                        results[pending.pop(future)] = future.result()
+            except BaseException:
+                for future in pending:
+                    future.cancel()
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
+            _drain(q, bar)
     return results
 
 

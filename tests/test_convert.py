@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -19,6 +20,7 @@ import pytest
 from occsim.convert import convert
 from occsim.datasets.scenes import read_scenes
 from occsim.errors import OccsimError, RecordError
+from occsim.executor import _start_method
 from occsim.womd.scenario import decode_scenario
 from tests.factories import framed, protos, small_scenario, tf_example_record, write_scenarios
 from tests.womd_reference import from_scene, reference
@@ -103,6 +105,21 @@ def test_two_runs_and_two_worker_counts_give_identical_rows(inputs, tmp_path):
     convert([str(inputs)], tmp_path / "again", shard_size=2, workers=1, progress=False)
     assert rows_of(tmp_path / "one") == rows_of(tmp_path / "two") == rows_of(tmp_path / "again")
     assert sorted(p.name for p in (tmp_path / "one").iterdir()) == sorted(p.name for p in (tmp_path / "two").iterdir())
+
+
+def test_workers_from_a_fork_server_while_another_thread_runs(inputs, tmp_path):
+    assert _start_method(convert).get_start_method() == "fork"
+    release = threading.Event()
+    busy = threading.Thread(target=release.wait)
+    busy.start()
+    try:
+        assert _start_method(convert).get_start_method() == "forkserver"
+        convert([str(inputs)], tmp_path / "served", shard_size=2, workers=2, progress=False)
+    finally:
+        release.set()
+        busy.join()
+    convert([str(inputs)], tmp_path / "forked", shard_size=2, workers=2, progress=False)
+    assert rows_of(tmp_path / "served") == rows_of(tmp_path / "forked")
 
 
 def test_limit_shard_size_and_manifest(inputs, tmp_path):
