@@ -9,10 +9,11 @@ corners, the two silhouette rays, and an arc of the range circle.
 Point tests (:func:`in_shadow`, and :func:`hidden_mask` for the point rules) are
 exact: a point outside B is in its shadow when it lies between the two
 silhouette rays and past the chord joining the silhouette corners, three cross
-products in ego-relative coordinates. The silhouette corners are picked by the
-signs of the same cross products (the farther of two corners in line with the ego,
-so that a silhouette ray never runs back along an edge of B), and the arc between
-them by bearings relative to the bearing of B's centre, which never wrap around. Polygons
+products in ego-relative coordinates. The silhouette corners follow from which
+of the nine regions around B (in B's frame) holds the ego (the farther of two
+corners in line with the ego, so that a silhouette ray never runs back along an
+edge of B), and the arc between them is the angle between the two silhouette
+rays, which never exceeds pi. Polygons
 (:func:`shadow_polygons`, and the ``fraction`` rule) sample the arc every
 ``GEOMETRY.arc_step_rad``, so they agree with the point test to within the
 arc's sagitta (about 2 mm at 60 m and 1 degree).
@@ -102,53 +103,57 @@ def parse_visibility(text: str) -> VisibilityRule:
     raise ValueError(f"unknown visibility rule {text!r}; valid forms: {_VALID_FORMS}")
 
 
-def _silhouette(
-    ego_xy: np.ndarray, boxes: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Corners seen from the ego, and which two are the extreme silhouette corners.
+# The silhouette of a box by where the ego lies in the box's frame, indexed by
+# 3 * (sx + 1) + (sy + 1) for sx, sy in {-1, 0, 1} (behind, beside, ahead of the
+# box; right of, between, left of its sides): the clockwise-most silhouette corner
+# (an index into UNIT_CORNERS), and how many far-side edges run counter-clockwise
+# from it to the other, the counter-clockwise-most. An ego in line with an edge
+# counts as in the corner region, which picks the farther of the two corners in
+# line with it: the nearer one would send the silhouette ray back along the
+# box's edge, and the polygon would cross itself there. Index 4 (inside) casts nothing.
+SILHOUETTE_RIGHT = np.array([3, 2, 2, 3, 0, 1, 0, 0, 1])
+SILHOUETTE_EDGES = np.array([2, 3, 2, 3, 0, 3, 2, 3, 2])
+
+
+def silhouette_region(
+    along: np.ndarray, across: np.ndarray, half_length: np.ndarray, half_width: np.ndarray
+) -> np.ndarray:
+    """``(...)`` the index into :data:`SILHOUETTE_RIGHT` of egos at ``(along, across)`` in their boxes' frames."""
+    sx = (along >= half_length).view(np.int8) - (along <= -half_length).view(np.int8)
+    sy = (across >= half_width).view(np.int8) - (across <= -half_width).view(np.int8)
+    return 3 * sx + sy + 4
+
+
+def _silhouette(ego_xy: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Corners seen from the ego, and the extreme silhouette rays.
 
     Args:
         ego_xy: ``(..., 2)`` and boxes ``(..., 5)``, same leading shape.
 
     Returns:
         ``corners`` ``(..., 4, 2)``, counter-clockwise (exactly :func:`box_corners`, so
-        that shadows share the box's edges bit for bit); ``rays`` ``(..., 4, 2)``,
-        the corners relative to the ego; ``right`` and ``left`` ``(...)`` int, the
-        corner indices at the clockwise-most and the counter-clockwise-most
-        bearing, the farther one where two corners share that bearing (the ego in
-        line with an edge).
+        that shadows share the box's edges bit for bit); ``right`` and ``left``
+        ``(...)`` int, the indices of the clockwise-most and the counter-clockwise-most
+        silhouette corners; ``right_ray`` and
+        ``left_ray`` ``(..., 2)``, the clockwise-most and the counter-clockwise-most
+        silhouette corners relative to the ego (see :data:`SILHOUETTE_RIGHT`).
     """
     corners = box_corners(boxes)
-    rays = corners - ego_xy[..., None, :]
-    # cross[..., i, j] > 0 where corner j lies counter-clockwise of corner i. Each
-    # corner plays the other three and the one that beats all of them is the
-    # silhouette corner: orientation signs rather than rounded bearings, so that a
-    # corner in line with another (cross exactly 0) gives way to the farther one.
-    # Picking the nearer would send the silhouette ray back along the box's edge,
-    # and the polygon would cross itself there.
-    cross = rays[..., :, None, 0] * rays[..., None, :, 1] - rays[..., :, None, 1] * rays[..., None, :, 0]
-    reach = np.einsum("...i,...i->...", rays, rays)
-    farther = (cross == 0.0) & (reach[..., :, None] > reach[..., None, :])
-    right = np.argmax(((cross > 0.0) | farther).sum(axis=-1), axis=-1)
-    left = np.argmax(((cross < 0.0) | farther).sum(axis=-1), axis=-1)
-    return corners, rays, right, left
+    local = to_box_frame(ego_xy, boxes)
+    region = silhouette_region(local[..., 0], local[..., 1], 0.5 * boxes[..., 3], 0.5 * boxes[..., 4])
+    right = SILHOUETTE_RIGHT[region]
+    left = right + SILHOUETTE_EDGES[region]
+    left %= 4
+    pick = np.stack([right, left], axis=-1)[..., None]  # (..., 2, 1)
+    rays = np.take_along_axis(corners, pick, axis=-2) - ego_xy[..., None, :]
+    return corners, right, left, rays[..., 0, :], rays[..., 1, :]
 
 
-def _span(
-    ego_xy: np.ndarray, boxes: np.ndarray, rays: np.ndarray, right: np.ndarray, left: np.ndarray
-) -> np.ndarray:
-    """``(...)`` the angle (rad) from the clockwise-most silhouette corner to the other (see :func:`_silhouette`)."""
-    # Bearings relative to the bearing of the centre: a box the ego is outside of
-    # spans less than pi, so these never wrap around.
-    towards = boxes[..., None, :2] - ego_xy[..., None, :]
-    bearing = np.arctan2(
-        towards[..., 0] * rays[..., 1] - towards[..., 1] * rays[..., 0],
-        np.einsum("...i,...i->...", towards, rays),
-    )
-    span = np.take_along_axis(bearing, left[..., None], axis=-1) - np.take_along_axis(
-        bearing, right[..., None], axis=-1
-    )
-    return np.maximum(span[..., 0], 0.0)
+def _span(right_ray: np.ndarray, left_ray: np.ndarray) -> np.ndarray:
+    """``(...)`` the angle (rad) from the clockwise-most silhouette ray to the other, in [0, pi]."""
+    cross = right_ray[..., 0] * left_ray[..., 1] - right_ray[..., 1] * left_ray[..., 0]
+    dot = right_ray[..., 0] * left_ray[..., 0] + right_ray[..., 1] * left_ray[..., 1]
+    return np.maximum(np.arctan2(cross, dot), 0.0)
 
 
 class _Casters:
@@ -168,32 +173,25 @@ class _Casters:
     @classmethod
     def of(cls, ego_xy: np.ndarray, boxes: np.ndarray) -> _Casters:
         """From ``(..., 2)`` egos and ``(..., 5)`` boxes of the same leading shape."""
-        _, rays, right, left = _silhouette(ego_xy, boxes)
-        right_ray = np.take_along_axis(rays, right[..., None, None], axis=-2)[..., 0, :]
-        left_ray = np.take_along_axis(rays, left[..., None, None], axis=-2)[..., 0, :]
-        chord = left_ray - right_ray
-        offset = chord[..., 0] * right_ray[..., 1] - chord[..., 1] * right_ray[..., 0]
-        centre = boxes[..., :2] - ego_xy
-        cos, sin = np.cos(boxes[..., 2]), np.sin(boxes[..., 2])
-        half_length, half_width = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
+        *_, right_ray, left_ray = _silhouette(ego_xy, boxes)
+        table = np.empty((16, *boxes.shape[:-1]))
+        ego = np.moveaxis(ego_xy, -1, 0)
+        table[0:2] = ego
+        table[2:4] = np.moveaxis(right_ray, -1, 0)
+        table[4:6] = np.moveaxis(left_ray, -1, 0)
+        np.subtract(table[4:6], table[2:4], out=table[6:8])  # the chord
+        table[8] = table[6] * table[3] - table[7] * table[2]
+        centre = table[9:11]
+        np.subtract(np.moveaxis(boxes[..., :2], -1, 0), ego, out=centre)
+        np.cos(boxes[..., 2], out=table[11, ...])
+        np.sin(boxes[..., 2], out=table[12, ...])
+        np.multiply(np.moveaxis(boxes[..., 3:5], -1, 0), 0.5, out=table[13:15])
+        cos, sin, half_length, half_width = table[11:15]
         # the ego in the box's frame is minus the centre there: the test of :func:`in_box`
-        inside = (np.abs(cos * centre[..., 0] + sin * centre[..., 1]) <= half_length) & (
-            np.abs(cos * centre[..., 1] - sin * centre[..., 0]) <= half_width
+        table[15] = (np.abs(cos * centre[0] + sin * centre[1]) > half_length) | (
+            np.abs(cos * centre[1] - sin * centre[0]) > half_width
         )
-        rows = [
-            *np.moveaxis(ego_xy, -1, 0),
-            *np.moveaxis(right_ray, -1, 0),
-            *np.moveaxis(left_ray, -1, 0),
-            *np.moveaxis(chord, -1, 0),
-            offset,
-            *np.moveaxis(centre, -1, 0),
-            cos,
-            sin,
-            half_length,
-            half_width,
-            ~inside,
-        ]
-        return cls(np.stack(rows))
+        return cls(table)
 
     def cover(self, points: np.ndarray, range_m: float) -> np.ndarray:
         """Whether ``(..., 2)`` points, broadcast against the casters, lie in their shadows."""
@@ -235,12 +233,24 @@ def in_shadow(
     return casters.cover(np.asarray(points, dtype=float), range_m)
 
 
-def _disks(ego_xy: np.ndarray, range_m: float) -> np.ndarray:
-    """``(N,)`` polygons of the range circle around each ``(N, 2)`` ego, vertices every arc step."""
+def _sectors(ego_xy: np.ndarray, start: np.ndarray, span: np.ndarray, range_m: float) -> np.ndarray:
+    """``(N,)`` polygons: the range circle's sector from each bearing ``start`` over ``span``, a step wider each way.
+
+    The arc's vertices are those of the circle drawn with one vertex every whole
+    arc step of bearing, so that within the sector it is that circle, and
+    cutting a shadow by the sector is cutting it by the circle, with fewer
+    vertices for GEOS to go through.
+    """
     count = math.ceil(2.0 * math.pi / GEOMETRY.arc_step_rad)
-    theta = np.linspace(0.0, 2.0 * math.pi, count, endpoint=False)
-    ring = range_m * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
-    return shapely.polygons(ego_xy[:, None, :] + ring)
+    step = 2.0 * math.pi / count
+    first = np.floor(start / step).astype(np.int64) - 1
+    vertices = np.ceil((start + span) / step).astype(np.int64) + 2 - first  # the arc's, and the centre
+    owner = np.repeat(np.arange(len(start)), vertices)
+    index = np.arange(owner.size) - np.repeat(np.cumsum(vertices) - vertices, vertices)
+    theta = (first[owner] + index) * step
+    radius = np.where(index < vertices[owner] - 1, range_m, 0.0)
+    coords = ego_xy[owner] + radius[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    return shapely.polygons(shapely.linearrings(coords, indices=owner))
 
 
 def shadow_polygons(ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOMETRY.range_m) -> np.ndarray:
@@ -269,14 +279,14 @@ def shadow_polygons(ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOM
     if casting.size == 0:
         return out
     ego, boxes = ego[casting], boxes[casting]
-    corners, rays, right, left = _silhouette(ego, boxes)
-    span = _span(ego, boxes, rays, right, left)
+    corners, right, left, right_ray, left_ray = _silhouette(ego, boxes)
+    span = _span(right_ray, left_ray)
     rows = np.arange(len(boxes))
-    start = np.arctan2(rays[rows, right, 1], rays[rows, right, 0])
+    start = np.arctan2(right_ray[:, 1], right_ray[:, 0])
 
     # A corner beyond the arc's chords would fold the polygon: draw those shadows
     # out past the box, then clip them to the range circle.
-    reach = np.linalg.norm(rays, axis=-1).max(axis=1)
+    reach = np.linalg.norm(corners - ego[:, None], axis=-1).max(axis=1)
     cos_half_step = math.cos(0.5 * GEOMETRY.arc_step_rad)
     clip = reach >= range_m * cos_half_step
     radius = np.where(clip, reach / cos_half_step + 1.0, range_m)
@@ -294,7 +304,7 @@ def shadow_polygons(ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOM
     coords = np.where(on_arc[:, None], arc_xy, chain_xy)
     polygons = shapely.polygons(shapely.linearrings(coords, indices=owner))
     if clip.any():
-        clipped = shapely.intersection(polygons[clip], _disks(ego[clip], range_m))
+        clipped = shapely.intersection(polygons[clip], _sectors(ego[clip], start[clip], span[clip], range_m))
         # Where the circle only grazes the box, the cut also leaves lines and points: keep the area.
         mixed = shapely.get_type_id(clipped) == shapely.GeometryType.GEOMETRYCOLLECTION
         clipped[mixed] = shapely.buffer(clipped[mixed], 0.0)

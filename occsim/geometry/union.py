@@ -24,7 +24,7 @@ import shapely
 
 from occsim.config import GEOMETRY
 from occsim.geometry.boxes import UNIT_CORNERS
-from occsim.geometry.shadows import shadow_polygons
+from occsim.geometry.shadows import SILHOUETTE_EDGES, SILHOUETTE_RIGHT, shadow_polygons, silhouette_region
 
 _EMPTY = shapely.Polygon()
 _TWO_PI = 2.0 * math.pi
@@ -37,17 +37,12 @@ _SNAP = 1e-9
 # The two envelope points at a breakpoint within this share of their distance from the ego are one
 # point (the same chain, or two that cross there), not a spike of rounding.
 _JOIN = 1e-9
-# Indexed by 3 * (sx + 1) + (sy + 1), where sx, sy in {-1, 0, 1} place the ego in the box frame
-# (behind, beside, ahead of the box; right of, between, left of its sides): the clockwise-most
-# silhouette corner, and how many far-side edges run counter-clockwise from it to the other one.
-# An ego in line with an edge counts as in the corner region, which picks the farther of the two
-# corners in line with it, as shadows.py does. Index 4 (inside) casts nothing.
-_RIGHT = np.array([3, 2, 2, 3, 0, 1, 0, 0, 1])
-_EDGES = np.array([2, 3, 2, 3, 0, 3, 2, 3, 2])
-_CHAIN = UNIT_CORNERS[(_RIGHT[:, None] + np.arange(4)) % 4]  # (9, 4, 2): chain corners, then the near one
+# Per silhouette region (see shadows.py): the chain corners from the clockwise-most silhouette
+# corner on, then the near one, and which of them are vertices of the chain and which edges far.
+_CHAIN = UNIT_CORNERS[(SILHOUETTE_RIGHT[:, None] + np.arange(4)) % 4]  # (9, 4, 2)
 _CHAIN_X, _CHAIN_Y = _CHAIN[..., 0], _CHAIN[..., 1]
-_IS_VERTEX = np.arange(4) <= _EDGES[:, None]  # (9, 4)
-_IS_FAR = np.arange(3) < _EDGES[:, None]  # (9, 3)
+_IS_VERTEX = np.arange(4) <= SILHOUETTE_EDGES[:, None]  # (9, 4)
+_IS_FAR = np.arange(3) < SILHOUETTE_EDGES[:, None]  # (9, 3)
 _PLUS_MINUS = np.array([-1.0, 1.0])[:, None, None]
 _any, _all = np.logical_or.reduce, np.logical_and.reduce  # without the wrappers of .any(), .all()
 _min, _max = np.minimum.reduce, np.maximum.reduce
@@ -103,8 +98,7 @@ def _envelope_union(ego: np.ndarray, boxes: np.ndarray, range_m: float) -> shape
 
     # Far chains, (M, 4): from the clockwise-most silhouette corner counter-clockwise to the other,
     # padded with the near corner; their bearings in [0, 2 pi), and relative to the first corner.
-    sx = (lx >= hl).view(np.int8) - (lx <= -hl).view(np.int8)
-    region = 3 * sx + ((ly >= hw).view(np.int8) - (ly <= -hw).view(np.int8) + 4)
+    region = silhouette_region(lx, ly, hl, hw)
     centre = cx + 1j * cy
     along = (cos + 1j * sin) * hl
     across = 1j * (hw / hl) * along
@@ -112,7 +106,7 @@ def _envelope_union(ego: np.ndarray, boxes: np.ndarray, range_m: float) -> shape
     bearing = np.arctan2(corner.imag, corner.real) % _TWO_PI
     turn = corner * corner[:, :1].conj()
     rel = np.arctan2(turn.imag, turn.real)
-    span = rel[rows, _EDGES[region]]
+    span = rel[rows, SILHOUETTE_EDGES[region]]
     # Chain edges, (M, 3): start and step (NaN for the near edge that pads a two-edge chain).
     start = corner[:, :3]
     step = np.where(_IS_FAR[region], corner[:, 1:] - start, np.nan)
