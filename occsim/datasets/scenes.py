@@ -144,6 +144,20 @@ _POINT_COLUMNS = [f"map_{axis}_mm" for axis in "xyz"]
 _FLAT_LISTS = [f.name for f in SCENES_SCHEMA if pa.types.is_list(f.type) and not pa.types.is_nested(f.type.value_type)]
 """Columns of one list per scene of plain values."""
 
+_SCENE_DTYPES = {
+    "track_id": np.int64,
+    "track_type": np.int8,
+    "map_id": np.int64,
+    "map_kind": np.int8,
+    "map_subtype": np.int8,
+    "lane_speed_limit_mph": np.float64,
+    "lane_interpolating": bool,
+    "predict_index": np.int32,
+    "predict_difficulty": np.int8,
+    "objects_of_interest": np.int64,
+}
+"""The dtype of each plain list column in a :class:`Scene`, where it differs from the stored one."""
+
 LINK_COLUMNS = ["lane_boundaries", "lane_neighbors"] + [f.name for f in SCENES_SCHEMA if f.name.startswith("signal_")]
 """Lane links and signal states: the columns a reader may leave out (see :class:`ScenesDataset`)."""
 
@@ -319,7 +333,10 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
     for name in _FLAT_LISTS:
         if name in col:
             values, starts = items(col[name])
-            lists[name] = numpy_of(values), starts
+            values = numpy_of(values)
+            if name in _SCENE_DTYPES:
+                values = values.astype(_SCENE_DTYPES[name], copy=False)
+            lists[name] = values, starts
     step_of, track_of = lists["timestamps"][1], lists["track_id"][1]
     feature_of, point_of = lists["map_id"][1], lists["map_x_mm"][1]
     point_counts = lists["map_point_count"][0].astype(np.int64)
@@ -352,7 +369,7 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
         ragged_cols[name] = (values.astype(np.int64, copy=False), starts_of(outer), starts_of(inner))
     sig_lane, (sig_steps, sig_lengths) = flat_numpy(col["signal_lane"], 2)
     sig_lane = sig_lane.astype(np.int64)
-    sig_state = flat_numpy(col["signal_state"], 2)[0]
+    sig_state = flat_numpy(col["signal_state"], 2)[0].astype(np.int8, copy=False)
     sig_points = np.stack([_from_mm(flat_numpy(col[f"signal_stop_{a}_mm"], 2)[0]) for a in "xyz"], axis=1)
     sig_step_offsets = starts_of(sig_steps)
     sig_offsets = starts_of(sig_lengths)
@@ -369,22 +386,22 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
         shape = (int(track_of[r + 1] - track_of[r]), int(step_of[r + 1] - step_of[r]))
         states = slice(state_offsets[r], state_offsets[r + 1])
         tracks = Tracks(
-            id=per_row("track_id", r).astype(np.int64),
-            type=per_row("track_type", r).astype(np.int8),
+            id=per_row("track_id", r),
+            type=per_row("track_type", r),
             **{name: values[states].reshape(shape) for name, values in track_values.items()},
         )
         raggeds = {}
         for name, (values, outer, inner) in ragged_cols.items():
             raggeds[name] = ragged(values, inner, outer[r], outer[r + 1])
         map_features = MapFeatures(
-            id=per_row("map_id", r).astype(np.int64),
-            kind=per_row("map_kind", r).astype(np.int8),
-            subtype=per_row("map_subtype", r).astype(np.int8),
+            id=per_row("map_id", r),
+            kind=per_row("map_kind", r),
+            subtype=per_row("map_subtype", r),
             points=Ragged.from_lengths(
                 points_all[point_of[r] : point_of[r + 1]], point_counts[feature_of[r] : feature_of[r + 1]]
             ),
-            speed_limit_mph=per_row("lane_speed_limit_mph", r).astype(np.float64),
-            interpolating=per_row("lane_interpolating", r).astype(bool),
+            speed_limit_mph=per_row("lane_speed_limit_mph", r),
+            interpolating=per_row("lane_interpolating", r),
             entry_lanes=raggeds["lane_entry_lanes"],
             exit_lanes=raggeds["lane_exit_lanes"],
             stop_sign_lanes=raggeds["stop_sign_lanes"],
@@ -395,7 +412,7 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
         signal_items = slice(sig_offsets[g0], sig_offsets[g1])
         signals = Signals(
             lane=ragged(sig_lane, sig_offsets, g0, g1),
-            state=sig_state[signal_items].astype(np.int8),
+            state=sig_state[signal_items],
             stop_point=sig_points[signal_items],
         )
         scenes.append(
@@ -404,9 +421,9 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
                 timestamps=per_row("timestamps", r),
                 current_time_index=int(current[r]),
                 sdc_index=int(sdc[r]),
-                predict_index=per_row("predict_index", r).astype(np.int32),
-                predict_difficulty=per_row("predict_difficulty", r).astype(np.int8),
-                objects_of_interest=per_row("objects_of_interest", r).astype(np.int64),
+                predict_index=per_row("predict_index", r),
+                predict_difficulty=per_row("predict_difficulty", r),
+                objects_of_interest=per_row("objects_of_interest", r),
                 tracks=tracks,
                 map=map_features,
                 signals=signals,
@@ -519,7 +536,8 @@ def iter_shard(file: str | Path, columns: list[str] | None = None) -> Iterator[S
     groups = parquet.num_row_groups
 
     def scenes_of(group: int) -> list[Scene]:
-        return table_to_scenes(parquet.read_row_group(group, columns=columns))
+        # one thread reads: more would only take the core the caller works on
+        return table_to_scenes(parquet.read_row_group(group, columns=columns, use_threads=False))
 
     with ThreadPoolExecutor(1, thread_name_prefix="occsim-read") as reader:
         ahead = reader.submit(scenes_of, 0) if groups else None
