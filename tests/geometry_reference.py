@@ -115,6 +115,16 @@ def _casters(ego, boxes, valid, active, step: int, range_m: float, margin: float
     return casters, ambiguous
 
 
+def ego_on_a_caster(ego_xy, boxes, valid, active, margin: float = 1e-6) -> bool:
+    """Whether the ego lies within ``margin`` of an active box: whether it casts may go either way."""
+    for s in range(len(ego_xy)):
+        ego = Point(float(ego_xy[s][0]), float(ego_xy[s][1]))
+        for j in range(len(boxes)):
+            if active[j] and valid[j, s] and box_polygon(boxes[j, s]).exterior.distance(ego) < margin:
+                return True
+    return False
+
+
 def fraction_tolerance(ego_xy, boxes, range_m: float) -> np.ndarray:
     """``(A, T)`` how far the engine's area fraction may be from :func:`hidden_fraction`'s."""
     agents, steps = np.shape(boxes)[:2]

@@ -8,7 +8,7 @@ from functools import partial
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -467,6 +467,8 @@ def test_hidden_mask_matches_the_reference(rule, case):
 @given(case=scenes())
 def test_hidden_fraction_matches_the_reference(case):
     ego, boxes, valid, active, range_m = case
+    # an ego within rounding of a box's edge may be in it or not (the point rules mark this ambiguous)
+    assume(not ref.ego_on_a_caster(ego, boxes, valid, active))
     got = hidden_fraction(ego, boxes, valid, active, range_m)
     expected = ref.hidden_fraction(ego, boxes, valid, active, range_m)
     assert (np.abs(got - expected) <= ref.fraction_tolerance(ego, boxes, range_m)).all()

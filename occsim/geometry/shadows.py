@@ -149,11 +149,21 @@ def _silhouette(ego_xy: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.n
     return corners, right, left, rays[..., 0, :], rays[..., 1, :]
 
 
-def _span(right_ray: np.ndarray, left_ray: np.ndarray) -> np.ndarray:
-    """``(...)`` the angle (rad) from the clockwise-most silhouette ray to the other, in [0, pi]."""
-    cross = right_ray[..., 0] * left_ray[..., 1] - right_ray[..., 1] * left_ray[..., 0]
-    dot = right_ray[..., 0] * left_ray[..., 0] + right_ray[..., 1] * left_ray[..., 1]
-    return np.maximum(np.arctan2(cross, dot), 0.0)
+def _span(towards: np.ndarray, right_ray: np.ndarray, left_ray: np.ndarray) -> np.ndarray:
+    """``(...)`` the angle (rad) from the clockwise-most silhouette ray to the other.
+
+    Bearings are taken relative to ``towards``, the box centre relative to the ego:
+    a box the ego is outside of spans less than pi around it, so they never wrap
+    around, not even for a box whose edge runs within rounding of the ego.
+    """
+
+    def bearing(ray):
+        return np.arctan2(
+            towards[..., 0] * ray[..., 1] - towards[..., 1] * ray[..., 0],
+            towards[..., 0] * ray[..., 0] + towards[..., 1] * ray[..., 1],
+        )
+
+    return np.maximum(bearing(left_ray) - bearing(right_ray), 0.0)
 
 
 class _Casters:
@@ -195,19 +205,36 @@ class _Casters:
 
     def cover(self, points: np.ndarray, range_m: float) -> np.ndarray:
         """Whether ``(..., 2)`` points, broadcast against the casters, lie in their shadows."""
-        ego_x, ego_y, right_x, right_y, left_x, left_y, chord_x, chord_y = self.table[:8]
-        offset, centre_x, centre_y, cos, sin, half_length, half_width, casts = self.table[8:]
-        x = points[..., 0] - ego_x
-        y = points[..., 1] - ego_y
+        table = self.table
+        x = points[..., 0] - table[0]
+        y = points[..., 1] - table[1]
         # Between the silhouette rays and past the chord joining their corners, a point's
         # segment crosses that chord, which lies in the (convex) box; and a segment that
-        # meets the box leaves it through the far side, which lies past the chord.
-        between = (right_x * y - right_y * x >= 0.0) & (x * left_y - y * left_x >= 0.0)
+        # meets the box leaves it through the far side, which lies past the chord. The
+        # first test rules out most pairs; the others run on the pairs it leaves.
+        between = (table[2] * y - table[3] * x >= 0.0) & (x * table[5] - y * table[4] >= 0.0)
+        shape = between.shape
+        where = np.flatnonzero(between)
+        x, y = x.reshape(-1)[where], y.reshape(-1)[where]
+        _, _, _, _, _, _, chord_x, chord_y, offset, centre_x, centre_y, cos, sin, half_length, half_width, casts = (
+            _at(table, where, shape)
+        )
         past = chord_x * y - chord_y * x <= offset
         near = x * x + y * y <= range_m * range_m
         dx, dy = x - centre_x, y - centre_y
         outside = (np.abs(cos * dx + sin * dy) > half_length) | (np.abs(cos * dy - sin * dx) > half_width)
-        return between & past & near & outside & (casts > 0.0)
+        covered = np.zeros(between.size, dtype=bool)
+        covered[where[past & near & outside & (casts > 0.0)]] = True
+        return covered.reshape(shape)
+
+
+def _at(table: np.ndarray, where: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``(rows, m)``: the columns of a ``(rows, ...)`` table, broadcast to ``shape``, at flat indices ``where``."""
+    own = table.shape[1:]
+    if own != shape and where.size:
+        index = np.unravel_index(where, shape)[len(shape) - len(own) :]
+        where = np.ravel_multi_index([i if n > 1 else 0 for i, n in zip(index, own)], own) if own else 0
+    return table.reshape(len(table), -1)[:, where]
 
 
 def in_shadow(
@@ -280,7 +307,7 @@ def shadow_polygons(ego_xy: np.ndarray, boxes: np.ndarray, range_m: float = GEOM
         return out
     ego, boxes = ego[casting], boxes[casting]
     corners, right, left, right_ray, left_ray = _silhouette(ego, boxes)
-    span = _span(right_ray, left_ray)
+    span = _span(boxes[:, :2] - ego, right_ray, left_ray)
     rows = np.arange(len(boxes))
     start = np.arctan2(right_ray[:, 1], right_ray[:, 0])
 
