@@ -19,7 +19,7 @@ import shapely
 from occsim.anchors import corridor, grid_anchors, label_footprint, label_nearest, poisson_anchors, uniform_anchors
 from occsim.config import ANCHORS, GEOMETRY, TIMING
 from occsim.errors import OccsimError
-from occsim.geometry import hidden_mask, in_shadow, parse_visibility, shadow_polygons, shadow_union
+from occsim.geometry import hidden_masks, in_shadow, parse_visibility, shadow_polygons, shadow_union
 from occsim.geometry.frames import rotate, to_ego
 from occsim.geometry.polylines import polylines_in_range
 from occsim.sample import Sample
@@ -138,13 +138,62 @@ def map_in_range(scene: Scene, pose: np.ndarray, range_m: float, spacing: float)
     return Ragged(points, starts), m.kind[feature], m.subtype[feature], m.id[feature]
 
 
+_AT_T = TIMING.history_steps - 1
+"""The history step of t."""
+
+
+@dataclass
+class _Draft:
+    """A sample set up to its occluders, in the ego frame at t; the ego is agent 0."""
+
+    scene: Scene
+    ego: int
+    t: int
+    pose: np.ndarray
+    agents: np.ndarray
+    boxes: np.ndarray
+    valid: np.ndarray
+    active: np.ndarray
+    interest_occluder: int
+    rng: np.random.Generator
+
+    @property
+    def casters(self) -> np.ndarray:
+        """``(C, 5)`` the boxes at t of the active occluders valid then, in agent order."""
+        return self.boxes[self.active & self.valid[:, _AT_T], _AT_T]
+
+
 def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample | str:
     """One sample, or the reason there is none (the ego is not valid at t)."""
+    return make_samples([(scene, ego, t)], config)[0]
+
+
+def make_samples(requests: list[tuple[Scene, int, int]], config: OccludeConfig) -> list[Sample | str]:
+    """The sample of each ``(scene, ego, t)``, or the reason there is none, as :func:`make_sample`.
+
+    The hidden masks and the shadow polygons of the whole batch are computed
+    together, which is faster than sample by sample; the rows are the same.
+    """
+    drafts = [_draft(scene, ego, t, config) for scene, ego, t in requests]
+    ready = [d for d in drafts if not isinstance(d, str)]
+    scenes = [(d.boxes[0, :, :2], d.boxes, d.valid, d.active) for d in ready]
+    hidden = hidden_masks(scenes, config.visibility, config.range_m)
+    casters = [d.casters for d in ready]
+    egos = [np.broadcast_to(d.boxes[0, _AT_T, :2], (len(c), 2)) for d, c in zip(ready, casters)]
+    polygons = shadow_polygons(
+        np.concatenate([np.zeros((0, 2)), *egos]), np.concatenate([np.zeros((0, 5)), *casters]), config.range_m
+    )
+    ends = np.cumsum([len(c) for c in casters], dtype=int)
+    shadows = [polygons[end - len(c) : end] for c, end in zip(casters, ends)]
+    made = iter([_finish(d, mask, own, config) for d, mask, own in zip(ready, hidden, shadows)])
+    return [d if isinstance(d, str) else next(made) for d in drafts]
+
+
+def _draft(scene: Scene, ego: int, t: int, config: OccludeConfig) -> _Draft | str:
     tr = scene.tracks
     if not tr.valid[ego, t]:
         return "ego not valid at t"
     steps = slice(t - TIMING.history_steps + 1, t + 1)
-    future = slice(t + 1, t + 1 + TIMING.future_steps)
     pose = np.array([tr.x[ego, t], tr.y[ego, t], tr.heading[ego, t]], np.float64)
     world = np.stack([tr.x[:, steps], tr.y[:, steps]], axis=-1)  # (all, H, 2)
     xy = to_ego(world, pose)
@@ -166,32 +215,40 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample
         axis=-1,
     )
     valid = valid_all[agents] & ego_seen[None]  # without a viewpoint nothing is seen, nor hidden
-    at_t = TIMING.history_steps - 1
 
     interest_occluder = -1
     if config.interest == "single":
-        interest_occluder = _pick_single(boxes[:, at_t], valid[:, at_t], rng)
+        interest_occluder = _pick_single(boxes[:, _AT_T], valid[:, _AT_T], rng)
         if interest_occluder >= 0:
             active[interest_occluder] = True
-    hidden = hidden_mask(ego_xy, boxes, valid, active, config.visibility, config.range_m)
+    return _Draft(scene, ego, t, pose, agents, boxes, valid, active, interest_occluder, rng)
+
+
+def _finish(d: _Draft, hidden: np.ndarray, polygons: np.ndarray, config: OccludeConfig) -> Sample:
+    """The sample of a draft, given its hidden mask and the shadow polygons of :attr:`_Draft.casters`."""
+    scene, tr, t, pose, rng = d.scene, d.scene.tracks, d.t, d.pose, d.rng
+    agents, boxes, valid = d.agents, d.boxes, d.valid
+    n, at_t = len(agents), _AT_T
+    steps = slice(t - TIMING.history_steps + 1, t + 1)
+    future = slice(t + 1, t + 1 + TIMING.future_steps)
+    ego_xy = boxes[0, :, :2]
     hidden[0] = False
     observed = valid & ~hidden
 
-    occluders = np.flatnonzero(active).astype(np.int32)
+    occluders = np.flatnonzero(d.active).astype(np.int32)
     casts = valid[occluders, at_t]
     shadows = np.full(len(occluders), _NOTHING, dtype=object)
-    casters = boxes[occluders[casts], at_t]
-    shadows[casts] = shadow_polygons(ego_xy[at_t], casters, config.range_m)
-    occlusion = shadow_union(ego_xy[at_t], casters, config.range_m)
+    shadows[casts] = polygons
+    occlusion = shadow_union(ego_xy[at_t], d.casters, config.range_m)
     if config.interest == "union":
         interest = occlusion
-    elif config.interest == "single" and interest_occluder >= 0:
-        interest = shadows[np.flatnonzero(occluders == interest_occluder)[0]]
+    elif config.interest == "single" and d.interest_occluder >= 0:
+        interest = shadows[np.flatnonzero(occluders == d.interest_occluder)[0]]
     else:
         interest = _NOTHING
     if config.query == "corridor" and not interest.is_empty:
-        path = to_ego(np.stack([tr.x[ego, future], tr.y[ego, future]], axis=-1), pose)
-        path = path[tr.valid[ego, future]]
+        path = to_ego(np.stack([tr.x[d.ego, future], tr.y[d.ego, future]], axis=-1), pose)
+        path = path[tr.valid[d.ego, future]]
         interest = shapely.intersection(interest, corridor(np.vstack([[0.0, 0.0], path]), config.corridor_width_m))
 
     occ_anchors = _anchors(interest, config, rng)
@@ -228,7 +285,7 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample
 
     return Sample(
         scenario_id=scene.scenario_id,
-        ego_id=int(tr.id[ego]),
+        ego_id=int(tr.id[d.ego]),
         t=t,
         prob=config.prob,
         ego_pose=pose,
@@ -249,7 +306,7 @@ def make_sample(scene: Scene, ego: int, t: int, config: OccludeConfig) -> Sample
         shadows=shadows,
         occlusion=occlusion,
         interest=interest,
-        interest_occluder=int(interest_occluder),
+        interest_occluder=int(d.interest_occluder),
         anchors=np.concatenate([obs_anchors, occ_anchors]).astype(np.float32),
         anchor_is_occlusion=np.concatenate([np.zeros(len(seen_idx), bool), np.ones(len(occ_anchors), bool)]),
         anchor_agent=np.concatenate([seen_idx, occ_agent]).astype(np.int32),

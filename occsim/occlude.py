@@ -23,8 +23,9 @@ from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samp
 from occsim.datasets.scenes import LINK_COLUMNS, SCENES_SCHEMA, SCENES_SCHEMA_VERSION, iter_shard
 from occsim.errors import OccsimError
 from occsim.executor import Executor, report, run_tasks
-from occsim.observability import OccludeConfig, egos_of, make_sample
+from occsim.observability import OccludeConfig, egos_of, make_samples
 from occsim.sample import Sample
+from occsim.scene import Scene
 
 GEOMETRY_COLUMNS = [name for name in SCENES_SCHEMA.names if name not in LINK_COLUMNS]
 """What occlude reads of a scene: no lane links, no signals."""
@@ -78,18 +79,20 @@ class OccludeSummary:
     seconds: float
 
 
-def samples_of(scene, config: OccludeConfig) -> tuple[list[Sample], dict[str, int]]:
-    """Every sample of one scene, and why any (ego, t) gave none."""
-    samples, missing = [], {}
-    for ego in egos_of(scene, config):
-        for t in config.times:
-            made = make_sample(scene, ego, t, config)
-            if isinstance(made, str):
-                missing[made] = missing.get(made, 0) + 1
-            else:
-                samples.append(made)
-    if not egos_of(scene, config):
-        missing["no ego"] = missing.get("no ego", 0) + 1
+def samples_of(scenes: list[Scene], config: OccludeConfig) -> tuple[list[Sample], dict[str, int]]:
+    """Every sample of some scenes, made as one batch, and why any scene or (ego, t) gave none."""
+    requests, missing = [], {}
+    for scene in scenes:
+        egos = egos_of(scene, config)
+        if not egos:
+            missing["no ego"] = missing.get("no ego", 0) + 1
+        requests.extend((scene, ego, t) for ego in egos for t in config.times)
+    samples = []
+    for made in make_samples(requests, config):
+        if isinstance(made, str):
+            missing[made] = missing.get(made, 0) + 1
+        else:
+            samples.append(made)
     return samples, missing
 
 
@@ -97,18 +100,29 @@ def _occlude_shard(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
     tally = SampleTally()
     writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA, behind=True)
     batch: list[Sample] = []
+
+    def occlude_scenes(scenes: list[Scene]) -> None:
+        nonlocal batch
+        samples, missing = samples_of(scenes, task.config)
+        tally.scenes += len(scenes)
+        for sample in samples:
+            tally.add(sample)
+        tally.merge(SampleTally(without_sample=missing))
+        batch.extend(samples)
+        if len(batch) >= STORAGE.rows_per_group:
+            writer.write(samples_to_table(batch))
+            batch = []
+        report(len(scenes))
+
     try:
+        scenes: list[Scene] = []
         for scene in iter_shard(task.scenes, GEOMETRY_COLUMNS):
-            samples, missing = samples_of(scene, task.config)
-            tally.scenes += 1
-            for sample in samples:
-                tally.add(sample)
-            tally.merge(SampleTally(without_sample=missing))
-            batch.extend(samples)
-            if len(batch) >= STORAGE.rows_per_group:
-                writer.write(samples_to_table(batch))
-                batch = []
-            report(1)
+            scenes.append(scene)
+            if len(scenes) == STORAGE.rows_per_group:
+                occlude_scenes(scenes)
+                scenes = []
+        if scenes:
+            occlude_scenes(scenes)
         if batch:
             writer.write(samples_to_table(batch))
         rows = writer.rows

@@ -61,14 +61,10 @@ class VisibilityRule:
     def __post_init__(self) -> None:
         if self.kind in _POINT_KINDS:
             if self.fraction is not None:
-                raise ValueError(
-                    f"visibility rule {self.kind!r} takes no fraction; valid forms: {_VALID_FORMS}"
-                )
+                raise ValueError(f"visibility rule {self.kind!r} takes no fraction; valid forms: {_VALID_FORMS}")
         elif self.kind == "fraction":
             if self.fraction is None or not 0.0 < self.fraction <= 1.0:
-                raise ValueError(
-                    f"visibility fraction {self.fraction!r} is not in (0, 1]; valid forms: {_VALID_FORMS}"
-                )
+                raise ValueError(f"visibility fraction {self.fraction!r} is not in (0, 1]; valid forms: {_VALID_FORMS}")
             object.__setattr__(self, "fraction", float(self.fraction))
         else:
             raise ValueError(f"unknown visibility rule kind {self.kind!r}; valid forms: {_VALID_FORMS}")
@@ -216,8 +212,8 @@ class _Casters:
         shape = between.shape
         where = np.flatnonzero(between)
         x, y = x.reshape(-1)[where], y.reshape(-1)[where]
-        _, _, _, _, _, _, chord_x, chord_y, offset, centre_x, centre_y, cos, sin, half_length, half_width, casts = (
-            _at(table, where, shape)
+        _, _, _, _, _, _, chord_x, chord_y, offset, centre_x, centre_y, cos, sin, half_length, half_width, casts = _at(
+            table, where, shape
         )
         past = chord_x * y - chord_y * x <= offset
         near = x * x + y * y <= range_m * range_m
@@ -353,9 +349,7 @@ def _check_scene(
     if ego_xy.shape != (steps, 2):
         raise ValueError(f"ego_xy must have shape (T, 2) = ({steps}, 2) to match boxes, got {ego_xy.shape}")
     if valid.shape != (agents, steps):
-        raise ValueError(
-            f"valid must have shape (A, T) = ({agents}, {steps}) to match boxes, got {valid.shape}"
-        )
+        raise ValueError(f"valid must have shape (A, T) = ({agents}, {steps}) to match boxes, got {valid.shape}")
     if active.shape != (agents,):
         raise ValueError(f"active must have shape (A,) = ({agents},) to match boxes, got {active.shape}")
     return ego_xy, boxes, valid, active
@@ -412,17 +406,18 @@ def hidden_fraction(
 
 def _hidden_points(
     ego_xy: np.ndarray,
-    boxes: np.ndarray,
     points: np.ndarray,
     valid: np.ndarray,
     step: np.ndarray,
     agent: np.ndarray,
+    table: np.ndarray,
     range_m: float,
 ) -> np.ndarray:
     """``(A, T, P)`` bool: point p of agent i at step s lies in the shadow of some listed occluder j != i.
 
-    ``points`` is ``(A, T, P, 2)``; ``step`` and ``agent`` list the occluder states.
-    Only valid agent states with a point in range are tested: no other can be hidden.
+    ``points`` is ``(A, T, P, 2)``; ``step`` and ``agent`` list the occluder states,
+    and ``table`` is their :class:`_Casters` table. Only valid agent states with a
+    point in range are tested: no other can be hidden.
     """
     agents, steps, per_agent = points.shape[:3]
     hidden = np.zeros((agents, steps, per_agent), dtype=bool)
@@ -431,7 +426,6 @@ def _hidden_points(
     tested = valid & in_range(ego_xy[None, :, None, :], points, range_m).any(axis=-1)
     seen = np.flatnonzero(tested.any(axis=1))  # the agents with a state that may be hidden
     tested, points = tested[seen], points[seen]
-    table = _Casters.of(ego_xy[step], boxes[agent, step]).table  # (16, K)
     chunk = max(1, _PAIRS_PER_CHUNK // max(1, seen.size * per_agent))
     for begin in range(0, step.size, chunk):
         window = slice(begin, begin + chunk)
@@ -472,18 +466,40 @@ def hidden_mask(
     Returns:
         ``(A, T)`` bool; false wherever ``valid`` is false.
     """
+    return hidden_masks([(ego_xy, boxes, valid, active)], rule, range_m)[0]
+
+
+def hidden_masks(
+    scenes: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    rule: VisibilityRule | str = "center",
+    range_m: float = GEOMETRY.range_m,
+) -> list[np.ndarray]:
+    """:func:`hidden_mask` of several scenes, ``(ego_xy, boxes, valid, active)`` each, in one pass.
+
+    The shadows of all the scenes' occluder states are set up together, which
+    spares the fixed cost of the numpy calls per scene: a batch of samples costs
+    less than the same samples one by one.
+    """
     if not isinstance(rule, VisibilityRule):
         rule = parse_visibility(rule)
-    ego_xy, boxes, valid, active = _check_scene(ego_xy, boxes, valid, active)
+    scenes = [_check_scene(*scene) for scene in scenes]
     if rule.kind == "fraction":
-        fraction = hidden_fraction(ego_xy, boxes, valid, active, range_m)
-        return valid & (fraction >= rule.fraction - _FRACTION_SLACK)
-    step, agent = _occluder_states(ego_xy, boxes, valid, active, range_m)
-    if rule.kind == "center":
-        points = boxes[..., None, :2]
-    else:
-        points = box_corners(boxes)
-    hidden = _hidden_points(ego_xy, boxes, points, valid, step, agent, range_m)
-    if rule.kind == "all-corners":
-        return valid & hidden.all(axis=-1)
-    return valid & hidden.any(axis=-1)
+        return [
+            valid & (hidden_fraction(ego_xy, boxes, valid, active, range_m) >= rule.fraction - _FRACTION_SLACK)
+            for ego_xy, boxes, valid, active in scenes
+        ]
+    states = [_occluder_states(*scene, range_m) for scene in scenes]
+    counts = [len(step) for step, _ in states]
+    table = np.zeros((16, 0))
+    if sum(counts):
+        table = _Casters.of(
+            np.concatenate([ego_xy[step] for (ego_xy, *_), (step, _) in zip(scenes, states)]),
+            np.concatenate([boxes[agent, step] for (_, boxes, *_), (step, agent) in zip(scenes, states)]),
+        ).table
+    ends = np.cumsum(counts)
+    masks = []
+    for (ego_xy, boxes, valid, _), (step, agent), end, count in zip(scenes, states, ends, counts):
+        points = boxes[..., None, :2] if rule.kind == "center" else box_corners(boxes)
+        hidden = _hidden_points(ego_xy, points, valid, step, agent, table[:, end - count : end], range_m)
+        masks.append(valid & (hidden.all(axis=-1) if rule.kind == "all-corners" else hidden.any(axis=-1)))
+    return masks
