@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -20,15 +20,15 @@ from occsim.config import STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
 from occsim.datasets.output import ShardWriter, finish, prepare_output, shard_files
 from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
-from occsim.datasets.scenes import LINK_COLUMNS, SCENES_SCHEMA, SCENES_SCHEMA_VERSION, iter_shard
+from occsim.datasets.scenes import HEIGHT_COLUMNS, LINK_COLUMNS, SCENES_SCHEMA, SCENES_SCHEMA_VERSION, iter_shard
 from occsim.errors import OccsimError
 from occsim.executor import Executor, report, run_tasks
 from occsim.observability import OccludeConfig, egos_of, make_samples
 from occsim.sample import Sample
 from occsim.scene import Scene
 
-GEOMETRY_COLUMNS = [name for name in SCENES_SCHEMA.names if name not in LINK_COLUMNS]
-"""What occlude reads of a scene: no lane links, no signals."""
+GEOMETRY_COLUMNS = [name for name in SCENES_SCHEMA.names if name not in LINK_COLUMNS and name not in HEIGHT_COLUMNS]
+"""What occlude reads of a scene: no lane links, no signals, no heights (its geometry is in plan view)."""
 
 
 @dataclass
@@ -67,6 +67,8 @@ class OccludeTask:
     shard: str
     out: str
     config: OccludeConfig
+    then: str | None = None
+    """The scenes shard this process works on next, when it runs the tasks in turn: read ahead."""
 
 
 @dataclass
@@ -116,7 +118,7 @@ def _occlude_shard(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
 
     try:
         scenes: list[Scene] = []
-        for scene in iter_shard(task.scenes, GEOMETRY_COLUMNS):
+        for scene in iter_shard(task.scenes, GEOMETRY_COLUMNS, task.then):
             scenes.append(scene)
             if len(scenes) == STORAGE.rows_per_group:
                 occlude_scenes(scenes)
@@ -166,6 +168,8 @@ def occlude(
     plan = {"config": config.as_dict(), "inputs": inputs}
     done = prepare_output(out, plan, [t.shard for t in tasks], resume, overwrite)
     todo = [t for t in tasks if t.shard not in done]
+    if runner.kind == "local" and runner.count == 1:  # one after the other, in this process
+        todo = [replace(t, then=following.scenes) for t, following in zip(todo, todo[1:])] + todo[-1:]
     rows_of = {task.shard: entry["rows"] for task, entry in zip(tasks, inputs)}
     results = run_tasks(_occlude_shard, todo, [rows_of[t.shard] for t in todo], runner, "occlude", " scenes", progress)
     by_shard = {shard: (rows, size, tally) for shard, rows, size, tally in results}

@@ -11,8 +11,9 @@ the layout: ``schemas/`` and ``docs/format.md`` are generated from it.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -160,6 +161,9 @@ _SCENE_DTYPES = {
 
 LINK_COLUMNS = ["lane_boundaries", "lane_neighbors"] + [f.name for f in SCENES_SCHEMA if f.name.startswith("signal_")]
 """Lane links and signal states: the columns a reader may leave out (see :class:`ScenesDataset`)."""
+
+HEIGHT_COLUMNS = {"z_mm": "x_mm", "height": "x_mm", "map_z_mm": "map_x_mm"}
+"""Heights, which work in plan view may leave out: the scenes then hold NaN there (as the column named)."""
 
 
 class PositionRangeError(ValueError):
@@ -337,6 +341,10 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
             if name in _SCENE_DTYPES:
                 values = values.astype(_SCENE_DTYPES[name], copy=False)
             lists[name] = values, starts
+    for name, like in HEIGHT_COLUMNS.items():
+        if name not in col:  # left out by the reader: heights unknown
+            values, starts = lists[like]
+            lists[name] = np.full(len(values), np.nan, np.float32), starts
     step_of, track_of = lists["timestamps"][1], lists["track_id"][1]
     feature_of, point_of = lists["map_id"][1], lists["map_x_mm"][1]
     point_counts = lists["map_point_count"][0].astype(np.int64)
@@ -524,27 +532,52 @@ class ScenesDataset:
         return table_to_scenes(table)[0]
 
 
-def iter_shard(file: str | Path, columns: list[str] | None = None) -> Iterator[Scene]:
+_AHEAD: dict[tuple[str, tuple[str, ...] | None], Future] = {}
+"""The first row group of the shard an :func:`iter_shard` call was told comes next, being read."""
+
+
+def iter_shard(file: str | Path, columns: list[str] | None = None, then: str | Path | None = None) -> Iterator[Scene]:
     """The scenes of one shard, row group by row group.
 
-    The next row group is read and decoded in a background thread while the
-    caller works on this one's scenes (Parquet decoding and numpy's work on
+    The next two row groups are read and decoded in a background thread while
+    the caller works on this one's scenes (Parquet decoding and numpy's work on
     whole columns release the GIL), so reading costs little wall time when a
-    core is free.
+    core is free. Two, so that at the start of a shard the caller waits for
+    the first row group only, not also for the second. ``then`` names the shard
+    the caller reads next, if it knows: its first row group is read as this
+    shard ends, and the next call for it starts with that row group read.
     """
     parquet = pq.ParquetFile(file)
     groups = parquet.num_row_groups
+    key = (str(Path(file)), None if columns is None else tuple(columns))
+    started = _AHEAD.pop(key, None)
+    _AHEAD.clear()  # a shard read ahead for a run that went elsewhere
+
+    def table_of(group: int) -> pa.Table:
+        # one thread reads: more would only take the core the caller works on
+        return parquet.read_row_group(group, columns=columns, use_threads=False)
 
     def scenes_of(group: int) -> list[Scene]:
-        # one thread reads: more would only take the core the caller works on
-        return table_to_scenes(parquet.read_row_group(group, columns=columns, use_threads=False))
+        return table_to_scenes(started.result() if group == 0 and started else table_of(group))
+
+    def read_then() -> None:
+        if then is not None:
+            following = pq.ParquetFile(then)
+            if following.num_row_groups:
+                _AHEAD[(str(Path(then)), key[1])] = reader.submit(
+                    following.read_row_group, 0, columns=columns, use_threads=False
+                )
 
     with ThreadPoolExecutor(1, thread_name_prefix="occsim-read") as reader:
-        ahead = reader.submit(scenes_of, 0) if groups else None
+        ahead = deque(reader.submit(scenes_of, group) for group in range(min(2, groups)))
+        if groups <= 2:
+            read_then()
         for group in range(groups):
-            scenes = ahead.result()
-            if group + 1 < groups:
-                ahead = reader.submit(scenes_of, group + 1)
+            scenes = ahead.popleft().result()
+            if group + 2 < groups:
+                ahead.append(reader.submit(scenes_of, group + 2))
+                if group + 3 == groups:
+                    read_then()
             yield from scenes
 
 

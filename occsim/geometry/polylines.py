@@ -13,7 +13,9 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+# Compiled (or loaded from numba's cache) when this module is imported, for the one signature it
+# is called with: worker processes forked after that inherit it instead of each loading it again.
+@njit("(float64[:, :], int64[:], float64, float64, float64, float64, float64, float64, float64)", cache=True)
 def _in_range(world, offsets, x0, y0, c, s, range_m, range2, spacing2):
     """The kept points, their polylines' offsets and features; arguments as :func:`polylines_in_range`'s.
 
@@ -86,7 +88,7 @@ def polylines_in_range(
     """
     c, s = np.cos(pose[2]), np.sin(pose[2])
     return _in_range(
-        points,
+        np.asarray(points, np.float64),
         np.asarray(offsets, np.int64),
         float(pose[0]),
         float(pose[1]),
