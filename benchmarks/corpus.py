@@ -66,6 +66,7 @@ def make_corpus(n: int, files: int) -> list[Path]:
 def decode_only(paths: list[str]) -> dict:
     """What any reader of WOMD pays: tf.data reads the records, ``Scenario.FromString`` parses them."""
     os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"
+    loading = time.perf_counter()
     import tensorflow as tf
 
     from occsim.womd.protos import scenario_pb2
@@ -76,7 +77,8 @@ def decode_only(paths: list[str]) -> dict:
     for record in tf.data.TFRecordDataset(paths).as_numpy_iterator():
         parse(record)
         count += 1
-    return {"seconds": time.perf_counter() - start, "scenarios": count, "peak_rss_mb": peak_rss_mb()}
+    seconds = time.perf_counter() - start
+    return {"seconds": seconds, "scenarios": count, "peak_rss_mb": peak_rss_mb(), "startup": start - loading}
 
 
 def peak_rss_mb() -> float:

@@ -11,7 +11,9 @@
    decode-only time of the same scenarios, each in a fresh process, ``--runs``
    times in turn (the fastest of each counts; the spread, slowest over fastest,
    shows how noisy the machine was), and compares the peak RSS of a quarter of
-   the corpus with the whole.
+   the corpus with the whole. Each side's start-up (its imports: TensorFlow's;
+   occsim's, which load its compiled map kernel) comes before its timing and is
+   printed apart.
 
     python benchmarks/occlude.py [--repeat N] [--scenarios 1000] [--runs 3]
 """
@@ -121,6 +123,7 @@ def child(mode: str, args: list[str]) -> dict:
     """One end-to-end measurement, in this (fresh) process."""
     if mode == "decode":
         return decode_only(args)
+    loading = time.perf_counter()
     from occsim.observability import OccludeConfig
     from occsim.occlude import occlude
 
@@ -128,7 +131,8 @@ def child(mode: str, args: list[str]) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     start = time.perf_counter()
     summary = occlude(scenes, out, OccludeConfig(prob=0.5), workers=1, progress=False)
-    return {"seconds": time.perf_counter() - start, "scenarios": summary.tally.samples, "peak_rss_mb": peak_rss_mb()}
+    seconds, samples = time.perf_counter() - start, summary.tally.samples
+    return {"seconds": seconds, "scenarios": samples, "peak_rss_mb": peak_rss_mb(), "startup": start - loading}
 
 
 def measure(mode: str, args: list) -> dict:
@@ -169,6 +173,10 @@ def end_to_end(scenarios: int, runs: int) -> None:
         f"({1000 / o_ms:.0f} samples/s, spread {occ['spread']:.2f})"
     )
     print(f"  occlude / decode-only               {o_ms / d_ms:8.2f}     (target <= 2)")
+    print(
+        f"  start-up, before the timing: TensorFlow's import {decode['startup']:.2f} s, "
+        f"occsim's (with its compiled map kernel) {occ['startup']:.2f} s"
+    )
     print(
         f"  peak RSS, {scenarios // 4} vs {scenarios} scenarios     {small_rss:.0f} vs {occ['peak_rss_mb']:.0f} MB "
         "(target: flat)"

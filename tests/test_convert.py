@@ -108,7 +108,11 @@ def test_two_runs_and_two_worker_counts_give_identical_rows(inputs, tmp_path):
 
 
 def test_workers_from_a_fork_server_while_another_thread_runs(inputs, tmp_path):
-    assert _start_method(convert).get_start_method() == "fork"
+    # a fresh interpreter runs no other thread (this one may: an earlier test's Dask client)
+    code = "from occsim.convert import convert; from occsim.executor import _start_method; "
+    code += "print(_start_method(convert).get_start_method())"
+    fresh = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert fresh.stdout.strip() == "fork"
     release = threading.Event()
     busy = threading.Thread(target=release.wait)
     busy.start()
