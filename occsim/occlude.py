@@ -7,6 +7,7 @@ same whatever the number of workers or the order the shards run in.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -98,7 +99,28 @@ def samples_of(scenes: list[Scene], config: OccludeConfig) -> tuple[list[Sample]
     return samples, missing
 
 
+@contextlib.contextmanager
+def _without_huge_pages():
+    """numpy's huge pages left off: each row group's large arrays are new and used once, and a huge
+    page is faulted in and zeroed whole (2 MB) for each, which costs more than the TLB misses it spares.
+    """
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # numpy 1
+        from numpy.core.multiarray import _set_madvise_hugepage
+    before = _set_madvise_hugepage(False)
+    try:
+        yield
+    finally:
+        _set_madvise_hugepage(before)
+
+
 def _occlude_shard(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
+    with _without_huge_pages():
+        return _occlude_scenes(task)
+
+
+def _occlude_scenes(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
     tally = SampleTally()
     writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA, behind=True)
     batch: list[Sample] = []
