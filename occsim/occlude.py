@@ -11,6 +11,7 @@ import contextlib
 import json
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -115,9 +116,12 @@ def _without_huge_pages():
         _set_madvise_hugepage(before)
 
 
-def _occlude_shard(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
-    with _without_huge_pages():
-        return _occlude_scenes(task)
+def _occlude_shard(task: OccludeTask) -> tuple[str, int, int, SampleTally, str]:
+    """Make one samples shard: its name, rows, bytes and tally, and the sha256 of the scenes shard it read."""
+    # the input's digest is taken while the shard is worked on, on a core the work leaves free
+    with _without_huge_pages(), ThreadPoolExecutor(1, thread_name_prefix="occsim-digest") as hasher:
+        digest = hasher.submit(file_digest, task.scenes)
+        return (*_occlude_scenes(task), digest.result())
 
 
 def _occlude_scenes(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
@@ -194,7 +198,8 @@ def occlude(
         todo = [replace(t, then=following.scenes) for t, following in zip(todo, todo[1:])] + todo[-1:]
     rows_of = {task.shard: entry["rows"] for task, entry in zip(tasks, inputs)}
     results = run_tasks(_occlude_shard, todo, [rows_of[t.shard] for t in todo], runner, "occlude", " scenes", progress)
-    by_shard = {shard: (rows, size, tally) for shard, rows, size, tally in results}
+    by_shard = {shard: (rows, size, tally) for shard, rows, size, tally, _ in results}
+    digests = {shard: digest for shard, *_, digest in results}
     tally = SampleTally()
     shards = []
     for task in tasks:
@@ -207,8 +212,8 @@ def occlude(
             t = SampleTally(**json.loads(meta.metadata[b"occsim.tally"]))
         tally.merge(t)
         shards.append({"file": task.shard, "rows": rows, "bytes": size, "input": task.scenes, "tally": asdict(t)})
-    for entry in inputs:
-        entry["sha256"] = file_digest(entry["path"])
+    for task, entry in zip(tasks, inputs):
+        entry["sha256"] = digests[task.shard] if task.shard in digests else file_digest(entry["path"])
     manifest = Manifest(
         kind="samples",
         schema_version=SAMPLES_SCHEMA_VERSION,

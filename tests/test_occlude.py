@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -134,6 +136,34 @@ def test_rows_do_not_depend_on_workers_but_on_the_seed(generated_scenes, tmp_pat
     occlude(generated_scenes, tmp_path / "other", OccludeConfig(prob=0.5, seed=4), workers=1, progress=False)
     a, b = rows(tmp_path / "one"), rows(tmp_path / "other")
     assert [r["occluders"] for r in a] != [r["occluders"] for r in b]
+
+
+def test_a_stopped_run_resumes_to_the_same_rows_and_records_its_inputs(generated_scenes, tmp_path, monkeypatch):
+    import occsim.occlude as module
+
+    config = OccludeConfig(prob=0.5, seed=2)
+    occlude(generated_scenes, tmp_path / "whole", config, workers=1, progress=False)
+    real = module._occlude_scenes
+
+    def stop_at_the_second_shard(task):
+        if task.shard != "samples-00000.parquet":
+            raise KeyboardInterrupt
+        return real(task)
+
+    monkeypatch.setattr(module, "_occlude_scenes", stop_at_the_second_shard)
+    with pytest.raises(KeyboardInterrupt):
+        occlude(generated_scenes, tmp_path / "stopped", config, workers=1, progress=False)
+    assert sorted(p.name for p in (tmp_path / "stopped").glob("*.parquet")) == ["samples-00000.parquet"]
+    with pytest.raises(OccsimError, match="--resume"):
+        occlude(generated_scenes, tmp_path / "stopped", config, workers=1, progress=False)
+    monkeypatch.undo()
+    summary = occlude(generated_scenes, tmp_path / "stopped", config, workers=1, resume=True, progress=False)
+    assert summary.shards_resumed == 1 and rows(tmp_path / "stopped") == rows(tmp_path / "whole")
+    manifest = json.loads((tmp_path / "stopped" / "manifest.json").read_text())
+    for entry in manifest["inputs"][1:]:  # after the scenes dataset's own entry, each shard read
+        assert entry["sha256"] == hashlib.sha256(Path(entry["path"]).read_bytes()).hexdigest()
+    whole = json.loads((tmp_path / "whole" / "manifest.json").read_text())
+    assert manifest == {**whole, "created": manifest["created"]}
 
 
 def test_samples_hold_what_the_issue_asks(generated_scenes, tmp_path):
