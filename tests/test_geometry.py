@@ -487,3 +487,17 @@ def test_random_crowded_scenes_agree_with_the_reference_and_hide_some(rule):
         hidden_count += int((expected & ~ambiguous).sum())
         visible_count += int((valid & ~expected & ~ambiguous).sum())
     assert hidden_count >= 5 and visible_count >= 5
+
+
+def test_a_shadow_cast_twice_counts_once_in_the_fraction():
+    """Two agents with the same box cast the same shadow: the area fractions are those of one."""
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        ego, boxes, valid, active, range_m = random_scene(rng, agents=8, steps=2)
+        active[:] = True
+        twice = np.concatenate([boxes, boxes[:3]])
+        once = hidden_fraction(ego, boxes, valid, active, range_m)
+        both = hidden_fraction(
+            ego, twice, np.concatenate([valid, valid[:3]]), np.concatenate([active, active[:3]]), range_m
+        )
+        assert np.allclose(both[3:8], once[3:8], atol=1e-9)

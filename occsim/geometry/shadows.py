@@ -385,6 +385,11 @@ def hidden_fraction(
     step, agent = _occluder_states(ego_xy, boxes, valid, active, range_m)
     if step.size == 0:
         return fraction
+    # GEOS's union can drop a shadow that comes twice (two agents with the same box at a step):
+    # each once. The states stay sorted by step.
+    _, once = np.unique(np.column_stack([step, boxes[agent, step]]), axis=0, return_index=True)
+    once.sort()
+    step, agent = step[once], agent[once]
     # One column per step, padded with None (which union_all skips).
     slot = np.arange(step.size) - np.searchsorted(step, step)
     table = np.full((slot.max() + 1, steps), None, dtype=object)
