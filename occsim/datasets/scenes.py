@@ -532,8 +532,15 @@ class ScenesDataset:
         return table_to_scenes(table)[0]
 
 
-_AHEAD: dict[tuple[str, tuple[str, ...] | None], Future] = {}
-"""The first row group of the shard an :func:`iter_shard` call was told comes next, being read."""
+_DEPTH = 2
+"""Row groups read ahead of the caller."""
+
+_AHEAD: dict[tuple[str, tuple[str, ...] | None], list[Future]] = {}
+"""The first row groups, being read and decoded, of the shard an :func:`iter_shard` call was told comes next."""
+
+
+def _key(file: str | Path, columns: list[str] | None) -> tuple[str, tuple[str, ...] | None]:
+    return str(Path(file)), None if columns is None else tuple(columns)
 
 
 def iter_shard(file: str | Path, columns: list[str] | None = None, then: str | Path | None = None) -> Iterator[Scene]:
@@ -542,42 +549,38 @@ def iter_shard(file: str | Path, columns: list[str] | None = None, then: str | P
     The next two row groups are read and decoded in a background thread while
     the caller works on this one's scenes (Parquet decoding and numpy's work on
     whole columns release the GIL), so reading costs little wall time when a
-    core is free. Two, so that at the start of a shard the caller waits for
-    the first row group only, not also for the second. ``then`` names the shard
-    the caller reads next, if it knows: its first row group is read as this
-    shard ends, and the next call for it starts with that row group read.
+    core is free. ``then`` names the shard the caller reads next, if it knows:
+    its first two row groups are read as this shard ends, and the next call for
+    it starts with them, so that the caller does not wait at the start of each shard.
     """
+    started = _AHEAD.pop(_key(file, columns), [])
+    _AHEAD.clear()  # a shard read ahead for a run that went elsewhere
     parquet = pq.ParquetFile(file)
     groups = parquet.num_row_groups
-    key = (str(Path(file)), None if columns is None else tuple(columns))
-    started = _AHEAD.pop(key, None)
-    _AHEAD.clear()  # a shard read ahead for a run that went elsewhere
 
-    def table_of(group: int) -> pa.Table:
+    def scenes_of(source: pq.ParquetFile, group: int) -> list[Scene]:
         # one thread reads: more would only take the core the caller works on
-        return parquet.read_row_group(group, columns=columns, use_threads=False)
-
-    def scenes_of(group: int) -> list[Scene]:
-        return table_to_scenes(started.result() if group == 0 and started else table_of(group))
-
-    def read_then() -> None:
-        if then is not None:
-            following = pq.ParquetFile(then)
-            if following.num_row_groups:
-                _AHEAD[(str(Path(then)), key[1])] = reader.submit(
-                    following.read_row_group, 0, columns=columns, use_threads=False
-                )
+        return table_to_scenes(source.read_row_group(group, columns=columns, use_threads=False))
 
     with ThreadPoolExecutor(1, thread_name_prefix="occsim-read") as reader:
-        ahead = deque(reader.submit(scenes_of, group) for group in range(min(2, groups)))
-        if groups <= 2:
-            read_then()
-        for group in range(groups):
+        ahead = deque(started)
+        queued = len(started)  # this shard's row groups handed to the reader
+        following = None if then is None else pq.ParquetFile(then)
+
+        def top_up() -> None:
+            nonlocal queued, following
+            while len(ahead) < _DEPTH and queued < groups:
+                ahead.append(reader.submit(scenes_of, parquet, queued))
+                queued += 1
+            if queued == groups and following is not None:
+                first = range(min(_DEPTH, following.num_row_groups))
+                _AHEAD[_key(then, columns)] = [reader.submit(scenes_of, following, g) for g in first]
+                following = None
+
+        top_up()
+        while ahead:
             scenes = ahead.popleft().result()
-            if group + 2 < groups:
-                ahead.append(reader.submit(scenes_of, group + 2))
-                if group + 3 == groups:
-                    read_then()
+            top_up()
             yield from scenes
 
 
