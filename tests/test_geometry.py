@@ -456,6 +456,8 @@ def test_large_scenes_are_processed_in_chunks_with_the_same_answer(monkeypatch):
 @given(case=scenes())
 def test_hidden_mask_matches_the_reference(rule, case):
     ego, boxes, valid, active, range_m = case
+    if rule.startswith("fraction"):  # as in the test of the fractions below
+        assume(not ref.ego_on_a_caster(ego, boxes, valid, active))
     got = hidden_mask(ego, boxes, valid, active, rule, range_m)
     expected, ambiguous = ref.hidden_mask(ego, boxes, valid, active, rule, range_m)
     assert got.shape == valid.shape and got.dtype == bool
@@ -501,3 +503,12 @@ def test_a_shadow_cast_twice_counts_once_in_the_fraction():
             ego, twice, np.concatenate([valid, valid[:3]]), np.concatenate([active, active[:3]]), range_m
         )
         assert np.allclose(both[3:8], once[3:8], atol=1e-9)
+
+
+def test_a_box_cut_by_the_range_circle_is_not_hidden_by_its_own_shadow():
+    # Found by hypothesis: seen almost end on, the box reaches past the range circle, and GEOS's
+    # overlay of it with its own (clipped) shadow found the whole box inside.
+    ego = np.zeros((1, 2))
+    boxes = np.array([[[8.625, 0.0, -3.0, 7.0, 1.0]], [[1.0, 0.0, -3.0, 2.0, 1.0]]])
+    fraction = hidden_fraction(ego, boxes, np.ones((2, 1), bool), np.ones(2, bool), 12.0)
+    assert fraction.tolist() == [[0.0], [0.0]]

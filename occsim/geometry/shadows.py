@@ -39,6 +39,10 @@ _PAIRS_PER_CHUNK = 1 << 18
 # Fractions within this of the threshold count as reaching it, so that a box
 # fully in shadow is hidden under 'fraction:1' despite rounding in the areas.
 _FRACTION_SLACK = 1e-6
+# How far (m per m of the coordinates' size) the fraction rule shrinks a box before cutting it
+# from the union: some 1e5 ulps of the coordinates, so that GEOS never sees the box's edges
+# coincide with its own shadow's.
+_HAIR = 1e-11
 
 
 @dataclass(frozen=True)
@@ -397,7 +401,14 @@ def hidden_fraction(
     unions = shapely.union_all(table, axis=0)
     area = boxes[..., 3] * boxes[..., 4]
     who, when = np.nonzero(valid & (area > 0.0))
-    footprints = box_polygons(boxes[who, when])
+    # A box meets its own shadow along its far side, and GEOS's overlay can misjudge such shared
+    # edges, above all where the range circle cut the shadow: it once found a box wholly inside its
+    # own shadow. So each box is cut from the union shrunk by a hair, which moves its area by less
+    # than a millionth of a percent.
+    tested = boxes[who, when]
+    scale = 1.0 + float(np.abs(tested[:, :2]).max(initial=0.0)) + float(tested[:, 3:5].max(initial=0.0))
+    tested[:, 3:5] = np.maximum(tested[:, 3:5] - 2.0 * _HAIR * scale, 0.0)
+    footprints = box_polygons(tested)
     # Prepared predicates settle the boxes wholly outside or inside the union, which
     # is most of them, far faster than cutting each box out of it.
     shapely.prepare(unions)
