@@ -56,7 +56,8 @@ def _subset(points: np.ndarray, cap: int, rng: np.random.Generator) -> np.ndarra
     """At most ``cap`` of the points, drawn at random, kept in their order."""
     if len(points) <= cap:
         return points
-    return points[np.sort(rng.choice(len(points), size=cap, replace=False))]
+    # the draw's order does not matter (the points keep theirs), so it is not shuffled
+    return points[np.sort(rng.choice(len(points), size=cap, replace=False, shuffle=False))]
 
 
 def grid_anchors(

@@ -127,7 +127,7 @@ def _envelope_union(ego: np.ndarray, boxes: np.ndarray, range_m: float) -> shape
     # Crossings of two chains, which needs the boxes to overlap: of pairs whose circumcircles meet.
     reach = np.hypot(hl, hw) * (1.0 + 1e-9) + 1e-9
     near = np.abs(centre[:, None] - centre) <= reach[:, None] + reach
-    near = np.triu(near, 1)  # each pair once
+    near &= rows[:, None] < rows  # each pair once
     first, second = near.nonzero()
     if first.size:
         a, da = start[first, :, None], step[first, :, None]  # (P, 3, 1)
