@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -157,7 +158,7 @@ class _Draft:
     interest_occluder: int
     rng: np.random.Generator
 
-    @property
+    @cached_property
     def casters(self) -> np.ndarray:
         """``(C, 5)`` the boxes at t of the active occluders valid then, in agent order."""
         return self.boxes[self.active & self.valid[:, _AT_T], _AT_T]

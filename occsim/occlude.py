@@ -198,22 +198,20 @@ def occlude(
         todo = [replace(t, then=following.scenes) for t, following in zip(todo, todo[1:])] + todo[-1:]
     rows_of = {task.shard: entry["rows"] for task, entry in zip(tasks, inputs)}
     results = run_tasks(_occlude_shard, todo, [rows_of[t.shard] for t in todo], runner, "occlude", " scenes", progress)
-    by_shard = {shard: (rows, size, tally) for shard, rows, size, tally, _ in results}
-    digests = {shard: digest for shard, *_, digest in results}
+    by_shard = {shard: made for shard, *made in results}
     tally = SampleTally()
     shards = []
-    for task in tasks:
+    for task, entry in zip(tasks, inputs):
         if task.shard in by_shard:
-            rows, size, t = by_shard[task.shard]
+            rows, size, t, entry["sha256"] = by_shard[task.shard]
         else:
             path = out / task.shard
             meta = pq.read_metadata(path)
             rows, size = meta.num_rows, path.stat().st_size
             t = SampleTally(**json.loads(meta.metadata[b"occsim.tally"]))
+            entry["sha256"] = file_digest(entry["path"])
         tally.merge(t)
         shards.append({"file": task.shard, "rows": rows, "bytes": size, "input": task.scenes, "tally": asdict(t)})
-    for task, entry in zip(tasks, inputs):
-        entry["sha256"] = digests[task.shard] if task.shard in digests else file_digest(entry["path"])
     manifest = Manifest(
         kind="samples",
         schema_version=SAMPLES_SCHEMA_VERSION,

@@ -124,8 +124,10 @@ def silhouette_region(
     return 3 * sx + sy + 4
 
 
-def _silhouette(ego_xy: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Corners seen from the ego, and the extreme silhouette rays.
+def _silhouette(
+    ego_xy: np.ndarray, boxes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Corners seen from the ego, and the extreme silhouette corners (see :data:`SILHOUETTE_RIGHT`).
 
     Args:
         ego_xy: ``(..., 2)`` and boxes ``(..., 5)``, same leading shape.
@@ -134,9 +136,8 @@ def _silhouette(ego_xy: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.n
         ``corners`` ``(..., 4, 2)``, counter-clockwise (exactly :func:`box_corners`, so
         that shadows share the box's edges bit for bit); ``right`` and ``left``
         ``(...)`` int, the indices of the clockwise-most and the counter-clockwise-most
-        silhouette corners; ``right_ray`` and
-        ``left_ray`` ``(..., 2)``, the clockwise-most and the counter-clockwise-most
-        silhouette corners relative to the ego (see :data:`SILHOUETTE_RIGHT`).
+        silhouette corners; ``right_ray`` and ``left_ray`` ``(..., 2)``, those two
+        corners relative to the ego.
     """
     corners = box_corners(boxes)
     local = to_box_frame(ego_xy, boxes)
@@ -177,6 +178,8 @@ class _Casters:
     the box (it casts a shadow), else 0.
     """
 
+    ROWS = 16
+
     def __init__(self, table: np.ndarray):
         self.table = table
 
@@ -184,7 +187,7 @@ class _Casters:
     def of(cls, ego_xy: np.ndarray, boxes: np.ndarray) -> _Casters:
         """From ``(..., 2)`` egos and ``(..., 5)`` boxes of the same leading shape."""
         *_, right_ray, left_ray = _silhouette(ego_xy, boxes)
-        table = np.empty((16, *boxes.shape[:-1]))
+        table = np.empty((cls.ROWS, *boxes.shape[:-1]))
         ego = np.moveaxis(ego_xy, -1, 0)
         table[0:2] = ego
         table[2:4] = np.moveaxis(right_ray, -1, 0)
@@ -216,8 +219,8 @@ class _Casters:
         shape = between.shape
         where = np.flatnonzero(between)
         x, y = x.reshape(-1)[where], y.reshape(-1)[where]
-        _, _, _, _, _, _, chord_x, chord_y, offset, centre_x, centre_y, cos, sin, half_length, half_width, casts = _at(
-            table, where, shape
+        chord_x, chord_y, offset, centre_x, centre_y, cos, sin, half_length, half_width, casts = _at(
+            table[6:], where, shape
         )
         past = chord_x * y - chord_y * x <= offset
         near = x * x + y * y <= range_m * range_m
@@ -403,8 +406,8 @@ def hidden_fraction(
     who, when = np.nonzero(valid & (area > 0.0))
     # A box meets its own shadow along its far side, and GEOS's overlay can misjudge such shared
     # edges, above all where the range circle cut the shadow: it once found a box wholly inside its
-    # own shadow. So each box is cut from the union shrunk by a hair, which moves its area by less
-    # than a millionth of a percent.
+    # own shadow. So each box is cut from the union shrunk by a hair, which moves the fraction of a
+    # box a metre or more across, within a few hundred metres of the origin, by some 1e-8 at most.
     tested = boxes[who, when]
     scale = 1.0 + float(np.abs(tested[:, :2]).max(initial=0.0)) + float(tested[:, 3:5].max(initial=0.0))
     tested[:, 3:5] = np.maximum(tested[:, 3:5] - 2.0 * _HAIR * scale, 0.0)
@@ -506,7 +509,7 @@ def hidden_masks(
         ]
     states = [_occluder_states(*scene, range_m) for scene in scenes]
     counts = [len(step) for step, _ in states]
-    table = np.zeros((16, 0))
+    table = np.zeros((_Casters.ROWS, 0))
     if sum(counts):
         table = _Casters.of(
             np.concatenate([ego_xy[step] for (ego_xy, *_), (step, _) in zip(scenes, states)]),
