@@ -15,7 +15,7 @@ _LAZY = {
     "read_samples": "occsim.datasets.samples",
     "Sample": "occsim.sample",
     "occlude": "occsim.occlude",
-    "OccludeConfig": "occsim.observability",
+    "OccludeConfig": "occsim.protocol",
 }
 
 __all__ = ["__version__", *_LAZY]

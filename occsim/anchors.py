@@ -64,29 +64,45 @@ def grid_anchors(
     region: shapely.Geometry,
     spacing: float = ANCHORS.grid_spacing_m,
     cap: int = ANCHORS.max_anchors,
-    *,
-    rng: np.random.Generator,
-) -> np.ndarray:
-    """Points of the regular grid of multiples of ``spacing`` that lie inside ``region``.
+) -> tuple[np.ndarray, float]:
+    """Points of a regular grid inside ``region``: the multiples of the step that lie in it.
+
+    The step is ``spacing`` unless that grid would hold more than ``cap`` points; then the
+    whole grid is coarsened evenly, to the smallest step tried whose grid holds at most
+    ``cap``, so that the region stays covered without holes: every point of it lies within
+    about ``step / sqrt(2)`` of an anchor (the half-diagonal of a grid cell), bar slivers
+    narrower than a step.
 
     Args:
         region: a shapely geometry, in metres (any frame; the grid is aligned to its origin).
-        spacing: grid step (m).
-        cap: the most points returned; beyond it a random subset of ``cap`` is kept.
-        rng: draws the subset.
+        spacing: the finest grid step (m).
+        cap: the most points returned.
 
     Returns:
-        ``(N, 2)`` float, N <= cap, in grid order (rows of increasing y, each of increasing x).
+        ``(points, step)``: ``(N, 2)`` float, N <= cap, in grid order (rows of increasing y,
+        each of increasing x), and the step used (m).
     """
     _check_spacing(spacing, cap)
-    if region is None or region.is_empty:
-        return _empty_points()
+    if region is None or region.is_empty or cap == 0:
+        return _empty_points(), spacing
+    # a grid holds about area / step^2 points: start near the step the cap allows
+    step = max(spacing, math.sqrt(region.area / cap)) if _has_area(region) else spacing
+    while True:
+        points = _grid(region, step)
+        if len(points) <= cap:
+            return points, step
+        # the count falls about as the square of the step; at least 1 % a round keeps it short
+        step *= max(math.sqrt(len(points) / cap), 1.01)
+
+
+def _grid(region: shapely.Geometry, step: float) -> np.ndarray:
+    """``(N, 2)`` every multiple of ``step`` (m) inside ``region``, in grid order."""
     min_x, min_y, max_x, max_y = region.bounds
-    columns = np.arange(math.ceil(min_x / spacing), math.floor(max_x / spacing) + 1) * spacing
-    rows = np.arange(math.ceil(min_y / spacing), math.floor(max_y / spacing) + 1) * spacing
+    columns = np.arange(math.ceil(min_x / step), math.floor(max_x / step) + 1) * step
+    rows = np.arange(math.ceil(min_y / step), math.floor(max_y / step) + 1) * step
     if columns.size * rows.size > _MAX_GRID_POINTS:
         raise ValueError(
-            f"a {spacing} m grid over the region's {max_x - min_x:.0f} x {max_y - min_y:.0f} m bounds has "
+            f"a {step} m grid over the region's {max_x - min_x:.0f} x {max_y - min_y:.0f} m bounds has "
             f"{columns.size * rows.size} points; use a larger spacing or a smaller region"
         )
     if columns.size == 0 or rows.size == 0:
@@ -97,9 +113,9 @@ def grid_anchors(
         x, y = x.ravel(), y.ravel()
         shapely.prepare(region)
         inside = shapely.intersects_xy(region, x, y)
-        return _subset(np.stack([x[inside], y[inside]], axis=-1), cap, rng)
+        return np.stack([x[inside], y[inside]], axis=-1)
     row, column = found
-    return _subset(np.stack([columns[column], rows[row]], axis=-1), cap, rng)
+    return np.stack([columns[column], rows[row]], axis=-1)
 
 
 def _scan_grid(region: shapely.Geometry, columns: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -282,7 +298,7 @@ def poisson_anchors(
     cap: int = ANCHORS.max_anchors,
     *,
     rng: np.random.Generator,
-) -> np.ndarray:
+) -> tuple[np.ndarray, float]:
     """Blue-noise points inside ``region``: no two closer than ``spacing``, at most ``cap``.
 
     Where a sample at ``spacing`` would hold more than ``cap`` points, the minimum
@@ -299,8 +315,9 @@ def poisson_anchors(
         rng: draws the points.
 
     Returns:
-        ``(N, 2)`` float, N <= cap, in the order they were accepted; ``(0, 2)``
-        when the region has no area.
+        ``(points, radius)``: ``(N, 2)`` float, N <= cap, in the order they were
+        accepted (``(0, 2)`` when the region has no area), and the minimum distance
+        used (m).
 
     Raises:
         ValueError: for a spacing that is not positive, a negative cap, or a
@@ -308,11 +325,11 @@ def poisson_anchors(
     """
     _check_spacing(spacing, cap)
     if cap == 0 or not _has_area(region):
-        return _empty_points()
+        return _empty_points(), spacing
     shapely.prepare(region)
     expected = _MAXIMAL_DISK_DENSITY * region.area / spacing**2
     radius = spacing * max(1.0, math.sqrt(expected / cap))
-    return _subset(_bridson(region, radius, rng), cap, rng)
+    return _subset(_bridson(region, radius, rng), cap, rng), radius
 
 
 def corridor(path_xy: np.ndarray, width: float = ANCHORS.corridor_width_m) -> shapely.Geometry:
@@ -354,11 +371,14 @@ def _free(count: int) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros(count, dtype=bool), np.full(count, -1, dtype=np.int64)
 
 
-def label_nearest(anchors: np.ndarray, hidden_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Occupancy by nearest anchor: each hidden agent occupies the anchor nearest its centre.
+def label_matched(anchors: np.ndarray, hidden_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Occupancy by an optimal one-to-one matching of hidden agents to anchors.
 
-    When several agents share a nearest anchor, the nearest of them owns it (ties go
-    to the lower index) and the others label nothing: one anchor carries one target.
+    Each hidden agent owns one anchor of its own: of all matchings, the one with the
+    least total centre-to-anchor distance (the assignment problem, solved by
+    ``scipy.optimize.linear_sum_assignment``). So a crowd whose members share a
+    nearest anchor still gives each member an anchor near it, rather than one label
+    for all. Only with more agents than anchors are some agents left without one.
 
     Args:
         anchors: ``(N, 2)`` float, anchor positions (m).
@@ -368,20 +388,17 @@ def label_nearest(anchors: np.ndarray, hidden_xy: np.ndarray) -> tuple[np.ndarra
         ``occupied`` ``(N,)`` bool and ``owner`` ``(N,)`` int64, the row of
         ``hidden_xy`` that occupies each anchor, -1 where free.
     """
+    from scipy.optimize import linear_sum_assignment
+
     anchors = _check_points("anchors", anchors, 2)
     hidden_xy = _check_points("hidden_xy", hidden_xy, 2)
     occupied, owner = _free(len(anchors))
     if len(anchors) == 0 or len(hidden_xy) == 0:
         return occupied, owner
     gap = hidden_xy[:, None, :] - anchors[None, :, :]
-    squared = np.einsum("hni,hni->hn", gap, gap)
-    nearest = np.argmin(squared, axis=1)
-    agents = np.arange(len(hidden_xy))
-    order = np.lexsort((agents, squared[agents, nearest], nearest))
-    first = np.concatenate([[True], nearest[order][1:] != nearest[order][:-1]])
-    winners = order[first]
-    owner[nearest[winners]] = winners
-    occupied[nearest[winners]] = True
+    agents, chosen = linear_sum_assignment(np.sqrt(np.einsum("hni,hni->hn", gap, gap)))
+    owner[chosen] = agents
+    occupied[chosen] = True
     return occupied, owner
 
 

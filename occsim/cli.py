@@ -16,7 +16,20 @@ from typing import Annotated
 
 import typer
 
-from occsim.config import STORAGE
+from occsim.config import STORAGE, TIMING
+from occsim.protocol import (
+    OCCINF,
+    Ego,
+    Interest,
+    Label,
+    Obs,
+    Observed,
+    OccludeConfig,
+    Query,
+    Sampler,
+    parse_times,
+    resolve_prob,
+)
 
 app = typer.Typer(
     name="occsim",
@@ -48,6 +61,8 @@ Scheduler = Annotated[
 ]
 Resume = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run with the same inputs and options.")]
 Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace the dataset already in the output folder.")]
+_OCCLUDE = OccludeConfig()
+"""The defaults of ``occsim occlude``'s options: the library's, the paper's protocol."""
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -335,68 +350,105 @@ def demo(
     typer.echo(f"metrics: {summary.table} (table), {summary.metrics} (JSON)")
 
 
-class Obs(StrEnum):
-    """Names for the observability settings of the paper."""
-
-    full = "full"
-    partial = "partial"
-    limited = "limited"
-
-
 @app.command()
 def occlude(
     scenes: Annotated[Path, typer.Argument(help="A scenes dataset (occsim convert).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the samples dataset to write.")],
     prob: Annotated[
         float | None,
-        typer.Option(min=0.0, max=1.0, help="Probability that each occluder's shadow is active (0..1)."),
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="Probability that each occluder's shadow is active (0..1). With the default --interest single "
+            "this is one level of the paper's Table I sweep; 0 is its training variant (occ. inf.).",
+        ),
     ] = None,
     obs: Annotated[Obs | None, typer.Option(help="full (prob 0), partial (needs --prob) or limited (prob 1).")] = None,
     mode: Annotated[
-        str | None, typer.Option(help="occinf: the training variant, one occlusion at full observability.")
+        str | None, typer.Option(help=f"{OCCINF}: the paper's training variant, one occlusion at full observability.")
     ] = None,
     interest: Annotated[
-        str, typer.Option(help="Occlusion of interest: union (all active shadows), single (the paper's), none.")
-    ] = "union",
+        Interest,
+        typer.Option(
+            help="Occlusion of interest: single (the paper's: one occluder near the ego, always active), "
+            "union (all active shadows) or none (no occlusion anchors)."
+        ),
+    ] = _OCCLUDE.interest,
     visibility: Annotated[
         str, typer.Option(help="When an agent is hidden: center, all-corners, any-corner or fraction:F.")
-    ] = "center",
-    ego: Annotated[str, typer.Option(help="sdc, or predict (every track in tracks_to_predict).")] = "sdc",
+    ] = _OCCLUDE.visibility,
+    ego: Annotated[
+        Ego, typer.Option(help="sdc, predict (every track in tracks_to_predict) or all (both, as the paper's code).")
+    ] = _OCCLUDE.ego,
     times: Annotated[
-        list[int] | None, typer.Option("--times", help="Sample time step t (repeat for several; 10..50).")
+        list[str] | None,
+        typer.Option(
+            "--times",
+            help=f"Sample time step t (repeat for several; {TIMING.first_t}..{TIMING.last_t}), all (every one), "
+            f"or random:K (K per scenario and ego, seeded). Default: the current step, {TIMING.current_index}.",
+            show_default=False,
+        ),
     ] = None,
-    range_m: Annotated[float, typer.Option("--range", help="What a sample keeps around the ego (m).")] = 60.0,
-    seed: Annotated[int, typer.Option(help="Seed of every draw.")] = 0,
-    anchors: Annotated[str, typer.Option(help="Occlusion anchor sampler: grid, uniform or poisson.")] = "grid",
-    spacing: Annotated[float, typer.Option(help="Grid step, or poisson minimum distance (m).")] = 1.5,
-    count: Annotated[int, typer.Option(help="How many uniform anchors.")] = 500,
-    cap: Annotated[int, typer.Option(help="At most this many occlusion anchors.")] = 500,
-    query: Annotated[str, typer.Option(help="all, or corridor: only occlusions along the ego's future path.")] = "all",
-    corridor_width: Annotated[float, typer.Option(help="Width of the --query corridor (m).")] = 4.0,
+    split: Annotated[
+        str,
+        typer.Option(help="LO:HI, the scenarios kept, by a hash of their id: 0:0.8 and 0.8:1 split train from val."),
+    ] = "0:1",
+    range_m: Annotated[
+        float, typer.Option("--range", help="What a sample keeps around the ego (m).")
+    ] = _OCCLUDE.range_m,
+    seed: Annotated[int, typer.Option(help="Seed of every draw.")] = _OCCLUDE.seed,
+    anchors: Annotated[Sampler, typer.Option(help="Occlusion anchor sampler.")] = _OCCLUDE.anchors,
+    spacing: Annotated[
+        float, typer.Option(help="Grid step, or poisson minimum distance (m); coarsened evenly past --cap.")
+    ] = _OCCLUDE.spacing_m,
+    count: Annotated[int, typer.Option(help="How many uniform anchors.")] = _OCCLUDE.count,
+    cap: Annotated[int, typer.Option(help="At most this many occlusion anchors per sample.")] = _OCCLUDE.cap,
+    query: Annotated[
+        Query, typer.Option(help="all, or corridor: only occlusions along the ego's future path.")
+    ] = _OCCLUDE.query,
+    corridor_width: Annotated[
+        float, typer.Option(help="Width of the --query corridor (m).")
+    ] = _OCCLUDE.corridor_width_m,
     label: Annotated[
-        str, typer.Option(help="nearest (a hidden agent's nearest anchor) or footprint (every anchor in its box).")
-    ] = "nearest",
+        Label,
+        typer.Option(
+            help="matched (each hidden agent owns one anchor, by an optimal matching) or footprint "
+            "(every anchor in its box)."
+        ),
+    ] = _OCCLUDE.label,
+    observed: Annotated[
+        Observed,
+        typer.Option(
+            help="Observed-agent anchors: at-t (agents observed at t, at their position then) or last-seen "
+            "(agents seen at any history step, at their last seen position: coasting tracks)."
+        ),
+    ] = _OCCLUDE.observed,
     workers: Workers = None,
     executor: ExecutorKind = "local",
     scheduler: Scheduler = None,
     resume: Resume = False,
     overwrite: Overwrite = False,
 ):
-    """Compute occlusions from the ego, apply an observability setting, and write training samples."""
-    from occsim.config import TIMING
-    from occsim.observability import OccludeConfig
+    """Compute occlusions from the ego, apply an observability setting, and write training samples.
+
+    The defaults are the paper's protocol: --prob P is one level of its Table I sweep, --prob 0 its training variant.
+    """
+    from occsim.occlude import format_summary
     from occsim.occlude import occlude as run
 
-    p = _observability(prob, obs, mode)
-    if mode == "occinf":
-        interest = "single"
+    p = _run(resolve_prob, prob, obs, mode)
+    if mode == OCCINF and interest != Interest.single:
+        _fail(f"--mode {OCCINF} is the single occlusion of interest; it takes no --interest {interest.value}")
+    chosen_times, random_times = _run(parse_times, times)
     config = _run(
         OccludeConfig,
         prob=p,
         interest=interest,
         visibility=visibility,
         ego=ego,
-        times=tuple(times or [TIMING.current_index]),
+        times=chosen_times,
+        random_times=random_times,
+        split=_run(_split, split),
         range_m=range_m,
         seed=seed,
         anchors=anchors,
@@ -406,6 +458,7 @@ def occlude(
         query=query,
         corridor_width_m=corridor_width,
         label=label,
+        observed=observed,
     )
     summary = _run(
         run,
@@ -418,35 +471,17 @@ def occlude(
         resume=resume,
         overwrite=overwrite,
     )
-    t = summary.tally
-    lines = [
-        f"wrote {out}: {t.samples} samples from {t.scenes} scenes in {summary.shards} shards"
-        + (f" ({summary.shards_resumed} kept from the interrupted run)" if summary.shards_resumed else ""),
-        f"  observability  p = {config.prob}, interest {config.interest}, visibility {config.visibility}",
-        f"  agents at t    {t.hidden_agents} hidden, {t.observed_agents} observed (the egos left out)",
-        f"  anchors        {t.anchors} ({t.occlusion_anchors} in occlusions, {t.occupied_anchors} occupied)",
-        f"  time           {summary.seconds:.1f} s ({t.samples / max(summary.seconds, 1e-9):.0f} samples/s)",
-    ]
-    if t.without_sample:
-        lines.append("  no sample for  " + "; ".join(f"{v} x {k}" for k, v in t.without_sample.items()))
-    typer.echo("\n".join(lines))
+    typer.echo(format_summary(summary, config))
 
 
-def _observability(prob: float | None, obs: Obs | None, mode: str | None) -> float:
-    """The p that --prob, --obs and --mode name together; contradictions are refused."""
-    if mode not in (None, "occinf"):
-        _fail(f"--mode must be occinf (got {mode!r})")
-    named = {Obs.full: 0.0, Obs.limited: 1.0}
-    if obs == Obs.partial and prob is None:
-        _fail("--obs partial needs --prob P")
-    if obs in named and prob is not None and prob != named[obs]:
-        _fail(f"--obs {obs.value} means --prob {named[obs]:g}, not {prob:g}")
-    p = named.get(obs, prob) if obs is not None else prob
-    if mode == "occinf":
-        if p not in (None, 0.0):
-            _fail("--mode occinf is full observability with one occlusion: it takes no --prob")
-        return 0.0
-    return 0.0 if p is None else p
+def _split(text: str) -> tuple[float, float]:
+    from occsim.errors import OccsimError
+
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise OccsimError(f"--split takes LO:HI, two numbers in 0..1 (got {text!r})") from None
+    return lo, hi
 
 
 def main() -> None:

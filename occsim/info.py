@@ -50,18 +50,25 @@ def dataset_info(path: str | Path) -> dict:
         facts["skipped"] = len(manifest.counts.get("skipped", []))
         facts["bytes_in"] = manifest.counts.get("bytes_in")
     elif manifest.kind == "samples":
-        facts.update(_samples_counts(files))
+        facts.update(_samples_counts(files, manifest.config.get("interest") == "single"))
     facts["config"] = manifest.config
     facts["inputs"] = manifest.inputs
     return facts
 
 
-def _samples_counts(files: list[Path]) -> dict:
-    """Samples, anchors and agents at t, counted from the data (the ego, agent 0, left out of the agents)."""
-    counts = dict.fromkeys(
-        ("samples", "anchors", "occlusion_anchors", "occupied_anchors", "hidden_agents", "observed_agents"), 0
-    )
-    columns = ["anchor_is_occlusion", "anchor_agent", "hidden", "observed"]
+def _samples_counts(files: list[Path], single: bool) -> dict:
+    """Samples, anchors, agents at t and labels, counted from the data (the ego, agent 0, left out of the agents).
+
+    ``single``: the dataset has the paper's single occlusion of interest, whose share of samples
+    hiding an agent, and samples without an occluder to choose, are counted too.
+    """
+    names = ["samples", "anchors", "occlusion_anchors", "occupied_anchors", "hidden_agents", "observed_agents"]
+    names += ["occluded_targets", "labels_unmatched", "labels_far"]
+    if single:
+        names += ["interest_with_hidden", "without_interest_occluder"]
+    counts = dict.fromkeys(names, 0)
+    columns = ["anchor_is_occlusion", "anchor_agent", "hidden", "observed", "interest_occluder"]
+    columns += ["interest_hidden", "labels_unmatched", "labels_far"]
     for file in files:
         parquet = pq.ParquetFile(file)
         for group in range(parquet.num_row_groups):
@@ -78,6 +85,14 @@ def _samples_counts(files: list[Path]) -> dict:
                 first = np.concatenate([[0], np.cumsum(agents)[:-1]])  # each sample's ego row
                 at_t[first] = False
                 counts[f"{name}_agents"] += int(at_t.sum())
+            interest_hidden = table.column("interest_hidden").to_numpy()
+            unmatched = int(table.column("labels_unmatched").to_numpy().sum())
+            counts["labels_unmatched"] += unmatched
+            counts["labels_far"] += int(table.column("labels_far").to_numpy().sum())
+            counts["occluded_targets"] += int(interest_hidden.sum()) - unmatched
+            if single:
+                counts["interest_with_hidden"] += int((interest_hidden > 0).sum())
+                counts["without_interest_occluder"] += int((table.column("interest_occluder").to_numpy() < 0).sum())
     return counts
 
 
@@ -103,5 +118,7 @@ def format_info(facts: dict) -> str:
             lines.append(f"{key:<{width}}  {value}")
     lines.append(f"{'config':<{width}}  " + ", ".join(f"{k}={v}" for k, v in facts["config"].items()))
     for entry in facts["inputs"]:
-        lines.append(f"{'input':<{width}}  {entry['path']} ({entry.get('bytes', '?')} bytes)")
+        # a samples dataset's first input names the scenes dataset, the others its shards
+        where = entry.get("path") or entry.get("scenes")
+        lines.append(f"{'input':<{width}}  {where}" + (f" ({entry['bytes']} bytes)" if "bytes" in entry else ""))
     return "\n".join(lines)

@@ -1,126 +1,74 @@
 """Observability settings, and the making of one sample from a scene.
 
 DESIGN.md ("Definitions") gives the rules: each occluder's shadow is active for
-the whole sample with probability p; the occlusion of interest is the union of
-the active shadows (``union``), or one occluder near the ego whose shadow is
-active whatever p says (``single``, the paper's protocol), or nothing
-(``none``); anchors fill it, and hidden agents inside it label them. Every draw
-comes from a generator seeded by (seed, scenario_id, ego, t).
+the whole sample with probability p; the occlusion of interest is one occluder
+near the ego whose shadow is active whatever p says (``single``, the paper's
+protocol and the default), the union of the active shadows (``union``), or
+nothing (``none``). Anchors fill it without knowing where the hidden agents
+are; only the labels use the truth: each hidden agent inside it owns one
+anchor of its own, by an optimal matching. Every draw comes from a generator
+seeded by (seed, scenario_id, ego, t).
 """
 
 from __future__ import annotations
 
-import hashlib
-from dataclasses import asdict, dataclass, field
+import math
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 import shapely
 
-from occsim.anchors import corridor, grid_anchors, label_footprint, label_nearest, poisson_anchors, uniform_anchors
-from occsim.config import ANCHORS, GEOMETRY, TIMING
-from occsim.errors import OccsimError
-from occsim.geometry import hidden_masks, in_shadow, parse_visibility, shadow_polygons, shadow_union
+from occsim.anchors import corridor, grid_anchors, label_footprint, label_matched, poisson_anchors, uniform_anchors
+from occsim.config import GEOMETRY, TIMING
+from occsim.geometry import hidden_masks, in_shadow, shadow_polygons, shadow_union
 from occsim.geometry.frames import rotate, to_ego
 from occsim.geometry.polylines import polylines_in_range
+from occsim.protocol import (
+    LABEL_REACH,
+    TIME_DRAW,
+    Ego,
+    Interest,
+    Label,
+    Observed,
+    OccludeConfig,
+    Query,
+    Sampler,
+    scenario_key,
+)
 from occsim.sample import Sample
 from occsim.scene import Ragged, Scene
 
 _NOTHING = shapely.Polygon()
 """The empty region: no shadow, no occlusion."""
 
-INTERESTS = ("union", "single", "none")
-EGOS = ("sdc", "predict")
-SAMPLERS = ("grid", "uniform", "poisson")
-LABELS = ("nearest", "footprint")
-QUERIES = ("all", "corridor")
-
-
-@dataclass(frozen=True)
-class OccludeConfig:
-    """Everything that decides a samples dataset's rows; the manifest records it whole.
-
-    Attributes:
-        prob: probability that each occluder's shadow is active (0 full, 1 limited observability).
-        interest: the occlusion of interest: ``union``, ``single`` or ``none``.
-        visibility: the rule that decides when an agent is hidden (see :func:`occsim.geometry.parse_visibility`).
-        ego: ``sdc`` (the self-driving car) or ``predict`` (every track in tracks_to_predict).
-        times: the sample times t, each in 10..50.
-        range_m: radius of what a sample keeps and of the shadows (m).
-        seed: the seed of every draw.
-        anchors: ``grid``, ``uniform`` or ``poisson``.
-        spacing_m: grid step, or minimum distance between poisson anchors (m).
-        count: how many uniform anchors.
-        cap: at most this many occlusion anchors.
-        query: ``all`` or ``corridor``: only the occlusion within a corridor along the ego's future path.
-        corridor_width_m: that corridor's width (m).
-        label: ``nearest`` (the hidden agent's nearest anchor) or ``footprint`` (every anchor in its box).
-    """
-
-    prob: float = 0.0
-    interest: str = "union"
-    visibility: str = "center"
-    ego: str = "sdc"
-    times: tuple[int, ...] = (TIMING.current_index,)
-    range_m: float = GEOMETRY.range_m
-    seed: int = 0
-    anchors: str = "grid"
-    spacing_m: float = ANCHORS.grid_spacing_m
-    count: int = ANCHORS.max_anchors
-    cap: int = ANCHORS.max_anchors
-    query: str = "all"
-    corridor_width_m: float = ANCHORS.corridor_width_m
-    label: str = "nearest"
-    map_spacing_m: float = field(default=GEOMETRY.map_spacing_m)
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.prob <= 1.0:
-            raise OccsimError(f"--prob must lie in 0..1 (got {self.prob})")
-        for name, allowed in (
-            ("interest", INTERESTS),
-            ("ego", EGOS),
-            ("anchors", SAMPLERS),
-            ("label", LABELS),
-            ("query", QUERIES),
-        ):
-            if getattr(self, name) not in allowed:
-                raise OccsimError(f"--{name} must be one of {', '.join(allowed)} (got {getattr(self, name)!r})")
-        try:
-            parse_visibility(self.visibility)
-        except ValueError as exc:
-            raise OccsimError(f"--visibility: {exc}") from None
-        if not self.times:
-            raise OccsimError("--times needs at least one time step")
-        for t in self.times:
-            if not TIMING.first_t <= t <= TIMING.last_t:
-                raise OccsimError(
-                    f"--times {t} is outside {TIMING.first_t}..{TIMING.last_t}, the steps with a full "
-                    f"{TIMING.history_steps}-step history and {TIMING.future_steps}-step future"
-                )
-        if not self.range_m > 0:
-            raise OccsimError(f"--range must be positive (got {self.range_m})")
-        if not self.spacing_m > 0 or not self.corridor_width_m > 0:
-            raise OccsimError("--spacing and --corridor-width must be positive")
-        if self.cap < 0 or self.count < 0:
-            raise OccsimError("--cap and --count must be zero or more")
-
-    def as_dict(self) -> dict:
-        out = asdict(self)
-        out["times"] = list(self.times)
-        return out
-
-
 def sample_rng(seed: int, scenario_id: str, ego_id: int, t: int) -> np.random.Generator:
     """The generator of every draw of one sample: independent of workers, shards and order."""
-    key = int.from_bytes(hashlib.blake2b(scenario_id.encode(), digest_size=8).digest(), "little")
-    return np.random.default_rng([seed, key, ego_id & 0xFFFFFFFFFFFF, t])
+    return np.random.default_rng([seed, scenario_key(scenario_id), ego_id & 0xFFFFFFFFFFFF, t])
 
 
 def egos_of(scene: Scene, config: OccludeConfig) -> list[int]:
-    """Track indices of the sample egos of a scene."""
-    if config.ego == "sdc":
-        return [scene.sdc_index] if 0 <= scene.sdc_index < len(scene.tracks) else []
-    return [int(i) for i in scene.predict_index if 0 <= i < len(scene.tracks)]
+    """Track indices of the sample egos of a scene, the SDC first, each once."""
+    egos = []
+    if config.ego in (Ego.sdc, Ego.all) and 0 <= scene.sdc_index < len(scene.tracks):
+        egos.append(int(scene.sdc_index))
+    if config.ego in (Ego.predict, Ego.all):
+        egos += [int(i) for i in scene.predict_index if 0 <= i < len(scene.tracks) and int(i) not in egos]
+    return egos
+
+
+def times_of(scene: Scene, ego: int, config: OccludeConfig) -> list[int]:
+    """The sample times of one ego: ``config.times``, or K of those where the ego is valid, drawn at random.
+
+    The draw is seeded by (seed, scenario, ego), so it does not depend on workers or shards.
+    """
+    if not config.random_times:
+        return list(config.times)
+    pool = [t for t in config.times if scene.tracks.valid[ego, t]]
+    if len(pool) <= config.random_times:
+        return pool
+    rng = sample_rng(config.seed, scene.scenario_id, int(scene.tracks.id[ego]), TIME_DRAW)
+    return sorted(int(t) for t in rng.choice(pool, size=config.random_times, replace=False))
 
 
 def map_in_range(scene: Scene, pose: np.ndarray, range_m: float, spacing: float):
@@ -218,7 +166,7 @@ def _draft(scene: Scene, ego: int, t: int, config: OccludeConfig) -> _Draft | st
     valid = valid_all[agents] & ego_seen[None]  # without a viewpoint nothing is seen, nor hidden
 
     interest_occluder = -1
-    if config.interest == "single":
+    if config.interest == Interest.single:
         interest_occluder = _pick_single(boxes[:, _AT_T], valid[:, _AT_T], rng)
         if interest_occluder >= 0:
             active[interest_occluder] = True
@@ -227,63 +175,136 @@ def _draft(scene: Scene, ego: int, t: int, config: OccludeConfig) -> _Draft | st
 
 def _finish(d: _Draft, hidden: np.ndarray, polygons: np.ndarray, config: OccludeConfig) -> Sample:
     """The sample of a draft, given its hidden mask and the shadow polygons of :attr:`_Draft.casters`."""
-    scene, tr, t, pose, rng = d.scene, d.scene.tracks, d.t, d.pose, d.rng
-    agents, boxes, valid = d.agents, d.boxes, d.valid
-    n, at_t = len(agents), _AT_T
-    steps = slice(t - TIMING.history_steps + 1, t + 1)
-    future = slice(t + 1, t + 1 + TIMING.future_steps)
-    ego_xy = boxes[0, :, :2]
     hidden[0] = False
-    observed = valid & ~hidden
-
+    observed = d.valid & ~hidden
     occluders = np.flatnonzero(d.active).astype(np.int32)
-    casts = valid[occluders, at_t]
     shadows = np.full(len(occluders), _NOTHING, dtype=object)
-    shadows[casts] = polygons
-    occlusion = shadow_union(ego_xy[at_t], d.casters, config.range_m)
-    if config.interest == "union":
+    shadows[d.valid[occluders, _AT_T]] = polygons
+    occlusion = shadow_union(d.boxes[0, _AT_T, :2], d.casters, config.range_m)
+    interest = _interest(d, occluders, shadows, occlusion, config)
+
+    seen, seen_xy = _observed_anchors(d.boxes, observed, config.observed)
+    occ_anchors, spacing = _anchors(interest, config, d.rng)
+    targets = _occluded_targets(d.boxes[:, _AT_T], hidden[:, _AT_T], seen, interest, config)
+    owner, unmatched, far = _labels(occ_anchors, spacing, d.boxes[targets, _AT_T], config.label)
+    occ_agent = np.full(len(owner), -1, np.int64)
+    occ_agent[owner >= 0] = targets[owner[owner >= 0]]
+    return _assemble(
+        d,
+        hidden,
+        observed,
+        occluders,
+        shadows,
+        occlusion,
+        interest,
+        anchors=np.concatenate([seen_xy, occ_anchors]).astype(np.float32),
+        anchor_is_occlusion=np.concatenate([np.zeros(len(seen), bool), np.ones(len(occ_anchors), bool)]),
+        anchor_agent=np.concatenate([seen, occ_agent]).astype(np.int32),
+        anchor_spacing=spacing,
+        interest_hidden=len(targets),
+        labels_unmatched=unmatched,
+        labels_far=far,
+        config=config,
+    )
+
+
+def _interest(
+    d: _Draft, occluders: np.ndarray, shadows: np.ndarray, occlusion: shapely.Geometry, config: OccludeConfig
+) -> shapely.Geometry:
+    """The occlusion of interest at t, cut by the query region."""
+    if config.interest == Interest.union:
         interest = occlusion
-    elif config.interest == "single" and d.interest_occluder >= 0:
+    elif config.interest == Interest.single and d.interest_occluder >= 0:
         interest = shadows[np.flatnonzero(occluders == d.interest_occluder)[0]]
     else:
-        interest = _NOTHING
-    if config.query == "corridor" and not interest.is_empty:
-        path = to_ego(np.stack([tr.x[d.ego, future], tr.y[d.ego, future]], axis=-1), pose)
+        return _NOTHING
+    if config.query == Query.corridor and not interest.is_empty:
+        tr = d.scene.tracks
+        future = slice(d.t + 1, d.t + 1 + TIMING.future_steps)
+        path = to_ego(np.stack([tr.x[d.ego, future], tr.y[d.ego, future]], axis=-1), d.pose)
         path = path[tr.valid[d.ego, future]]
         interest = shapely.intersection(interest, corridor(np.vstack([[0.0, 0.0], path]), config.corridor_width_m))
+    return interest
 
-    occ_anchors = _anchors(interest, config, rng)
-    # hidden agents inside the occlusion of interest label the anchors; others are simply missing
-    centre_t = boxes[:, at_t, :2]
-    inside = hidden[:, at_t].copy()
+
+def _observed_anchors(boxes: np.ndarray, observed: np.ndarray, rule: Observed) -> tuple[np.ndarray, np.ndarray]:
+    """The agents that get an observed-agent anchor, and its position: ``(K,)`` indices, ``(K, 2)`` m.
+
+    The ego's own plan is known: it is not asked about.
+    """
+    if rule == Observed.at_t:
+        seen = np.flatnonzero(observed[:, _AT_T])
+        seen = seen[seen != 0]
+        return seen, boxes[seen, _AT_T, :2]
+    seen = np.flatnonzero(observed.any(axis=1))
+    seen = seen[seen != 0]
+    last_seen = TIMING.history_steps - 1 - np.argmax(observed[seen, ::-1], axis=1)
+    return seen, boxes[seen, last_seen, :2]
+
+
+def _occluded_targets(
+    boxes_t: np.ndarray, hidden_t: np.ndarray, seen: np.ndarray, interest: shapely.Geometry, config: OccludeConfig
+) -> np.ndarray:
+    """The agents hidden at t inside the occlusion of interest, that occlusion anchors are labelled for.
+
+    An agent with an observed-agent anchor (a coasting track under ``--observed last-seen``) is
+    not one: no agent stands for two targets. Agents hidden elsewhere are simply missing.
+    """
+    inside = hidden_t.copy()
+    inside[seen] = False
     if interest.is_empty:
-        inside[:] = False
-    elif not (config.interest == "union" and config.query == "all" and config.visibility == "center"):
+        return np.zeros(0, np.int64)
+    if not (config.interest == Interest.union and config.query == Query.all and config.visibility == "center"):
         # an agent hidden by the centre rule has its centre in the union by definition; otherwise test it
-        inside &= shapely.intersects_xy(interest, centre_t[:, 0], centre_t[:, 1])
-    candidates = np.flatnonzero(inside)
-    if config.label == "nearest":
-        _, owner = label_nearest(occ_anchors, centre_t[candidates])
+        inside &= shapely.intersects_xy(interest, boxes_t[:, 0], boxes_t[:, 1])
+    return np.flatnonzero(inside)
+
+
+def _labels(
+    anchors: np.ndarray, spacing: float, boxes: np.ndarray, rule: Label
+) -> tuple[np.ndarray, int, int]:
+    """Each occlusion anchor's agent (a row of ``boxes``, -1 when free), and the agents the labels miss.
+
+    Returns:
+        ``(owner (N,), unmatched, far)``: ``unmatched`` agents own no anchor (there were fewer
+        anchors than agents, or none in an agent's box); ``far`` agents' nearest own anchor lies
+        beyond ``LABEL_REACH`` spacings of their centre.
+    """
+    if rule == Label.matched:
+        _, owner = label_matched(anchors, boxes[:, :2])
     else:
-        _, owner = label_footprint(occ_anchors, boxes[candidates, at_t])
-    occ_agent = np.full(len(owner), -1, np.int64)
-    occ_agent[owner >= 0] = candidates[owner[owner >= 0]]
+        _, owner = label_footprint(anchors, boxes)
+    owned = owner >= 0
+    reach = np.full(len(boxes), np.inf)
+    np.minimum.at(reach, owner[owned], np.linalg.norm(anchors[owned] - boxes[owner[owned], :2], axis=1))
+    found = np.isfinite(reach)
+    return owner, int((~found).sum()), int((reach[found] > LABEL_REACH * spacing).sum())
 
-    seen = observed.any(axis=1)
-    seen[0] = False  # the ego's own plan is known: it is not asked about
-    seen_idx = np.flatnonzero(seen)
-    last_seen = TIMING.history_steps - 1 - np.argmax(observed[seen_idx, ::-1], axis=1)
-    obs_anchors = boxes[seen_idx, last_seen, :2]
 
+def _assemble(
+    d: _Draft,
+    hidden: np.ndarray,
+    observed: np.ndarray,
+    occluders: np.ndarray,
+    shadows: np.ndarray,
+    occlusion: shapely.Geometry,
+    interest: shapely.Geometry,
+    config: OccludeConfig,
+    **labels,
+) -> Sample:
+    """The sample's arrays in the ego frame: the agents' history and future, the map, and the given labels."""
+    scene, tr, t, pose = d.scene, d.scene.tracks, d.t, d.pose
+    agents, boxes, valid = d.agents, d.boxes, d.valid
+    steps = slice(t - TIMING.history_steps + 1, t + 1)
+    future = slice(t + 1, t + 1 + TIMING.future_steps)
     velocity = rotate(np.stack([tr.velocity_x[agents, steps], tr.velocity_y[agents, steps]], -1), pose[2])
     history = np.concatenate([boxes[..., :3], velocity], axis=-1)
     history = np.where(valid[..., None], history, 0.0).astype(np.float32)
     last_valid = TIMING.history_steps - 1 - np.argmax(valid[:, ::-1], axis=1)
-    size = np.stack([tr.length[agents, steps], tr.width[agents, steps]], -1)[np.arange(n), last_valid]
+    size = np.stack([tr.length[agents, steps], tr.width[agents, steps]], -1)[np.arange(len(agents)), last_valid]
     fut = to_ego(np.stack([tr.x[agents, future], tr.y[agents, future]], axis=-1), pose)
     future_valid = tr.valid[agents, future]
     map_points, map_kind, map_subtype, map_id = map_in_range(scene, pose, config.range_m, config.map_spacing_m)
-
     return Sample(
         scenario_id=scene.scenario_id,
         ego_id=int(tr.id[d.ego]),
@@ -308,9 +329,7 @@ def _finish(d: _Draft, hidden: np.ndarray, polygons: np.ndarray, config: Occlude
         occlusion=occlusion,
         interest=interest,
         interest_occluder=int(d.interest_occluder),
-        anchors=np.concatenate([obs_anchors, occ_anchors]).astype(np.float32),
-        anchor_is_occlusion=np.concatenate([np.zeros(len(seen_idx), bool), np.ones(len(occ_anchors), bool)]),
-        anchor_agent=np.concatenate([seen_idx, occ_agent]).astype(np.int32),
+        **labels,
     )
 
 
@@ -337,11 +356,14 @@ def _pick_single(boxes_t: np.ndarray, valid_t: np.ndarray, rng: np.random.Genera
     return int(pool[rng.integers(len(pool))])
 
 
-def _anchors(region: shapely.Geometry, config: OccludeConfig, rng: np.random.Generator) -> np.ndarray:
-    if region.is_empty or config.interest == "none":
-        return np.zeros((0, 2))
-    if config.anchors == "grid":
-        return grid_anchors(region, config.spacing_m, config.cap, rng=rng)
-    if config.anchors == "uniform":
-        return uniform_anchors(region, min(config.count, config.cap), rng)
+def _anchors(region: shapely.Geometry, config: OccludeConfig, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """The occlusion anchors of a region, and their spacing (m): the grid's step, the poisson
+    sample's minimum distance, or for uniform draws the side of the area each anchor has."""
+    if region.is_empty or config.interest == Interest.none:
+        return np.zeros((0, 2)), config.spacing_m
+    if config.anchors == Sampler.grid:
+        return grid_anchors(region, config.spacing_m, config.cap)
+    if config.anchors == Sampler.uniform:
+        points = uniform_anchors(region, min(config.count, config.cap), rng)
+        return points, math.sqrt(region.area / len(points)) if len(points) else config.spacing_m
     return poisson_anchors(region, config.spacing_m, config.cap, rng=rng)

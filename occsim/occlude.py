@@ -18,14 +18,15 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from occsim.config import STORAGE
+from occsim.config import GEOMETRY, STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
 from occsim.datasets.output import ShardWriter, finish, prepare_output, shard_files
 from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
 from occsim.datasets.scenes import HEIGHT_COLUMNS, LINK_COLUMNS, SCENES_SCHEMA, SCENES_SCHEMA_VERSION, iter_shard
 from occsim.errors import OccsimError
 from occsim.executor import Executor, report, run_tasks
-from occsim.observability import OccludeConfig, egos_of, make_samples
+from occsim.observability import egos_of, make_samples, times_of
+from occsim.protocol import Interest, OccludeConfig
 from occsim.sample import Sample
 from occsim.scene import Scene
 
@@ -46,9 +47,18 @@ class SampleTally:
     occlusion_anchors: int = 0
     occupied_anchors: int = 0
     occluded_targets: int = 0
+    interest_with_hidden: int = 0
+    """Samples whose occlusion of interest holds a hidden agent (the paper aims for half)."""
+    without_interest_occluder: int = 0
+    """``--interest single`` samples with no occluder near enough to choose."""
+    labels_unmatched: int = 0
+    """Hidden agents in the occlusion of interest that own no anchor."""
+    labels_far: int = 0
+    """Hidden agents in the occlusion of interest whose anchor lies beyond 1.5 anchor spacings."""
     without_sample: dict = field(default_factory=dict)
 
-    def add(self, sample: Sample) -> None:
+    def add(self, sample: Sample, single: bool) -> None:
+        """Count a sample, made with ``--interest single`` or not."""
         self.samples += 1
         self.agents += len(sample.agent_ids)
         # at t, without the ego (agent 0), which is always observed
@@ -58,6 +68,10 @@ class SampleTally:
         self.occlusion_anchors += int(sample.anchor_is_occlusion.sum())
         self.occupied_anchors += int((sample.occupied & sample.anchor_is_occlusion).sum())
         self.occluded_targets += len(np.unique(sample.anchor_agent[sample.anchor_is_occlusion & sample.occupied]))
+        self.interest_with_hidden += sample.interest_hidden > 0
+        self.without_interest_occluder += single and sample.interest_occluder < 0
+        self.labels_unmatched += sample.labels_unmatched
+        self.labels_far += sample.labels_far
 
     def merge(self, other: SampleTally) -> None:
         add_counts(self, other)
@@ -84,13 +98,18 @@ class OccludeSummary:
 
 
 def samples_of(scenes: list[Scene], config: OccludeConfig) -> tuple[list[Sample], dict[str, int]]:
-    """Every sample of some scenes, made as one batch, and why any scene or (ego, t) gave none."""
+    """Every sample of some scenes, made as one batch, and why any scene or (ego, t) gave none.
+
+    Scenes outside ``config.split`` give no sample and are not counted.
+    """
     requests, missing = [], {}
     for scene in scenes:
+        if not config.keeps(scene.scenario_id):
+            continue
         egos = egos_of(scene, config)
         if not egos:
             missing["no ego"] = missing.get("no ego", 0) + 1
-        requests.extend((scene, ego, t) for ego in egos for t in config.times)
+        requests.extend((scene, ego, t) for ego in egos for t in times_of(scene, ego, config))
     samples = []
     for made in make_samples(requests, config):
         if isinstance(made, str):
@@ -132,9 +151,10 @@ def _occlude_scenes(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
     def occlude_scenes(scenes: list[Scene]) -> None:
         nonlocal batch
         samples, missing = samples_of(scenes, task.config)
-        tally.scenes += len(scenes)
+        tally.scenes += sum(task.config.keeps(scene.scenario_id) for scene in scenes)
+        single = task.config.interest == Interest.single
         for sample in samples:
-            tally.add(sample)
+            tally.add(sample, single)
         tally.merge(SampleTally(without_sample=missing))
         batch.extend(samples)
         if len(batch) >= STORAGE.rows_per_group:
@@ -224,3 +244,29 @@ def occlude(
     return OccludeSummary(
         str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done), time.perf_counter() - started
     )
+
+
+def format_summary(summary: OccludeSummary, config: OccludeConfig) -> str:
+    """What ``occsim occlude`` prints when it is done: what was written, and what its labels hold."""
+    t = summary.tally
+    lines = [
+        f"wrote {summary.out}: {t.samples} samples from {t.scenes} scenes in {summary.shards} shards"
+        + (f" ({summary.shards_resumed} kept from the interrupted run)" if summary.shards_resumed else ""),
+        f"  observability  p = {config.prob}, interest {config.interest}, visibility {config.visibility}",
+        f"  protocol       {config.as_dict()['protocol']}",
+        f"  agents at t    {t.hidden_agents} hidden, {t.observed_agents} observed (the egos left out)",
+        f"  anchors        {t.anchors} ({t.occlusion_anchors} in occlusions, {t.occupied_anchors} occupied)",
+        f"  targets        {t.occluded_targets} hidden agents in the occlusions of interest, one anchor each"
+        + (f"; {t.labels_unmatched} without an anchor" if t.labels_unmatched else "")
+        + (f"; {t.labels_far} with theirs beyond 1.5 spacings" if t.labels_far else ""),
+    ]
+    if config.interest == Interest.single and t.samples:
+        lines.append(
+            f"  interest       {t.interest_with_hidden / t.samples:.0%} of samples hide an agent in it"
+            f" (the paper aims for half); {t.without_interest_occluder} had no occluder within "
+            f"{GEOMETRY.single_occluder_radius_m:g} m"
+        )
+    lines.append(f"  time           {summary.seconds:.1f} s ({t.samples / max(summary.seconds, 1e-9):.0f} samples/s)")
+    if t.without_sample:
+        lines.append("  no sample for  " + "; ".join(f"{v} x {k}" for k, v in t.without_sample.items()))
+    return "\n".join(lines)

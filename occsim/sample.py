@@ -44,6 +44,14 @@ class Sample:
         anchors: (N, 2) float32 anchor positions: observed agents' first, then the occlusion's.
         anchor_is_occlusion: (N,) bool.
         anchor_agent: (N,) int32 the agent an anchor stands for (its target), -1 for a free anchor.
+            Observed-agent anchors stand for the agents observed at t (or, with ``--observed last-seen``,
+            at their last observed step); each agent hidden at t inside the occlusion of interest owns
+            one occlusion anchor. No agent stands behind two anchors.
+        anchor_spacing: the occlusion anchors' spacing (m): the grid step, coarser than asked where the
+            cap required it.
+        interest_hidden: agents hidden at t inside the occlusion of interest (the occluded targets).
+        labels_unmatched: of those, agents that own no anchor (fewer anchors than agents).
+        labels_far: of those, agents whose anchor lies beyond 1.5 anchor spacings of their centre.
     """
 
     scenario_id: str
@@ -72,6 +80,10 @@ class Sample:
     anchors: np.ndarray
     anchor_is_occlusion: np.ndarray
     anchor_agent: np.ndarray
+    anchor_spacing: float
+    interest_hidden: int
+    labels_unmatched: int
+    labels_far: int
 
     @property
     def occupied(self) -> np.ndarray:

@@ -74,3 +74,63 @@ def tf_example_record() -> bytes:
 
 def framed(records: list[bytes]) -> bytes:
     return b"".join(frame(r) for r in records)
+
+
+def box_scene(boxes, valid=None, types=None, scenario_id: str = "boxes", predict=()):
+    """A Scene in memory with no map, from every track's boxes at every step; track 0 is the SDC.
+
+    ``boxes`` is ``(A, 91, 5)`` ``[x, y, heading, length, width]`` (world frame, m, rad), or
+    ``(A, 5)`` for tracks that stand still; ``valid`` ``(A, 91)`` (all by default); ``types``
+    ``(A,)`` ObjectType codes (vehicles by default).
+    """
+    from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Ragged, Scene, Signals, Tracks
+
+    boxes = np.asarray(boxes, float)
+    if boxes.ndim == 2:
+        boxes = np.repeat(boxes[:, None], 91, axis=1)
+    count = len(boxes)
+    valid = np.ones((count, 91), bool) if valid is None else np.asarray(valid, bool)
+    types = np.ones(count, np.int8) if types is None else np.asarray(types, np.int8)
+    zi = np.zeros(0, np.int64)
+    none = Ragged(zi, np.zeros(1, np.int64))
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    tracks = Tracks(
+        np.arange(100, 100 + count, dtype=np.int64),
+        types,
+        boxes[..., 0],
+        boxes[..., 1],
+        np.zeros((count, 91)),
+        f32(boxes[..., 3]),
+        f32(boxes[..., 4]),
+        f32(np.full((count, 91), 1.5)),
+        f32(boxes[..., 2]),
+        f32(np.gradient(boxes[..., 0], 0.1, axis=1)),
+        f32(np.gradient(boxes[..., 1], 0.1, axis=1)),
+        valid,
+    )
+    scene = Scene(
+        scenario_id=scenario_id,
+        timestamps=np.arange(91) * 0.1,
+        current_time_index=10,
+        sdc_index=0,
+        predict_index=np.asarray(predict, np.int32),
+        predict_difficulty=np.ones(len(predict), np.int8),
+        objects_of_interest=zi,
+        tracks=tracks,
+        map=MapFeatures(
+            zi,
+            zi.astype(np.int8),
+            zi.astype(np.int8),
+            Ragged(np.zeros((0, 3)), np.zeros(1, np.int64)),
+            np.zeros(0),
+            np.zeros(0, bool),
+            none,
+            none,
+            none,
+            LaneLinks(*(zi,) * 6),
+            LaneNeighbors(*(zi,) * 7, Ragged(np.zeros((0, 4)), np.zeros(1, np.int64))),
+        ),
+        signals=Signals(Ragged(zi, np.zeros(1, np.int64)), zi.astype(np.int8), np.zeros((0, 3))),
+    )
+    scene.validate()
+    return scene

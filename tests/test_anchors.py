@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -15,7 +16,7 @@ from occsim.anchors import (
     corridor,
     grid_anchors,
     label_footprint,
-    label_nearest,
+    label_matched,
     poisson_anchors,
     uniform_anchors,
 )
@@ -58,20 +59,22 @@ def inside(region, points):
 
 
 def test_grid_keeps_the_multiples_of_the_spacing_in_a_closed_region():
-    points = grid_anchors(shapely.box(0, 0, 3, 3), 1.5, rng=rng())
+    points = grid_anchors(shapely.box(0, 0, 3, 3), 1.5)[0]
     expected = [[x, y] for y in (0, 1.5, 3) for x in (0, 1.5, 3)]
     np.testing.assert_allclose(points, expected)
 
 
 def test_grid_is_aligned_to_the_frame_not_to_the_region():
-    points = grid_anchors(shapely.box(0.2, 0.2, 4.0, 2.0), 1.5, rng=rng())
+    points = grid_anchors(shapely.box(0.2, 0.2, 4.0, 2.0), 1.5)[0]
     np.testing.assert_allclose(points, [[1.5, 1.5], [3.0, 1.5]])
 
 
 def test_grid_defaults_come_from_the_configuration():
-    points = grid_anchors(shapely.Point(0, 0).buffer(60), rng=rng())
-    assert len(points) == ANCHORS.max_anchors
-    np.testing.assert_allclose(np.round(points / ANCHORS.grid_spacing_m), points / ANCHORS.grid_spacing_m)
+    points, step = grid_anchors(shapely.box(0, 0, 6, 6))
+    assert step == ANCHORS.grid_spacing_m and len(points) == 25
+    points, step = grid_anchors(shapely.Point(0, 0).buffer(60))
+    assert 0.95 * ANCHORS.max_anchors <= len(points) <= ANCHORS.max_anchors
+    np.testing.assert_allclose(np.round(points / step), points / step, atol=1e-9)
 
 
 def brute_force_grid(region, spacing):
@@ -88,7 +91,7 @@ def brute_force_grid(region, spacing):
 @PROPERTY
 @given(region=regions(), spacing=st.sampled_from([0.7, 1.5, 2.0]))
 def test_grid_matches_a_brute_force_scan(region, spacing):
-    points = grid_anchors(region, spacing, cap=10**6, rng=rng())
+    points = grid_anchors(region, spacing, cap=10**6)[0]
     np.testing.assert_allclose(points, brute_force_grid(region, spacing))
 
 
@@ -120,35 +123,48 @@ GRID_CASES = {
 @pytest.mark.parametrize("region", GRID_CASES.values(), ids=GRID_CASES.keys())
 @pytest.mark.parametrize("spacing", [0.75, 1.5])
 def test_grid_takes_the_boundary_of_any_region(region, spacing):
-    points = grid_anchors(region, spacing, cap=10**6, rng=rng())
+    points = grid_anchors(region, spacing, cap=10**6)[0]
     np.testing.assert_array_equal(points, brute_force_grid(region, spacing))
 
 
-def test_grid_beyond_the_cap_is_a_sorted_seeded_subset():
-    region = shapely.box(-30, -30, 30, 30)
-    full = grid_anchors(region, 1.5, cap=10**6, rng=rng())
-    capped = grid_anchors(region, 1.5, cap=200, rng=rng(1))
-    assert capped.shape == (200, 2)
-    rows = np.flatnonzero((full[:, None] == capped[None]).all(-1).any(1))
-    assert len(rows) == 200  # every capped point is a grid point, and they keep the grid's order
-    assert (capped == full[rows]).all()
-    assert (grid_anchors(region, 1.5, cap=200, rng=rng(1)) == capped).all()
-    assert not (grid_anchors(region, 1.5, cap=200, rng=rng(2)) == capped).all()
+def test_grid_beyond_the_cap_coarsens_evenly_and_leaves_no_hole():
+    # a region four times what the cap covers at the asked spacing
+    region = shapely.Point(0, 0).buffer(math.sqrt(4 * 500 * 1.5**2 / math.pi))
+    full, fine = grid_anchors(region, 1.5, cap=10**6)
+    capped, step = grid_anchors(region, 1.5, cap=500)
+    assert fine == 1.5 and len(full) > 4 * 450
+    assert 400 <= len(capped) <= 500
+    assert step == pytest.approx(3.0, rel=0.1)
+    np.testing.assert_allclose(np.round(capped / step), capped / step, atol=1e-9)  # one regular grid
+    probes, _ = grid_anchors(region, 0.5, cap=10**6)
+    gap = np.linalg.norm(probes[:, None] - capped[None], axis=-1).min(axis=1)
+    # a point whose grid cell lies wholly inside is at most half a diagonal from an anchor
+    interior = shapely.intersects_xy(region.buffer(-step * math.sqrt(2)), probes[:, 0], probes[:, 1])
+    assert gap[interior].max() <= step / math.sqrt(2) + 1e-9
+    assert gap.max() <= step * math.sqrt(2)
+
+
+@PROPERTY
+@given(region=regions(), cap=st.integers(1, 300))
+def test_grid_never_exceeds_the_cap_and_reports_its_step(region, cap):
+    points, step = grid_anchors(region, 1.5, cap=cap)
+    assert len(points) <= cap and step >= 1.5
+    np.testing.assert_allclose(points, brute_force_grid(region, step))
 
 
 @pytest.mark.parametrize("region", EMPTY_REGIONS)
 def test_grid_of_an_empty_region_is_empty(region):
-    points = grid_anchors(region, rng=rng())
+    points = grid_anchors(region)[0]
     assert points.shape == (0, 2) and points.dtype == float
 
 
 def test_grid_rejects_bad_arguments():
     with pytest.raises(ValueError, match="spacing"):
-        grid_anchors(shapely.box(0, 0, 1, 1), 0.0, rng=rng())
+        grid_anchors(shapely.box(0, 0, 1, 1), 0.0)
     with pytest.raises(ValueError, match="cap"):
-        grid_anchors(shapely.box(0, 0, 1, 1), 1.0, -1, rng=rng())
+        grid_anchors(shapely.box(0, 0, 1, 1), 1.0, -1)
     with pytest.raises(ValueError, match="larger spacing"):
-        grid_anchors(shapely.box(0, 0, 1e5, 1e5), 1.0, rng=rng())
+        grid_anchors(shapely.box(0, 0, 1e5, 1e5), 1.0, cap=10**9)
 
 
 # --- uniform ------------------------------------------------------------------------------------
@@ -192,7 +208,7 @@ def test_uniform_rejects_a_negative_count_and_a_sliver():
 @PROPERTY
 @given(region=regions(), spacing=st.sampled_from([1.0, 1.5, 3.0]), seed=st.integers(0, 2**32 - 1))
 def test_poisson_points_are_inside_spaced_and_nearly_maximal(region, spacing, seed):
-    points = poisson_anchors(region, spacing, cap=10**6, rng=rng(seed))
+    points = poisson_anchors(region, spacing, cap=10**6, rng=rng(seed))[0]
     assert len(points) >= 1
     assert inside(region, points).all()
     if len(points) > 1:
@@ -200,34 +216,34 @@ def test_poisson_points_are_inside_spaced_and_nearly_maximal(region, spacing, se
     probes = uniform_anchors(region, 300, rng(seed + 1))
     gap = np.linalg.norm(probes[:, None] - points[None], axis=-1).min(axis=1)
     assert (gap > 2 * spacing).mean() <= 0.02
-    assert (poisson_anchors(region, spacing, cap=10**6, rng=rng(seed)) == points).all()
+    assert (poisson_anchors(region, spacing, cap=10**6, rng=rng(seed))[0] == points).all()
 
 
 def test_poisson_reaches_every_piece_of_a_region():
     pieces = [shapely.box(0, 0, 5, 5), shapely.box(40, 0, 42, 2), shapely.Point(-30, 10).buffer(1)]
-    points = poisson_anchors(shapely.union_all(pieces), 1.5, rng=rng())
+    points = poisson_anchors(shapely.union_all(pieces), 1.5, rng=rng())[0]
     for piece in pieces:
         assert inside(piece, points).any()
 
 
 def test_poisson_beyond_the_cap_widens_to_cover_the_region():
     region = shapely.Point(0, 0).buffer(60)
-    points = poisson_anchors(region, 1.5, cap=100, rng=rng())
+    points = poisson_anchors(region, 1.5, cap=100, rng=rng())[0]
     assert 60 <= len(points) <= 100
     assert pairwise_min_distance(points) >= 1.5
-    probes = grid_anchors(region, 5.0, cap=10**6, rng=rng())
+    probes = grid_anchors(region, 5.0, cap=10**6)[0]
     gap = np.linalg.norm(probes[:, None] - points[None], axis=-1).min(axis=1)
     assert gap.max() < 25.0  # a subset crowding one part would leave most of the disk far away
 
 
 @pytest.mark.parametrize("region", [*EMPTY_REGIONS, shapely.LineString([(0, 0), (5, 5)])])
 def test_poisson_in_a_region_without_area_is_empty(region):
-    points = poisson_anchors(region, rng=rng())
+    points = poisson_anchors(region, rng=rng())[0]
     assert points.shape == (0, 2) and points.dtype == float
 
 
 def test_poisson_with_a_zero_cap_is_empty():
-    assert poisson_anchors(shapely.box(0, 0, 10, 10), 1.5, 0, rng=rng()).shape == (0, 2)
+    assert poisson_anchors(shapely.box(0, 0, 10, 10), 1.5, 0, rng=rng())[0].shape == (0, 2)
 
 
 # --- corridor -----------------------------------------------------------------------------------
@@ -267,40 +283,53 @@ small_points = st.integers(0, 12).flatmap(
 )
 
 
+def brute_force_matching_cost(distance):
+    """The least total distance of a one-to-one matching of min(H, N) agents and anchors."""
+    agents, anchors = distance.shape
+    if agents <= anchors:
+        return min(sum(distance[h, n] for h, n in enumerate(p)) for p in itertools.permutations(range(anchors), agents))
+    return min(sum(distance[h, n] for n, h in enumerate(p)) for p in itertools.permutations(range(agents), anchors))
+
+
 @PROPERTY
-@given(anchors=small_points, hidden=small_points)
-def test_label_nearest_gives_each_anchor_to_the_nearest_of_the_agents_it_is_nearest_to(anchors, hidden):
-    occupied, owner = label_nearest(anchors, hidden)
+@given(
+    anchors=st.integers(0, 6).flatmap(
+        lambda n: arrays(float, (n, 2), elements=st.floats(-10, 10, allow_subnormal=False))
+    ),
+    hidden=st.integers(0, 5).flatmap(
+        lambda n: arrays(float, (n, 2), elements=st.floats(-10, 10, allow_subnormal=False))
+    ),
+)
+def test_label_matched_is_one_to_one_and_optimal(anchors, hidden):
+    occupied, owner = label_matched(anchors, hidden)
     assert owner.dtype == np.int64 and occupied.dtype == bool
     assert (occupied == (owner >= 0)).all()
     owners = owner[occupied]
-    assert len(set(owners.tolist())) == len(owners)  # one anchor per agent at most
-    if len(anchors) == 0:
-        return
-    distance = np.array([[math.dist(h, a) for a in anchors] for h in hidden]).reshape(
-        len(hidden), len(anchors)
-    )
-    # Ties (equal distances) may go either way; everything else is pinned.
-    slack = 1e-9
-    for n, h in zip(np.flatnonzero(occupied), owners):
-        assert distance[h, n] <= distance[h].min() + slack  # it is h's nearest anchor
-    for h in range(len(hidden)):
-        if h in owners:
-            continue
-        nearest = np.flatnonzero(distance[h] <= distance[h].min() + slack)
-        # h lost its nearest anchor to an agent at least as near.
-        assert any(occupied[n] and distance[owner[n], n] <= distance[h, n] + slack for n in nearest)
+    assert len(set(owners.tolist())) == len(owners)  # no agent owns two anchors, no anchor has two owners
+    assert len(owners) == min(len(anchors), len(hidden))  # every agent has one, while anchors last
+    if len(owners):
+        distance = np.linalg.norm(hidden[:, None] - anchors[None], axis=-1)
+        cost = distance[owners, np.flatnonzero(occupied)].sum()
+        assert cost == pytest.approx(brute_force_matching_cost(distance), abs=1e-9)
 
 
-def test_label_nearest_gives_a_shared_anchor_to_the_nearer_agent():
-    anchors = np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0]])
-    hidden = np.array([[3.4, 0.0], [2.9, 0.1], [6.2, 0.0]])
-    occupied, owner = label_nearest(anchors, hidden)
-    assert occupied.tolist() == [False, True, True]
-    assert owner.tolist() == [-1, 1, 2]
+def test_label_matched_gives_each_of_a_crowd_its_own_anchor():
+    # five pedestrians within a metre, whose nearest grid anchor is the same one
+    anchors, _ = grid_anchors(shapely.box(-6, -6, 6, 6), 1.5, cap=10**6)
+    crowd = np.array([[0.1, 0.1], [0.5, -0.3], [-0.4, 0.2], [0.2, 0.6], [-0.2, -0.5]])
+    assert len({int(np.argmin(np.linalg.norm(anchors - c, axis=1))) for c in crowd}) < len(crowd)
+    occupied, owner = label_matched(anchors, crowd)
+    assert occupied.sum() == 5 and sorted(owner[occupied].tolist()) == [0, 1, 2, 3, 4]
+    distance = np.linalg.norm(anchors[occupied] - crowd[owner[occupied]], axis=1)
+    assert distance.max() <= 1.5 * 1.5
 
 
-@pytest.mark.parametrize("labeller, columns", [(label_nearest, 2), (label_footprint, 5)])
+def test_label_matched_leaves_agents_over_when_anchors_run_out():
+    occupied, owner = label_matched(np.array([[0.0, 0.0]]), np.array([[3.0, 0.0], [0.5, 0.0]]))
+    assert owner.tolist() == [1]
+
+
+@pytest.mark.parametrize("labeller, columns", [(label_matched, 2), (label_footprint, 5)])
 def test_labels_without_anchors_or_agents_are_empty_or_free(labeller, columns):
     occupied, owner = labeller(np.zeros((0, 2)), np.ones((3, columns)))
     assert occupied.shape == owner.shape == (0,)
@@ -309,7 +338,7 @@ def test_labels_without_anchors_or_agents_are_empty_or_free(labeller, columns):
     assert not occupied.any() and (owner == -1).all() and owner.shape == (4,)
 
 
-@pytest.mark.parametrize("labeller, columns", [(label_nearest, 2), (label_footprint, 5)])
+@pytest.mark.parametrize("labeller, columns", [(label_matched, 2), (label_footprint, 5)])
 def test_labels_reject_bad_inputs(labeller, columns):
     with pytest.raises(ValueError, match="anchors"):
         labeller(np.ones((4, 3)), np.ones((1, columns)))
@@ -329,7 +358,7 @@ boxes_strategy = st.integers(0, 5).flatmap(
 @PROPERTY
 @given(boxes=boxes_strategy)
 def test_label_footprint_matches_brute_force(boxes):
-    anchors = grid_anchors(shapely.box(-12, -12, 12, 12), 0.75, cap=10**6, rng=rng())
+    anchors = grid_anchors(shapely.box(-12, -12, 12, 12), 0.75, cap=10**6)[0]
     occupied, owner = label_footprint(anchors, boxes)
     polygons = [ref.box_polygon(box) for box in boxes]
     for n, anchor in enumerate(anchors):

@@ -82,7 +82,7 @@ def rows(folder):
 
 
 def test_real_scene_hidden_set_matches_the_reference(real_scenes, real_tfrecord, tmp_path):
-    occlude(real_scenes, tmp_path / "s", OccludeConfig(prob=1.0), workers=1, progress=False)
+    occlude(real_scenes, tmp_path / "s", OccludeConfig(prob=1.0, interest="union"), workers=1, progress=False)
     (sample,) = list(read_samples(tmp_path / "s"))
     hidden_ids = sorted(sample.agent_ids[sample.hidden[:, -1]].tolist())
     assert hidden_ids == REAL_HIDDEN_AT_T
@@ -103,29 +103,38 @@ def test_real_scene_hidden_set_matches_the_reference(real_scenes, real_tfrecord,
     assert not ambiguous[near].any()
     assert hidden_ids == expected
 
-    # every hidden agent at t is in the occlusion and labels its nearest anchor
+    # every hidden agent at t is in the occlusion and owns one anchor of its own, within 3 m
     centre = sample.history[sample.hidden[:, -1], -1, :2]
     assert shapely.contains_xy(shapely.buffer(sample.occlusion, 1e-6), centre[:, 0], centre[:, 1]).all()
     occupied = sample.anchor_agent[sample.anchor_is_occlusion & sample.occupied]
-    assert sorted(sample.agent_ids[occupied].tolist()) == REAL_HIDDEN_AT_T
+    assert sorted(sample.agent_ids[occupied].tolist()) == REAL_HIDDEN_AT_T  # each once
+    owned = sample.anchor_is_occlusion & sample.occupied
+    reach = np.linalg.norm(sample.anchors[owned] - sample.history[sample.anchor_agent[owned], -1, :2], axis=1)
+    assert reach.max() <= 3.0
+    # no agent has both an observed-agent and an occlusion anchor
+    assert not set(occupied.tolist()) & set(sample.anchor_agent[~sample.anchor_is_occlusion].tolist())
     assert sample.observed[~sample.hidden & sample.valid].all()
 
 
 def test_no_shadow_at_prob_zero(real_scenes, generated_scenes, tmp_path):
     for i, scenes in enumerate((real_scenes, generated_scenes)):
-        occlude(scenes, tmp_path / f"s{i}", OccludeConfig(prob=0.0), workers=1, progress=False)
+        occlude(scenes, tmp_path / f"s{i}", OccludeConfig(prob=0.0, interest="none"), workers=1, progress=False)
         for sample in read_samples(tmp_path / f"s{i}"):
             assert not sample.hidden.any() and not sample.anchor_is_occlusion.any()
             assert (sample.observed == sample.valid).all()
 
 
-def test_the_sweep_hides_more_as_prob_grows(generated_scenes, tmp_path):
-    hidden = []
+def test_the_sweep_hides_more_as_prob_grows_and_keeps_its_occlusion_of_interest(generated_scenes, tmp_path):
+    hidden, interests = [], []
     for p in (0.0, 0.25, 0.5, 0.75, 1.0):
         summary = occlude(generated_scenes, tmp_path / f"p{p}", OccludeConfig(prob=p), workers=1, progress=False)
         hidden.append(summary.tally.hidden_agents / summary.tally.samples)
-    assert hidden[0] == 0 and hidden[-1] > 0
+        samples = list(read_samples(tmp_path / f"p{p}"))
+        interests.append([s.interest_occluder for s in samples])
+        assert all(s.interest_occluder in s.occluders for s in samples if s.interest_occluder >= 0)
     assert all(a < b for a, b in zip(hidden, hidden[1:])), hidden
+    assert all(i == interests[0] for i in interests)  # the paper's sweep: one occlusion of interest at every p
+    assert min(interests[0]) >= 0
 
 
 def test_rows_do_not_depend_on_workers_but_on_the_seed(generated_scenes, tmp_path):
@@ -248,3 +257,36 @@ def test_generated_traffic_hides_agents_at_every_level_above_zero(tmp_path):
         summary = occlude(tmp_path / "scenes", tmp_path / f"p{p}", OccludeConfig(prob=p), workers=1, progress=False)
         assert summary.tally.hidden_agents > 0, p
         assert summary.tally.occupied_anchors > 0, p
+
+
+def test_the_papers_time_and_ego_sampling_from_the_command_line(generated_scenes, tmp_path):
+    out = tmp_path / "s"
+    command = [*OCCSIM, "occlude", str(generated_scenes), "--out", str(out), "--prob", "0.5"]
+    run = subprocess.run([*command, "--times", "random:3", "--ego", "all"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "protocol       paper" in run.stdout and "hide an agent in it" in run.stdout
+    samples = list(read_samples(out))
+    egos = {(s.scenario_id, s.ego_id) for s in samples}
+    assert len(egos) == 12 * 3  # the SDC and both tracks to predict
+    assert len(samples) == 12 * 3 * 3 and all(10 <= s.t <= 50 for s in samples)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["config"]["random_times"] == 3 and manifest["config"]["protocol"] == "paper"
+    counts = manifest["counts"]
+    assert 0 < counts["interest_with_hidden"] <= counts["samples"]
+    assert counts["labels_unmatched"] == 0
+    refused = subprocess.run(
+        [
+            *OCCSIM,
+            "occlude",
+            str(generated_scenes),
+            "--out",
+            str(tmp_path / "x"),
+            "--mode",
+            "occinf",
+            "--interest",
+            "union",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert refused.returncode != 0 and "single occlusion of interest" in refused.stderr

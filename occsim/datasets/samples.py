@@ -19,7 +19,7 @@ from occsim.datasets.arrow import flat_numpy, list_array, nested_list_array, sta
 from occsim.sample import Sample
 from occsim.scene import Ragged
 
-SAMPLES_SCHEMA_VERSION = 1
+SAMPLES_SCHEMA_VERSION = 2
 
 
 def _field(name: str, type_: pa.DataType, doc: str) -> pa.Field:
@@ -29,6 +29,7 @@ def _field(name: str, type_: pa.DataType, doc: str) -> pa.Field:
 _F32_2 = pa.list_(pa.list_(pa.float32()))
 _BOOL_2 = pa.list_(pa.list_(pa.bool_()))
 _HISTORY = ("x", "y", "heading", "velocity_x", "velocity_y")
+_LABEL_COUNTS = ("interest_hidden", "labels_unmatched", "labels_far")
 
 SAMPLES_SCHEMA = pa.schema(
     [
@@ -69,6 +70,10 @@ SAMPLES_SCHEMA = pa.schema(
             pa.list_(pa.int32()),
             "(N,) the agent an anchor stands for, whose future is its target; -1 for a free anchor.",
         ),
+        _field("anchor_spacing", pa.float32(), "Occlusion anchors' spacing (m), coarser than --spacing past the cap."),
+        _field("interest_hidden", pa.int32(), "Agents hidden at t inside the occlusion of interest."),
+        _field("labels_unmatched", pa.int32(), "Of those, agents that own no occlusion anchor."),
+        _field("labels_far", pa.int32(), "Of those, agents whose anchor lies beyond 1.5 spacings of their centre."),
     ],
     metadata={"occsim.kind": "samples", "occsim.schema_version": str(SAMPLES_SCHEMA_VERSION)},
 )
@@ -137,6 +142,9 @@ def samples_to_table(samples: list[Sample]) -> pa.Table:
         _cat([s.anchor_is_occlusion for s in samples], bool), n_anchors, pa.bool_()
     )
     cols["anchor_agent"] = list_array(_cat([s.anchor_agent for s in samples], np.int32), n_anchors, pa.int32())
+    cols["anchor_spacing"] = pa.array([s.anchor_spacing for s in samples], pa.float32())
+    for name in _LABEL_COUNTS:
+        cols[name] = pa.array([getattr(s, name) for s in samples], pa.int32())
     return pa.Table.from_pydict(cols, schema=SAMPLES_SCHEMA)
 
 
@@ -184,6 +192,8 @@ def table_to_samples(table: pa.Table) -> list[Sample]:
     map_x, (map_off, point_off) = split("map_x", 2)
     map_y = split("map_y", 2)[0]
     shadows = col["shadows_wkb"].to_pylist()
+    spacing = col["anchor_spacing"].to_numpy()
+    counts = {name: col[name].to_numpy() for name in _LABEL_COUNTS}
     out = []
     for r in range(rows):
         a0, a1 = int(agent_off[r]), int(agent_off[r + 1])
@@ -223,6 +233,8 @@ def table_to_samples(table: pa.Table) -> list[Sample]:
                 anchors=np.stack([one["anchor_x"], one["anchor_y"]], axis=1),
                 anchor_is_occlusion=one["anchor_is_occlusion"],
                 anchor_agent=one["anchor_agent"],
+                anchor_spacing=float(spacing[r]),
+                **{name: int(counts[name][r]) for name in _LABEL_COUNTS},
             )
         )
     return out
