@@ -3,13 +3,15 @@
 Every drawing is a function of the data alone: :func:`draw_scene`,
 :func:`draw_sample` and :func:`draw_predictions` draw on a matplotlib axis,
 and :func:`render` lays panels out and writes PNG or SVG by the file suffix.
-The colours are named once in :data:`COLORS`; the legend says what each means.
+The colours are named once in :data:`COLORS`, and the colormap of a predicted
+mode's probability in :data:`MODE_CMAP`; the legend and the colorbar say what each means.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
@@ -20,6 +22,9 @@ from occsim.geometry.frames import to_ego
 from occsim.sample import Sample
 from occsim.scene import Scene
 from occsim.types import MapKind, ObjectType
+
+if TYPE_CHECKING:
+    from matplotlib.collections import LineCollection
 
 COLORS = {
     "background": "#ffffff",
@@ -42,9 +47,17 @@ COLORS = {
     "ego": "#f28e1c",
     "anchor_occupied": "#e0115f",
     "anchor_free": "#f6b2c8",
-    "prediction": "#17becf",
 }
 """Every colour occsim draws with."""
+
+MODE_CMAP = "viridis_r"
+"""The colormap of a predicted mode's probability: pale for unlikely modes, dark for likely ones."""
+
+_MODES_GID = "predicted-modes"
+"""Marks the collection of drawn modes, so that :func:`render` gives the figure one colorbar for it."""
+
+_COLORBAR_ROOM_IN = 0.65
+"""Inches the colorbar, its ticks and its label take beside the panels (0.5 to 0.7 measured, 1 to 4 panels)."""
 
 _TYPE_COLOR = {
     ObjectType.VEHICLE: COLORS["vehicle"],
@@ -281,11 +294,26 @@ def draw_sample(
     _frame_axis(ax, (0.0, 0.0), range_m, title)
 
 
-def draw_predictions(ax, prediction: Prediction, min_occupancy: float = 0.5) -> None:
-    """Anchors by occupancy probability; the K trajectories of likely ones by mode probability (paper Fig. 4)."""
-    from matplotlib.collections import LineCollection
-    from matplotlib.colors import to_rgba
+def draw_predictions(
+    ax, prediction: Prediction, min_occupancy: float = 0.5, top_modes: int = 3, min_mode_prob: float = 0.1
+) -> LineCollection | None:
+    """Anchors by occupancy probability, and the modes that carry the probability of likely ones (paper Fig. 4).
 
+    For each anchor with ``p_occ >= min_occupancy``, its ``top_modes`` most likely
+    modes with probability ``>= min_mode_prob`` are drawn (its most likely mode
+    always), coloured by mode probability on :data:`MODE_CMAP`. The rest are left
+    out: drawn faintly, the unlikely modes of every anchor fan out over empty road
+    and hide the likely ones.
+
+    Returns:
+        The LineCollection of the drawn modes (its array holds their probabilities,
+        for a colorbar), or None when no anchor is likely.
+    """
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import Normalize, to_rgba
+
+    if top_modes < 1:
+        raise ValueError(f"top_modes must be at least 1, so that each likely anchor shows a mode (got {top_modes})")
     p = np.clip(prediction.p_occ, 0.0, 1.0)
     base = np.array(to_rgba(COLORS["anchor_occupied"]))
     colors = np.tile(base, (len(p), 1))
@@ -300,32 +328,60 @@ def draw_predictions(ax, prediction: Prediction, min_occupancy: float = 0.5) -> 
         label="anchor (occupancy)",
     )
     likely = np.flatnonzero(p >= min_occupancy)
-    segments, rgba = [], []
-    cyan = np.array(to_rgba(COLORS["prediction"]))
-    for n in likely:
-        for k in range(prediction.mode_probs.shape[1]):
-            segments.append(prediction.trajectories[n, k, :, :2])
-            rgba.append([*cyan[:3], 0.1 + 0.9 * float(prediction.mode_probs[n, k])])
-    if segments:
-        ax.add_collection(
-            LineCollection(
-                segments, colors=rgba, linewidths=0.9, zorder=_Z["prediction"], label="predicted trajectories"
-            )
-        )
+    if not len(likely):
+        return None
+    probs = prediction.mode_probs[likely]
+    order = np.argsort(-probs, axis=1, kind="stable")[:, :top_modes]
+    share = np.take_along_axis(probs, order, axis=1)
+    keep = share >= min_mode_prob
+    keep[:, 0] = True
+    anchor = np.broadcast_to(likely[:, None], order.shape)[keep]
+    mode, share = order[keep], share[keep]
+    # the least likely first, so that the likely modes are drawn on top where they cross
+    drawn = np.argsort(share, kind="stable")
+    segments = prediction.trajectories[anchor[drawn], mode[drawn], :, :2]
+    widths = 0.6 + 1.2 * share[drawn]
+    # a white casing keeps the lines readable where they cross the black boxes of observed agents
+    ax.add_collection(LineCollection(segments, colors="white", linewidths=widths + 1.0, zorder=_Z["prediction"]))
+    modes = LineCollection(
+        segments,
+        array=share[drawn],
+        cmap=MODE_CMAP,
+        norm=Normalize(0.0, 1.0),
+        linewidths=widths,
+        zorder=_Z["prediction"],
+        gid=_MODES_GID,
+    )
+    ax.add_collection(modes)
+    return modes
 
 
-def _legend(fig, axes, columns: int) -> float:
-    """One legend for all panels, below them; returns the share of the figure's height it takes."""
+def _legend(fig, axes, columns: int) -> None:
+    """One legend for all panels, below them."""
     handles = {}
     for ax in np.ravel(axes):
         for h, label in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(label, h)
-    if not handles:
-        return 0.0
-    ncol = 3 if columns == 1 else 3 * columns + 1
-    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=ncol, fontsize=7, frameon=False)
-    rows = -(-len(handles) // ncol)
-    return min(0.04 + 0.035 * rows / max(fig.get_size_inches()[1] / 4, 1), 0.3)
+    if handles:
+        ncol = 3 if columns == 1 else 3 * columns + 1
+        fig.legend(
+            list(handles.values()), list(handles), loc="outside lower center", ncol=ncol, fontsize=7, frameon=False
+        )
+
+
+def _colorbar(fig, axes) -> None:
+    """One colorbar of mode probability for all panels, when any draws predicted modes."""
+    for ax in np.ravel(axes):
+        for collection in ax.collections:
+            if collection.get_gid() == _MODES_GID:
+                bar = fig.colorbar(collection, ax=list(np.ravel(axes)), shrink=0.6, aspect=25, pad=0.02)
+                bar.set_label("predicted trajectory, by mode probability", fontsize=7)
+                bar.ax.tick_params(labelsize=6)
+                # the square panels would give the bar their width and leave a gap above the
+                # legend: widen the figure by the bar's room instead
+                width, height = fig.get_size_inches()
+                fig.set_size_inches(width + _COLORBAR_ROOM_IN, height)
+                return
 
 
 def render(
@@ -343,15 +399,19 @@ def render(
     count = max(len(panels), 1)
     columns = columns or count
     rows = -(-count // columns)
-    fig, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 3.6 * rows + 0.8), squeeze=False)
+    # constrained layout makes room for the titles, the legend below and the colorbar;
+    # the tight bounding box grows the canvas where the legend is wider than the panels
+    fig, axes = plt.subplots(
+        rows, columns, figsize=(3.6 * columns, 3.6 * rows + 0.8), squeeze=False, layout="constrained"
+    )
     for ax in axes.ravel()[len(panels) :]:
         ax.axis("off")
     for ax, (draw, item, title) in zip(axes.ravel(), panels):
         draw(ax, item, range_m=range_m, title=title)
-    bottom = _legend(fig, axes, columns)
-    fig.tight_layout(rect=(0, bottom, 1, 1))
+    _legend(fig, axes, columns)
+    _colorbar(fig, axes)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi, facecolor=COLORS["background"])
+    fig.savefig(out, dpi=dpi, facecolor=COLORS["background"], bbox_inches="tight", pad_inches=0.05)
     plt.close(fig)
     return out
 
@@ -385,13 +445,13 @@ def load_predictions(path: str | Path) -> dict[tuple[str, int, int], Prediction]
         data = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as exc:
         raise OccsimError(f"{path}: not a predictions file ({exc})") from None
+    # each look-up in an NpzFile decompresses the whole array again: read each once, then slice
+    anchors, p_occ, mode_probs, trajectories = (data[n] for n in ("anchors", "p_occ", "mode_probs", "trajectories"))
     offsets = data["offsets"]
     out = {}
     for i, key in enumerate(zip(data["scenario_id"].tolist(), data["ego_id"].tolist(), data["t"].tolist())):
         a, b = offsets[i], offsets[i + 1]
-        out[key] = Prediction(
-            data["anchors"][a:b], data["p_occ"][a:b], data["mode_probs"][a:b], data["trajectories"][a:b]
-        )
+        out[key] = Prediction(anchors[a:b], p_occ[a:b], mode_probs[a:b], trajectories[a:b])
     return out
 
 

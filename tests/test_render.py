@@ -9,13 +9,14 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 import shapely
+from matplotlib import colormaps
 from matplotlib import image as mpimg
 from matplotlib.colors import to_rgb
 
 from occsim.convert import convert
 from occsim.errors import OccsimError
 from occsim.observability import OccludeConfig, make_sample
-from occsim.render import COLORS, Prediction, draw_sample, render, render_dataset
+from occsim.render import COLORS, MODE_CMAP, Prediction, draw_predictions, draw_sample, render, render_dataset
 from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Ragged, Scene, Signals, Tracks
 from tests.factories import write_scenarios
 from tests.test_occlude import queue_scenario
@@ -173,17 +174,75 @@ def test_a_bad_id_says_how_to_find_valid_ones(scenes, tmp_path):
     assert "no scenario 'nope'" in run.stderr and "occsim info" in run.stderr and "--ids" in run.stderr
 
 
+def fan_prediction(anchors: np.ndarray, p_occ: np.ndarray, mode_probs: np.ndarray) -> Prediction:
+    """Mode k of every anchor runs 10 m straight out at 2 pi k / K: a fan, each mode told apart by its end."""
+    n, k = mode_probs.shape
+    angle = 2 * np.pi * np.arange(k) / k
+    along = np.linspace(0.0, 10.0, 40)
+    traj = np.zeros((n, k, 40, 5))
+    traj[..., 0] = anchors[:, None, None, 0] + np.cos(angle)[None, :, None] * along
+    traj[..., 1] = anchors[:, None, None, 1] + np.sin(angle)[None, :, None] * along
+    return Prediction(anchors, p_occ, mode_probs, traj)
+
+
 def test_compare_grid_and_predictions(scenes, limited_sample, tmp_path):
     assert render_dataset(scenes, tmp_path / "panel.png", compare=True, dpi=40).exists()
     assert render_dataset(scenes, tmp_path / "sheet.png", grid=4, dpi=40).exists()
     n = len(limited_sample.anchors)
     k = 3
     p_occ = np.where(limited_sample.anchor_is_occlusion, 0.9, 0.1)
-    traj = np.zeros((n, k, 40, 5))
-    traj[..., 0] = limited_sample.anchors[:, None, None, 0] + np.linspace(0, 10, 40)
-    traj[..., 1] = limited_sample.anchors[:, None, None, 1]
-    pred = Prediction(limited_sample.anchors, p_occ, np.full((n, k), 1 / k), traj)
+    pred = fan_prediction(limited_sample.anchors, p_occ, np.full((n, k), 1 / k))
     fig, ax, image = draw_one(limited_sample, tmp_path / "p.png", pred)
-    assert pixels_near(image, "prediction", 0.25).sum() > 50
+    # the modes are drawn in the colormap's colour of their probability
+    third = np.array(colormaps[MODE_CMAP](1 / 3)[:3])
+    assert (np.abs(image[..., :3] - third) <= 0.05).all(axis=-1).sum() > 50
     with pytest.raises(ValueError, match="mode_probs"):
-        Prediction(limited_sample.anchors, p_occ, np.zeros((n + 1, k)), traj)
+        Prediction(limited_sample.anchors, p_occ, np.zeros((n + 1, k)), pred.trajectories)
+
+
+def test_only_the_likely_modes_of_likely_anchors_are_drawn_and_by_their_probability():
+    import matplotlib.pyplot as plt
+
+    k = 12
+    mode_probs = np.zeros((4, k))
+    mode_probs[0, :6] = [0.05, 0.5, 0.03, 0.25, 0.12, 0.05]  # top 3: modes 1, 3, 4
+    mode_probs[1, :6] = [0.6, 0.3, 0.04, 0.03, 0.02, 0.01]  # only two carry 10%: modes 0, 1
+    mode_probs[2, :6] = [0.5, 0.3, 0.1, 0.05, 0.03, 0.02]  # an unlikely anchor: none
+    mode_probs[3] = 1 / k  # no mode carries 10%: the first of the most likely
+    anchors = np.array([[0.0, 0.0], [30.0, 0.0], [0.0, 30.0], [-30.0, 0.0]])
+    pred = fan_prediction(anchors, np.array([0.9, 0.6, 0.2, 0.9]), mode_probs)
+    fig, ax = plt.subplots()
+    modes = draw_predictions(ax, pred, min_occupancy=0.5, top_modes=3, min_mode_prob=0.1)
+    with pytest.raises(ValueError, match="top_modes"):
+        draw_predictions(ax, pred, top_modes=0)
+    plt.close(fig)
+    ends = np.array([seg[-1] for seg in modes.get_segments()])
+    all_ends = pred.trajectories[:, :, -1, :2]
+    drawn = [np.unravel_index(np.argmin(np.linalg.norm(all_ends - e, axis=-1)), (4, k)) for e in ends]
+    assert sorted((int(a), int(m)) for a, m in drawn) == [(0, 1), (0, 3), (0, 4), (1, 0), (1, 1), (3, 0)]
+    probs = np.array([mode_probs[a, m] for a, m in drawn])
+    np.testing.assert_allclose(modes.get_array(), probs)
+    assert modes.get_cmap().name == MODE_CMAP and (modes.norm.vmin, modes.norm.vmax) == (0.0, 1.0)
+    assert (np.diff(modes.get_array()) >= 0).all(), "the likely modes are drawn last, on top"
+
+
+@pytest.mark.parametrize("panels", [1, 4])
+def test_the_title_legend_and_colorbar_lie_inside_the_image(limited_sample, tmp_path, panels):
+    n = len(limited_sample.anchors)
+    probs = np.array([0.55, 0.25, 0.12, 0.05, 0.03])
+    pred = fan_prediction(limited_sample.anchors, np.full(n, 0.9), np.tile(probs, (n, 1)))
+    title = "9a823c9aab911f8c t=10 p=1"
+    path = render(
+        [(lambda ax, item, range_m, title: draw_sample(ax, item, range_m, title, pred), limited_sample, title)]
+        * panels,
+        tmp_path / "p.png",
+        dpi=60,
+        columns=int(np.ceil(np.sqrt(panels))),
+    )
+    image = mpimg.imread(path)[..., :3]
+    # a title or legend cut at the canvas edge leaves its ink on the outermost pixels
+    border = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
+    assert (border == 1.0).all()
+    # and the colorbar is there: its likely end, a colour no drawn mode (at most 0.55) has
+    likely = np.array(colormaps[MODE_CMAP](0.9)[:3])
+    assert (np.abs(image - likely) <= 0.06).all(axis=-1).sum() > 20
