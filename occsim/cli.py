@@ -17,6 +17,7 @@ from typing import Annotated
 import typer
 
 from occsim.config import STORAGE, TIMING
+from occsim.model.config import TrainConfig
 from occsim.protocol import (
     OCCINF,
     Ego,
@@ -63,6 +64,8 @@ Resume = Annotated[bool, typer.Option("--resume", help="Continue an interrupted 
 Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace the dataset already in the output folder.")]
 _OCCLUDE = OccludeConfig()
 """The defaults of ``occsim occlude``'s options: the library's, the paper's protocol."""
+_TRAIN = TrainConfig()
+"""The defaults of ``occsim train``'s options: the library's, the paper's recipe."""
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -204,11 +207,13 @@ def render(
 
 @app.command()
 def train(
-    samples: Annotated[Path, typer.Argument(help="A samples dataset (occsim occlude).")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: configs, checkpoints, logs.")],
+    samples: Annotated[
+        Path | None, typer.Argument(help="A samples dataset (occsim occlude); not needed with --dry-run.")
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder: configs, checkpoints, logs.")] = None,
     config: Annotated[
         str, typer.Option(help="Model size: default (the paper's, 11.3M), tiny, or a JSON file.")
-    ] = "tiny",
+    ] = "default",
     variant: Annotated[
         str, typer.Option(help="scene-informer, vanilla (no occlusion anchors), occ-only, or prior (non-learned).")
     ] = "scene-informer",
@@ -216,25 +221,40 @@ def train(
     epochs: Annotated[
         int | None, typer.Option(min=1, help="Passes over the samples (default: 1 without --steps).")
     ] = None,
-    batch_size: Annotated[int, typer.Option(min=1, help="Samples per micro-batch.")] = 10,
-    grad_accumulation: Annotated[int, typer.Option(min=1, help="Micro-batches per optimizer step.")] = 2,
-    lr: Annotated[float, typer.Option(help="Peak learning rate of AdamW.")] = 1e-4,
-    warmup_steps: Annotated[int, typer.Option(min=0, help="Steps of linear warm-up from 0 to --lr.")] = 10_000,
-    clip_norm: Annotated[float, typer.Option(help="Global gradient-norm clip (0: none).")] = 1.0,
-    occupancy_pos_weight: Annotated[float, typer.Option(help="Weight of occupied anchors in the BCE.")] = 1.0,
-    mixed_precision: Annotated[bool, typer.Option(help="float16 compute with loss scaling (for GPUs).")] = False,
-    checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 1000,
-    seed: Annotated[int, typer.Option(help="Seed of the initialisation and the shuffle.")] = 0,
+    batch_size: Annotated[int, typer.Option(min=1, help="Samples per micro-batch.")] = _TRAIN.batch_size,
+    grad_accumulation: Annotated[
+        int, typer.Option(min=1, help="Micro-batches per optimizer step.")
+    ] = _TRAIN.grad_accumulation,
+    lr: Annotated[float, typer.Option(help="Peak learning rate of AdamW.")] = _TRAIN.lr,
+    warmup_steps: Annotated[
+        int, typer.Option(min=0, help="Steps of linear warm-up from 0 to --lr.")
+    ] = _TRAIN.warmup_steps,
+    clip_norm: Annotated[float, typer.Option(help="Global gradient-norm clip (0: none).")] = _TRAIN.clip_norm or 0.0,
+    occupancy_pos_weight: Annotated[
+        str,
+        typer.Option(
+            help="Weight of occupied anchors in the occupancy BCE: a number (the paper's code: about 50), or auto "
+            "(free occlusion anchors per occupied one in SAMPLES)."
+        ),
+    ] = f"{_TRAIN.occupancy_pos_weight:g}",
+    mixed_precision: Annotated[
+        bool, typer.Option(help="float16 compute with loss scaling (for GPUs).")
+    ] = _TRAIN.mixed_precision,
+    checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = _TRAIN.checkpoint_every,
+    seed: Annotated[int, typer.Option(help="Seed of the initialisation and the shuffle.")] = _TRAIN.seed,
     resume: Resume = False,
-    dry_run: Annotated[bool, typer.Option("--dry-run", help="Build the model, print its size, train nothing.")] = False,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the configuration and the parameter count; train nothing.")
+    ] = False,
 ):
     """Train the Scene Informer (or a baseline) on a samples dataset, streaming it."""
-    from occsim.model.pipeline import parameter_count, train_on_samples
+    from occsim.model.pipeline import describe_config, train_on_samples
 
     if dry_run:
-        count = _run(parameter_count, config, variant if variant != "prior" else "scene-informer")
-        typer.echo(f"{config} model, {variant}: {count:,} trainable parameters ({count / 1e6:.2f}M)")
+        typer.echo(_run(describe_config, config, variant))
         return
+    if samples is None or out is None:
+        _fail("occsim train needs SAMPLES and --out (or --dry-run)", 2)
     summary = _run(
         train_on_samples,
         samples,
@@ -279,11 +299,18 @@ def evaluate(
 ):
     """Report ACC_OCC, ACC_FREE, minADE and minFDE (and more) on each observability level, as in Table I."""
     from occsim.model.pipeline import evaluate as run_eval
-    from occsim.model.pipeline import markdown_table, write_report
+    from occsim.model.pipeline import markdown_table, non_paper_occlusions, write_report
 
     results = _run(
         run_eval, run, samples, save_predictions=save_predictions, batch_size=batch_size, progress=not as_json
     )
+    for path in non_paper_occlusions(results):
+        typer.secho(
+            f"warning: {path} was made with --interest union; the paper's occluded rows use --interest single "
+            "(one occluder near the ego), so its occluded metrics are not comparable with Table I",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
     name = json.loads((run / "run.json").read_text())["variant"]
     paths = write_report(results, out or run / "eval", name)
     if as_json:
@@ -294,6 +321,61 @@ def evaluate(
         f"wrote {paths['json']}, {paths['table']} and {paths['plot']}"
         + (f"; predictions in {save_predictions}" if save_predictions else "")
     )
+
+
+@app.command()
+def table(
+    scenes: Annotated[
+        Path, typer.Argument(help="A scenes dataset (occsim convert); split by scenario for validation.")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the samples sets, runs, table.md and plots.")],
+    config: Annotated[
+        str, typer.Option(help="Model size of every learned row: default (the paper's, 11.3M), tiny, or a JSON file.")
+    ] = "default",
+    steps: Annotated[
+        int | None, typer.Option(min=1, help="Optimizer steps of each learned row (default: one pass over its data).")
+    ] = None,
+    seed: Annotated[
+        int, typer.Option(help="Seed of every draw and of training: the same seed gives the same table.")
+    ] = 0,
+    val_share: Annotated[float, typer.Option(help="Share of the scenarios held out to score on.")] = 0.2,
+    batch_size: Annotated[int, typer.Option(min=1, help="Samples per micro-batch.")] = _TRAIN.batch_size,
+    grad_accumulation: Annotated[
+        int, typer.Option(min=1, help="Micro-batches per optimizer step.")
+    ] = _TRAIN.grad_accumulation,
+    lr: Annotated[float, typer.Option(help="Peak learning rate of AdamW.")] = _TRAIN.lr,
+    warmup_steps: Annotated[
+        int, typer.Option(min=0, help="Steps of linear warm-up from 0 to --lr.")
+    ] = _TRAIN.warmup_steps,
+    workers: Workers = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace a table built in OUT with other scenes or options.")
+    ] = False,
+):
+    """Build the paper's Table I: every row trained and scored the same way on the observability sweep.
+
+    Scene Informer, trajectory prediction trained on full and on limited observability, occlusion inference only,
+    and a non-learned occupancy prior, each scored at p = 0, 0.25, 0.5, 0.75 and 1. Every stage resumes.
+    """
+    from occsim.table import build_table
+
+    summary = _run(
+        build_table,
+        scenes,
+        out,
+        config=config,
+        steps=steps,
+        seed=seed,
+        val_share=val_share,
+        workers=workers,
+        overwrite=overwrite,
+        batch_size=batch_size,
+        grad_accumulation=grad_accumulation,
+        lr=lr,
+        warmup_steps=warmup_steps,
+    )
+    typer.echo("\n" + summary.table.read_text())
+    typer.echo(f"wrote {summary.table}, {summary.metrics} and {summary.plot}")
 
 
 @app.command()
@@ -333,17 +415,16 @@ def synth(
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for everything the demo makes.")] = Path("demo"),
-    train_scenarios: Annotated[int, typer.Option(min=1, help="Generated scenarios to train on.")] = 240,
-    eval_scenarios: Annotated[int, typer.Option(min=1, help="Generated scenarios to evaluate on.")] = 60,
-    steps: Annotated[int, typer.Option(min=1, help="Training steps of the tiny model.")] = 800,
+    scenarios: Annotated[
+        int, typer.Option(min=10, help="Generated scenarios, a fifth of them held out to score on.")
+    ] = 300,
+    steps: Annotated[int, typer.Option(min=1, help="Training steps of each of the table's tiny models.")] = 800,
     workers: Workers = None,
 ):
-    """Run the whole pipeline on generated traffic: synth, convert, occlude, render, train, eval."""
+    """Run the whole pipeline on generated traffic: synth, convert, the paper's Table I, previews."""
     from occsim.demo import run_demo
 
-    summary = _run(
-        run_demo, out, train_scenarios=train_scenarios, eval_scenarios=eval_scenarios, steps=steps, workers=workers
-    )
+    summary = _run(run_demo, out, scenarios=scenarios, steps=steps, workers=workers)
     typer.echo("\n" + summary.table.read_text())
     typer.echo("time per stage: " + ", ".join(f"{k.split(':')[0]} {v:.0f} s" for k, v in summary.seconds.items()))
     typer.echo("images:  " + "\n         ".join(str(p) for p in summary.images))

@@ -106,3 +106,27 @@ def test_auroc_counts_ties_as_one_half_like_pair_counting():
 def test_bad_shapes_are_refused_with_the_reason(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+def test_mcc_of_a_hand_worked_confusion():
+    # occlusion anchors only: tp 2 (0.9, 0.5), fn 1 (0.4), fp 1 (0.7), tn 1 (0.2)
+    p, labels = P_OCC[:5], OCCUPIED[:5]
+    expected = (2 * 1 - 1 * 1) / math.sqrt((2 + 1) * (2 + 1) * (1 + 1) * (1 + 1))
+    assert metrics.mcc(p, labels) == pytest.approx(expected)
+    assert metrics.mcc(labels.astype(float), labels) == pytest.approx(1.0)
+    assert metrics.mcc(1.0 - labels, labels) == pytest.approx(-1.0)
+
+
+def test_mcc_of_all_free_is_nan_not_a_high_accuracy():
+    labels = np.zeros(500, bool)
+    labels[0] = True
+    assert math.isnan(metrics.mcc(np.zeros(500), labels))
+
+
+def test_duplicates_count_the_detections_beyond_the_first_near_each_hidden_agent():
+    anchors = np.array([[0.0, 0.0], [1.5, 0.0], [0.0, 1.5], [10.0, 0.0], [30.0, 0.0]])
+    p_occ = np.array([0.9, 0.8, 0.6, 0.9, 0.1])
+    hidden = np.array([[0.2, 0.2], [10.5, 0.0], [30.0, 0.0], [50.0, 0.0]])
+    np.testing.assert_array_equal(metrics.duplicate_detections(anchors, p_occ, hidden), [2, 0, 0, 0])
+    with pytest.raises(ValueError, match="radius"):
+        metrics.duplicate_detections(anchors, p_occ, hidden, radius=0.0)

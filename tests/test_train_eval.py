@@ -25,10 +25,10 @@ def sweep(tmp_path_factory):
     folder = tmp_path_factory.mktemp("sweep")
     path = write_scenarios(folder / "q.tfrecord", [queue_scenario(i) for i in range(6)])
     convert([str(path)], folder / "scenes", workers=1, progress=False)
-    occlude(folder / "scenes", folder / "train", OccludeConfig(interest="single"), workers=1, progress=False)
+    occlude(folder / "scenes", folder / "train", OccludeConfig(), workers=1, progress=False)
     for p in (0.0, 1.0):
-        occlude(folder / "scenes", folder / f"eval-{p}", OccludeConfig(prob=p, interest="single"), workers=1,
-                progress=False)
+        occlude(folder / "scenes", folder / f"eval-{p}", OccludeConfig(prob=p), workers=1, progress=False)
+    occlude(folder / "scenes", folder / "union", OccludeConfig(prob=1.0, interest="union"), workers=1, progress=False)
     return folder
 
 
@@ -39,8 +39,8 @@ def run(*args):
 
 
 def test_train_then_eval_reports_every_metric(sweep, tmp_path):
-    out = run("train", sweep / "train", "--out", tmp_path / "run", "--steps", "3", "--batch-size", "2",
-              "--grad-accumulation", "1", "--warmup-steps", "1", "--checkpoint-every", "2")
+    out = run("train", sweep / "train", "--out", tmp_path / "run", "--config", "tiny", "--steps", "3",
+              "--batch-size", "2", "--grad-accumulation", "1", "--warmup-steps", "1", "--checkpoint-every", "2")
     assert "3 steps" in out
     assert (tmp_path / "run" / "samples-manifest.json").exists() and (tmp_path / "run" / "config.json").exists()
     assert list((tmp_path / "run" / "checkpoints").glob("*.npz"))
@@ -52,11 +52,16 @@ def test_train_then_eval_reports_every_metric(sweep, tmp_path):
         assert result["prob"] == (0.0 if name.endswith("0.0") else 1.0)
         for key in ("acc_occ", "acc_free", "auroc"):
             assert result[key] is None or 0.0 <= result[key] <= 1.0
+        assert result["mcc"] is None or -1.0 <= result["mcc"] <= 1.0
+        assert result["duplicates"] is None or result["duplicates"] >= 0.0
+        assert set(result["occluded_by_type"]) == {"vehicle", "pedestrian", "cyclist"}
+        assert sum(t["agents"] for t in result["occluded_by_type"].values()) == result["occluded"]["agents"]
+        assert result["protocol"] == "paper"
         for group in ("occluded", "observed"):
             assert set(result[group]) >= {"min_ade", "min_fde", "miss_rate_2m", "brier_min_fde"}
         assert result["observed"]["min_ade"] > 0
     table = (tmp_path / "run" / "eval" / "table.md").read_text()
-    assert "| | Full | Limited |" in table and "ACC_OCC / ACC_FREE" in table
+    assert "| | Full | Limited |" in table and "ACC_OCC / ACC_FREE" in table and "| MCC |" in table
     assert (tmp_path / "run" / "eval" / "metrics.png").read_bytes()[:4] == b"\x89PNG"
     saved = np.load(tmp_path / "pred" / "eval-1.0.npz")
     assert saved["trajectories"].shape[1:] == (saved["mode_probs"].shape[1], 40, 5)
@@ -66,8 +71,8 @@ def test_train_then_eval_reports_every_metric(sweep, tmp_path):
 
 
 def test_resume_continues_from_the_last_checkpoint(sweep, tmp_path):
-    args = ["train", sweep / "train", "--out", tmp_path / "run", "--batch-size", "2", "--grad-accumulation", "1",
-            "--warmup-steps", "1", "--checkpoint-every", "1"]
+    args = ["train", sweep / "train", "--out", tmp_path / "run", "--config", "tiny", "--batch-size", "2",
+            "--grad-accumulation", "1", "--warmup-steps", "1", "--checkpoint-every", "1"]
     run(*args, "--steps", "2")
     done = subprocess.run([*OCCSIM, *map(str, args), "--steps", "4"], capture_output=True, text=True)
     assert done.returncode != 0 and "--resume" in done.stderr
@@ -79,14 +84,36 @@ def test_baselines_train_by_the_same_command(sweep, tmp_path):
     prior = json.loads(run("eval", tmp_path / "prior", sweep / "eval-1.0", "--json"))
     (result,) = prior.values()
     assert result["acc_occ"] is not None and result["occluded"]["min_ade"] is None
-    run("train", sweep / "train", "--out", tmp_path / "vanilla", "--variant", "vanilla", "--steps", "1",
-        "--batch-size", "2", "--grad-accumulation", "1")
+    run("train", sweep / "train", "--out", tmp_path / "vanilla", "--variant", "vanilla", "--config", "tiny",
+        "--steps", "1", "--batch-size", "2", "--grad-accumulation", "1")
     (vanilla,) = json.loads(run("eval", tmp_path / "vanilla", sweep / "eval-1.0", "--json")).values()
     assert vanilla["acc_occ"] is None  # it has no occlusion anchors to classify
     assert vanilla["occluded"]["agents"] > 0  # queried at the hidden agents' true positions
 
 
-def test_dry_run_prints_the_parameter_count():
-    out = run("train", "unused", "--out", "unused", "--config", "default", "--dry-run")
-    count = int(out.split(":")[1].split("trainable")[0].replace(",", ""))
+def test_dry_run_needs_no_data_and_prints_the_papers_model():
+    out = run("train", "--dry-run").strip().splitlines()
+    assert json.loads(out[0].split(": ", 1)[1])["d_model"] == 256
+    assert json.loads(out[1].split(": ", 1)[1])["occupancy_pos_weight"] == 50.0
+    count = int(out[-1].split(":")[1].split("trainable")[0].replace(",", ""))
     assert abs(count - 11.3e6) / 11.3e6 < 0.05
+
+
+def test_the_occupied_class_is_weighed_as_the_paper_or_from_the_labels(sweep, tmp_path):
+    args = ["--config", "tiny", "--steps", "1", "--batch-size", "2", "--grad-accumulation", "1"]
+    run("train", sweep / "train", "--out", tmp_path / "paper", *args)
+    assert json.loads((tmp_path / "paper" / "config.json").read_text())["train"]["occupancy_pos_weight"] == 50.0
+    run("train", sweep / "train", "--out", tmp_path / "auto", "--occupancy-pos-weight", "auto", *args)
+    counts = json.loads((sweep / "train" / "manifest.json").read_text())["counts"]
+    expected = (counts["occlusion_anchors"] - counts["occupied_anchors"]) / counts["occupied_anchors"]
+    weight = json.loads((tmp_path / "auto" / "config.json").read_text())["train"]["occupancy_pos_weight"]
+    assert weight == pytest.approx(expected) and weight > 20
+
+
+def test_eval_warns_of_occluded_rows_off_the_papers_protocol(sweep, tmp_path):
+    run("train", sweep / "train", "--out", tmp_path / "prior", "--variant", "prior")
+    done = subprocess.run([*OCCSIM, "eval", str(tmp_path / "prior"), str(sweep / "union"), str(sweep / "eval-1.0")],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert f"warning: {sweep / 'union'} was made with --interest union" in done.stderr
+    assert str(sweep / "eval-1.0") not in done.stderr

@@ -136,8 +136,10 @@ class TrainConfig:
     """Optimizer steps between TensorBoard scalars."""
     shuffle_buffer: int = 256
     """Examples held by the streaming shuffle."""
-    occupancy_pos_weight: float = 1.0
-    """Weight of the occupied class in the occupancy BCE (occupied anchors are rare)."""
+    occupancy_pos_weight: float = 50.0
+    """Weight of the occupied class in the occupancy BCE. One occlusion anchor in hundreds is
+    occupied, and at weight 1 the classifier learns "all free" (ACC_OCC near 0); the paper's code
+    weighs the occupied class about 50 times."""
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Weights of the (regression, mode classification, occupancy) terms."""
     seed: int = 0

@@ -166,3 +166,49 @@ def auroc(scores: FloatArray, labels: BoolArray) -> float:
     ranks = np.empty(len(scores))
     ranks[order] = np.repeat(first + (counts + 1) / 2.0, counts)
     return float((ranks[labels].sum() - positives * (positives + 1) / 2.0) / (positives * negatives))
+
+
+def mcc(p_occ: FloatArray, occupied: BoolArray, threshold: float = 0.5) -> float:
+    """The Matthews correlation of occupancy predictions (``p_occ >= threshold``) with the labels.
+
+    Unlike ACC_OCC and ACC_FREE alone, it stays informative when one occupied anchor stands
+    among hundreds of free ones: predicting "all free" scores 0, not 99 %. ``p_occ (N,)``,
+    ``occupied (N,)``. NaN when either the labels or the predictions hold one class only.
+    """
+    p_occ = _array("p_occ", p_occ, 1)
+    occupied = _array("occupied", occupied, 1, bool)
+    _same("p_occ and occupied", len(p_occ), len(occupied))
+    predicted = p_occ >= threshold
+    tp = float(np.sum(predicted & occupied))
+    tn = float(np.sum(~predicted & ~occupied))
+    fp = float(np.sum(predicted & ~occupied))
+    fn = float(np.sum(~predicted & occupied))
+    scale = (tp + fp) * (tp + fn) * (tn + fp) * (tn + fn)
+    return float((tp * tn - fp * fn) / np.sqrt(scale)) if scale > 0 else float("nan")
+
+
+def duplicate_detections(
+    anchors: FloatArray,
+    p_occ: FloatArray,
+    hidden_xy: FloatArray,
+    radius: float = 2.0,
+    threshold: float = 0.5,
+) -> FloatArray:
+    """Predicted-occupied anchors beyond the first within ``radius`` metres of each hidden agent.
+
+    A model that marks every anchor around an agent occupied finds it, but says "several agents
+    here"; this counts the extra ones. ``anchors (N, 2)`` and ``p_occ (N,)`` the occlusion
+    anchors, ``hidden_xy (H, 2)`` the true centres of the hidden agents (same frame, metres).
+    Returns ``(H,)`` float counts, 0 for an agent with at most one detection near it.
+    """
+    anchors = _array("anchors", anchors, 2)
+    p_occ = _array("p_occ", p_occ, 1)
+    hidden_xy = _array("hidden_xy", hidden_xy, 2)
+    _same("anchors and p_occ", len(anchors), len(p_occ))
+    if not radius > 0:
+        raise ValueError(f"radius must be positive (metres), got {radius!r}")
+    detected = anchors[p_occ >= threshold]
+    if len(hidden_xy) == 0:
+        return np.zeros(0)
+    near = np.linalg.norm(hidden_xy[:, None, :2] - detected[None, :, :2], axis=-1) <= radius
+    return np.maximum(near.sum(axis=1) - 1, 0).astype(float)

@@ -3,16 +3,20 @@
 A run folder holds the model's configs and checkpoints (``occsim.model.training``),
 the manifest of the samples it trained on, and, for the occupancy prior, its
 counts. Evaluation reports, for each samples dataset (one per observability
-level), ACC_OCC and ACC_FREE over the occlusion anchors, minADE and minFDE for
-the occluded agents (at their occupied anchor) and for the observed agents,
-the AUROC of occupancy, the miss rate at 2 m and Brier-minFDE.
+level), ACC_OCC and ACC_FREE pooled over the occlusion anchors (with their MCC
+and AUROC, and the duplicate detections per hidden agent), minADE and minFDE
+pooled over the occluded agents (at their occupied anchor) and over the observed
+agents, FDE at each agent's last valid step, the miss rate at 2 m and
+Brier-minFDE, and the occluded metrics by agent type.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import shutil
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,10 +26,15 @@ from occsim.datasets.manifest import MANIFEST, Manifest
 from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION, read_samples
 from occsim.errors import OccsimError
 from occsim.model import backend, metrics
+from occsim.model.config import VARIANTS as LEARNED
 from occsim.model.prior import OccupancyPrior
 from occsim.sample import Sample
+from occsim.types import ObjectType
 
-VARIANTS = ("scene-informer", "vanilla", "occ-only", "prior")
+VARIANTS = (*LEARNED, "prior")
+"""What ``occsim train`` trains: a learned variant of the model, or the non-learned occupancy prior."""
+TYPES = (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST)
+"""The agent types the occluded metrics are broken down by."""
 RUN_INFO = "run.json"
 SAMPLES_MANIFEST = "samples-manifest.json"
 
@@ -52,12 +61,28 @@ def model_config_of(config: str, variant: str):
 
 
 def parameter_count(config: str = "default", variant: str = "scene-informer") -> int:
-    """Trainable parameters of a model config (``occsim train --dry-run``)."""
+    """Trainable parameters of a model config."""
     backend.load()
     from occsim.model.network import build_model
 
     model = build_model(model_config_of(config, variant))
     return int(sum(np.prod(v.shape) for v in model.trainable_variables))
+
+
+def describe_config(config: str = "default", variant: str = "scene-informer") -> str:
+    """What ``occsim train --dry-run`` prints: the model and training configs and the parameter count."""
+    from occsim.model.config import TrainConfig
+
+    learned = variant if variant != "prior" else "scene-informer"
+    count = parameter_count(config, learned)
+    return "\n".join(
+        [
+            f"model {config}: " + json.dumps(model_config_of(config, learned).to_dict()),
+            "training: " + json.dumps(TrainConfig().to_dict()),
+            f"{config} model, {variant}: {count:,} trainable parameters ({count / 1e6:.2f}M)"
+            + (" (the prior itself learns nothing: this is the model it stands beside)" if variant == "prior" else ""),
+        ]
+    )
 
 
 @dataclass
@@ -70,18 +95,34 @@ class TrainSummary:
     loss: dict
 
 
+def _occupancy_pos_weight(samples: str | Path) -> float:
+    """The weight that balances the occupied class against the free one in a samples dataset's labels:
+    free occlusion anchors per occupied one, from its manifest's counts (``--occupancy-pos-weight auto``)."""
+    counts = Manifest.read(samples).counts
+    occupied = counts.get("occupied_anchors", 0)
+    if not occupied:
+        raise OccsimError(f"{samples}: no occupied occlusion anchor, so --occupancy-pos-weight auto has none to weigh")
+    return (counts["occlusion_anchors"] - occupied) / occupied
+
+
 def train_on_samples(
     samples: str | Path,
     out: str | Path,
-    config: str = "tiny",
+    config: str = "default",
     variant: str = "scene-informer",
     steps: int | None = None,
     epochs: int | None = None,
     resume: bool = False,
     progress: bool = True,
+    occupancy_pos_weight: float | str | None = None,
     **train_options,
 ) -> TrainSummary:
-    """Train a variant on a samples dataset, streaming it, into the run folder ``out``."""
+    """Train a variant on a samples dataset, streaming it, into the run folder ``out``.
+
+    ``occupancy_pos_weight`` is a number, ``"auto"`` (from the dataset's label counts), or None
+    for :class:`~occsim.model.config.TrainConfig`'s default, the paper's; the run's config records
+    the number used.
+    """
     if variant not in VARIANTS:
         raise OccsimError(f"--variant must be one of {', '.join(VARIANTS)} (got {variant!r})")
     dataset = _samples(samples)
@@ -91,6 +132,13 @@ def train_on_samples(
     (out / RUN_INFO).write_text(
         json.dumps({"variant": variant, "samples": str(Path(samples).resolve()), "config": config}, indent=2) + "\n"
     )
+    if occupancy_pos_weight == "auto":
+        train_options["occupancy_pos_weight"] = _occupancy_pos_weight(samples)
+    elif occupancy_pos_weight is not None:
+        try:
+            train_options["occupancy_pos_weight"] = float(occupancy_pos_weight)
+        except ValueError:
+            raise OccsimError(f"--occupancy-pos-weight takes a number or auto (got {occupancy_pos_weight!r})") from None
     if variant == "prior":
         prior = OccupancyPrior.fit(dataset)
         prior.save(out)
@@ -132,6 +180,7 @@ def _occluded_query(sample: Sample) -> dict:
     example.update(
         anchors=anchors,
         anchor_is_occlusion=np.concatenate([np.zeros(observed.sum(), bool), np.ones(len(labelled), bool)]),
+        anchor_agent=np.concatenate([sample.anchor_agent[observed], labelled]),
         occupied=np.ones(len(anchors), bool),
         target=np.concatenate([target[observed], future]).astype(np.float32),
         target_mask=np.concatenate([mask[observed], sample.future_valid[labelled]]),
@@ -139,10 +188,11 @@ def _occluded_query(sample: Sample) -> dict:
     return example
 
 
-def _nan_mean(values: list[np.ndarray]) -> float | None:
-    flat = np.concatenate(values) if values else np.zeros(0)
-    flat = flat[np.isfinite(flat)]
-    return float(flat.mean()) if len(flat) else None
+def _scored_example(sample: Sample, variant: str) -> dict:
+    """The example a variant is scored on, with each anchor's agent (``anchor_agent``, -1 when free)."""
+    if variant == "vanilla":
+        return _occluded_query(sample)
+    return {**sample.to_example(), "anchor_agent": sample.anchor_agent}
 
 
 def evaluate(
@@ -152,41 +202,72 @@ def evaluate(
     batch_size: int = 16,
     progress: bool = True,
 ) -> dict:
-    """The metrics of a run on each samples dataset, keyed by the dataset's path."""
+    """The metrics of a run on each samples dataset, keyed by the dataset's path.
+
+    The datasets stream through one prediction function, and only each anchor's scores are
+    kept, so memory does not grow with the datasets (``save_predictions`` aside, which keeps
+    what it writes). Each entry also gives the dataset's ``interest`` and ``protocol`` (its
+    departures from the paper's, or ``paper``), from its manifest.
+    """
     from tqdm import tqdm
 
     run = Path(run)
     if not (run / RUN_INFO).exists():
         raise OccsimError(f"{run} is not an occsim run folder (occsim train writes one)")
     variant = json.loads((run / RUN_INFO).read_text())["variant"]
-    model = None
-    prior = None
+    opened = [_samples(path) for path in datasets]
+    scores = [_Scores(variant) for _ in opened]
+    saved: list[list[tuple]] = [[] for _ in opened]
+    keep = save_predictions is not None and variant != "prior"
+    taken: collections.deque = collections.deque()  # what the predictor has read ahead, in order
+
+    def examples():
+        for i, dataset in enumerate(opened):
+            for sample in tqdm(dataset, desc=f"eval {Path(datasets[i]).name}", unit=" samples", disable=not progress):
+                example = _scored_example(sample, variant)
+                taken.append((i, sample, example))
+                yield sample, example
+
+    for output in _outputs(run, variant, examples(), batch_size):
+        i, sample, example = taken.popleft()
+        scores[i].add(sample, example, output)
+        if keep:
+            saved[i].append((sample, example, output))
+    results = {}
+    for path, dataset, score, rows in zip(datasets, opened, scores, saved):
+        config = dataset.manifest.config
+        results[str(path)] = {
+            **score.result(config.get("prob")),
+            "interest": config.get("interest"),
+            "protocol": config.get("protocol"),
+        }
+        if keep:
+            Path(save_predictions).mkdir(parents=True, exist_ok=True)
+            columns = [list(c) for c in zip(*rows)] if rows else [[], [], []]
+            write_predictions(Path(save_predictions) / f"{Path(path).name}.npz", *columns)
+    return results
+
+
+def _outputs(run: Path, variant: str, examples: Iterable[tuple[Sample, dict]], batch_size: int) -> Iterator[dict]:
+    """A run's outputs for each ``(sample, example)``, in order: the model's predictions, or the prior's ``p_occ``."""
     if variant == "prior":
         prior = OccupancyPrior.load(run)
-    else:
-        backend.load()
-        from occsim.model.training import load_run
+        for sample, example in examples:
+            yield {"p_occ": prior.p_occ(sample, example["anchors"])}
+        return
+    backend.load()
+    from occsim.model.training import load_run, predict
 
-        try:
-            model = load_run(run)
-        except FileNotFoundError as exc:
-            raise OccsimError(str(exc)) from None
-    results = {}
-    for path in datasets:
-        dataset = _samples(path)
-        samples = list(tqdm(dataset, desc=f"eval {Path(path).name}", unit=" samples", disable=not progress))
-        examples = [_occluded_query(s) if variant == "vanilla" else s.to_example() for s in samples]
-        if prior is not None:
-            outputs = [{"p_occ": prior.p_occ(s, e["anchors"])} for s, e in zip(samples, examples)]
-        else:
-            from occsim.model.training import predict
+    try:
+        model = load_run(run)
+    except FileNotFoundError as exc:
+        raise OccsimError(str(exc)) from None
+    yield from predict(model, (example for _, example in examples), batch_size)
 
-            outputs = list(predict(model, examples, batch_size))
-        results[str(path)] = _metrics(examples, outputs, Manifest.read(path).config.get("prob"), variant)
-        if save_predictions and prior is None:
-            Path(save_predictions).mkdir(parents=True, exist_ok=True)
-            write_predictions(Path(save_predictions) / f"{Path(path).name}.npz", samples, examples, outputs)
-    return results
+
+def non_paper_occlusions(results: dict) -> list[str]:
+    """The evaluated datasets whose occluded rows do not follow the paper's protocol (``--interest single``)."""
+    return [path for path, r in results.items() if r.get("interest") == "union"]
 
 
 def write_predictions(path: Path, samples: list[Sample], examples: list[dict], outputs: list[dict]) -> None:
@@ -213,49 +294,87 @@ def write_predictions(path: Path, samples: list[Sample], examples: list[dict], o
     )
 
 
-def _metrics(examples: list[dict], outputs: list[dict], prob, variant: str) -> dict:
-    occ_scores, occ_labels = [], []
-    groups = {
-        "occluded": {"ade": [], "fde": [], "miss": [], "brier": []},
-        "observed": {"ade": [], "fde": [], "miss": [], "brier": []},
+def _mean(values: np.ndarray) -> float | None:
+    values = values[np.isfinite(values)]
+    return float(values.mean()) if len(values) else None
+
+
+def _trajectory_metrics(ade: np.ndarray, fde: np.ndarray, brier: np.ndarray, selected: np.ndarray) -> dict:
+    """minADE, minFDE, miss rate at 2 m and Brier-minFDE pooled over the selected agents that have a target."""
+    selected = selected & np.isfinite(ade)
+    return {
+        "min_ade": _mean(ade[selected]),
+        "min_fde": _mean(fde[selected]),
+        "miss_rate_2m": _mean((fde[selected] > 2.0).astype(float)),
+        "brier_min_fde": _mean(brier[selected]),
+        "agents": int(selected.sum()),
     }
-    for ex, out in zip(examples, outputs):
-        is_occ = ex["anchor_is_occlusion"]
-        if variant != "vanilla":
-            occ_scores.append(out["p_occ"][is_occ])
-            occ_labels.append(ex["occupied"][is_occ])
-        if "trajectories" not in out:
-            continue
-        for name, sel in (("occluded", is_occ & ex["occupied"]), ("observed", ~is_occ)):
-            sel &= ex["target_mask"].any(axis=1)
-            if not sel.any():
-                continue
-            traj, target, mask = out["trajectories"][sel], ex["target"][sel], ex["target_mask"][sel]
-            g = groups[name]
-            g["ade"].append(metrics.min_ade(traj, target, mask))
-            fde = metrics.min_fde(traj, target, mask)
-            g["fde"].append(fde)
-            g["miss"].append((fde > 2.0).astype(float))
-            g["brier"].append(metrics.brier_min_fde(traj, out["mode_probs"][sel], target, mask))
-    scores = np.concatenate(occ_scores) if occ_scores else np.zeros(0)
-    labels = np.concatenate(occ_labels) if occ_labels else np.zeros(0, bool)
-    ones = np.ones(len(scores), bool)
-    result = {
-        "prob": prob,
-        "samples": len(examples),
-        "acc_occ": metrics.acc_occ(scores, labels, ones) if labels.any() else None,
-        "acc_free": metrics.acc_free(scores, labels, ones) if (~labels).any() else None,
-        "auroc": metrics.auroc(scores, labels) if labels.any() and (~labels).any() else None,
-    }
-    for name, g in groups.items():
-        result[name] = {
-            "min_ade": _nan_mean(g["ade"]),
-            "min_fde": _nan_mean(g["fde"]),
-            "miss_rate_2m": _nan_mean(g["miss"]),
-            "brier_min_fde": _nan_mean(g["brier"]),
-            "agents": int(sum(len(a) for a in g["ade"])),
+
+
+class _Scores:
+    """One dataset's per-anchor scores, gathered sample by sample, and the metrics pooled from them."""
+
+    _PARTS = ("is_occ", "occupied", "kind", "p_occ", "ade", "fde", "brier")
+
+    def __init__(self, variant: str):
+        self.variant = variant
+        # vanilla is asked only where agents are, so its occupancy means nothing
+        self.scored = variant != "vanilla"
+        self.parts: dict[str, list[np.ndarray]] = {name: [] for name in self._PARTS}
+        self.duplicates: list[np.ndarray] = []
+        self.samples = 0
+
+    def add(self, sample: Sample, example: dict, output: dict) -> None:
+        is_occ, occupied, agent = example["anchor_is_occlusion"], example["occupied"], example["anchor_agent"]
+        ade, fde, brier = (np.full(len(is_occ), np.nan) for _ in range(3))
+        if "trajectories" in output:
+            sel = occupied & example["target_mask"].any(axis=1)
+            traj, target, mask = output["trajectories"][sel], example["target"][sel], example["target_mask"][sel]
+            ade[sel] = metrics.min_ade(traj, target, mask)
+            fde[sel] = metrics.min_fde(traj, target, mask)
+            brier[sel] = metrics.brier_min_fde(traj, output["mode_probs"][sel], target, mask)
+        kind = np.where(agent >= 0, sample.agent_type[np.maximum(agent, 0)], -1)
+        p_occ = output["p_occ"] if self.scored else np.zeros(len(is_occ))
+        for name, value in zip(self._PARTS, (is_occ, occupied, kind, p_occ, ade, fde, brier)):
+            self.parts[name].append(value)
+        if self.scored:
+            hidden_xy = sample.history[agent[is_occ & occupied], -1, :2]
+            self.duplicates.append(metrics.duplicate_detections(example["anchors"][is_occ], p_occ[is_occ], hidden_xy))
+        self.samples += 1
+
+    def result(self, prob) -> dict:
+        """ACC_OCC, ACC_FREE, AUROC and MCC pooled over all occlusion anchors; duplicates over all
+        hidden agents; trajectory metrics over all occluded and all observed agents, and by type."""
+        pooled = {name: np.concatenate(v) if v else np.zeros(0) for name, v in self.parts.items()}
+        is_occ, occupied = pooled["is_occ"].astype(bool), pooled["occupied"].astype(bool)
+        scores, labels = pooled["p_occ"][is_occ], occupied[is_occ]
+        scored = self.scored
+        every = np.ones(len(scores), bool)
+        result = {
+            "prob": prob,
+            "samples": self.samples,
+            "acc_occ": metrics.acc_occ(scores, labels, every) if scored and labels.any() else None,
+            "acc_free": metrics.acc_free(scores, labels, every) if scored and (~labels).any() else None,
+            "auroc": metrics.auroc(scores, labels) if scored and labels.any() and (~labels).any() else None,
+            "mcc": _finite(metrics.mcc(scores, labels)) if scored and len(labels) else None,
+            "duplicates": _mean(np.concatenate(self.duplicates)) if self.duplicates else None,
         }
-    return result
+        trajectories = pooled["ade"], pooled["fde"], pooled["brier"]
+        result["occluded"] = _trajectory_metrics(*trajectories, is_occ & occupied)
+        result["observed"] = _trajectory_metrics(*trajectories, ~is_occ)
+        result["occluded_by_type"] = {}
+        for kind in TYPES:
+            of_kind = is_occ & occupied & (pooled["kind"] == kind)
+            found = pooled["p_occ"][of_kind]
+            result["occluded_by_type"][kind.name.lower()] = {
+                "acc_occ": float(np.mean(found >= 0.5)) if scored and len(found) else None,
+                **_trajectory_metrics(*trajectories, of_kind),
+            }
+        return result
+
+
+def _finite(x: float) -> float | None:
+    return None if math.isnan(x) else x
 
 
 def _num(x) -> str:
@@ -287,10 +406,13 @@ def markdown_table(results: dict, name: str) -> str:
         rule,
         f"| {name} | " + " | ".join(_cell(r["observed"]["min_ade"], r["observed"]["min_fde"]) for _, r in items) + " |",
         "",
-        "**Also: AUROC of occupancy, miss rate at 2 m and Brier-minFDE (occluded / observed)**",
+        "**Also: MCC and AUROC of occupancy, duplicate detections per hidden agent, miss rate at 2 m and "
+        "Brier-minFDE (occluded / observed)**",
         header,
         rule,
+        "| MCC | " + " | ".join(_num(r["mcc"]) for _, r in items) + " |",
         "| AUROC | " + " | ".join(_num(r["auroc"]) for _, r in items) + " |",
+        "| duplicates | " + " | ".join(_num(r["duplicates"]) for _, r in items) + " |",
         "| miss rate | "
         + " | ".join(_cell(r["occluded"]["miss_rate_2m"], r["observed"]["miss_rate_2m"]) for _, r in items)
         + " |",
@@ -314,7 +436,7 @@ def plot_metrics(results: dict, out: str | Path, name: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    items = sorted((r["prob"], r) for r in results.values() if r["prob"] is not None)
+    items = sorted(((r["prob"], r) for r in results.values() if r["prob"] is not None), key=lambda item: item[0])
     probs = [p for p, _ in items]
     panels = [
         ("ACC_OCC", lambda r: r["acc_occ"]),

@@ -1,0 +1,350 @@
+"""``occsim table``: every row of the paper's Table I, trained and scored the same way.
+
+From one scenes dataset it makes, by a hash of the scenario ids, a training split and a
+validation split, and from them:
+
+- the training sets: occ. inf. (p = 0 with the single occlusion of interest, the paper's
+  training variant), full observability and limited observability (both without occlusion
+  anchors);
+- the validation sets: the paper's sweep (p = 0, 0.25, 0.5, 0.75, 1, each with the single
+  occlusion of interest) and plain full observability, which the observed rows' "Full"
+  column is scored on.
+
+It trains every row (:data:`ROWS`), scores each on every validation set, and writes
+``table.md`` laid out like Table I with the paper's WOMD numbers beside it, ``metrics.json``
+and ``metrics.png``. Every stage resumes: a finished samples set, model or evaluation is not
+redone, and the same scenes, options and seed give the same table.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from occsim.datasets.manifest import MANIFEST, Manifest
+from occsim.errors import OccsimError
+from occsim.protocol import Interest, OccludeConfig
+
+SWEEP = (0.0, 0.25, 0.5, 0.75, 1.0)
+"""The paper's observability levels."""
+VAL_SHARE = 0.2
+"""The share of scenarios held out for validation."""
+TABLE_FILE = "table.json"
+"""The options a table folder was built with: a rerun with others is refused."""
+FINISHED = "finished"
+"""Marks a run folder whose training ended."""
+
+
+@dataclass(frozen=True)
+class Row:
+    """One trained row of the table: a variant of the model (or the prior) on a training set."""
+
+    name: str
+    run: str
+    variant: str
+    train_set: str
+
+
+ROWS = (
+    Row("Scene Informer", "scene-informer", "scene-informer", "train-occinf"),
+    Row("Traj. pred. (full obs)", "vanilla-full", "vanilla", "train-full"),
+    Row("Traj. pred. (limited obs)", "vanilla-limited", "vanilla", "train-limited"),
+    Row("Occlusion inference only", "occ-only", "occ-only", "train-occinf"),
+    Row("Occupancy prior (binned by distance to ego and lane)", "prior", "prior", "train-occinf"),
+)
+"""Scene Informer; vanilla trajectory prediction (observed-agent anchors only, queried at the hidden
+agents' true positions for the occluded rows) trained on full and on limited observability; the
+model trained on occlusion anchors only; and the non-learned prior, where the paper has K-means
+PaS, GMM PaS and MAVOI."""
+
+FULL = "val-full"
+
+
+def sweep_set(p: float) -> str:
+    return f"val-p{round(100 * p):03d}"
+
+
+def sample_sets(seed: int, val_share: float = VAL_SHARE) -> dict[str, OccludeConfig]:
+    """Every samples set of a table, by name: the training sets and the validation sweep."""
+    train, val = (0.0, 1.0 - val_share), (1.0 - val_share, 1.0)
+    sets = {
+        "train-occinf": OccludeConfig(prob=0.0, split=train, seed=seed),
+        "train-full": OccludeConfig(prob=0.0, interest=Interest.none, split=train, seed=seed),
+        "train-limited": OccludeConfig(prob=1.0, interest=Interest.none, split=train, seed=seed),
+        FULL: OccludeConfig(prob=0.0, interest=Interest.none, split=val, seed=seed),
+    }
+    sets.update({sweep_set(p): OccludeConfig(prob=p, split=val, seed=seed) for p in SWEEP})
+    return sets
+
+
+PAPER = {
+    "occupancy": {
+        "K-means PaS": [(65.7, 40.6), (65.5, 41.3), (65.8, 41.0), (66.1, 40.8), (66.5, 40.7)],
+        "GMM PaS": [(61.3, 47.5), (58.1, 50.4), (56.0, 51.6), (54.4, 52.8), (53.0, 53.9)],
+        "MAVOI": [(67.9, 58.6), (65.5, 55.7), (67.1, 56.1), (67.3, 55.4), (66.7, 55.0)],
+        "Ours": [(78.4, 75.6), (79.8, 74.0), (80.4, 73.4), (80.7, 72.6), (80.5, 72.8)],
+    },
+    "occluded": {
+        "Traj. Pred.": [(1.94, 2.97), (2.08, 3.22), (2.23, 3.49), (2.37, 3.76), (2.50, 4.00)],
+        # the 50 % cell is printed so in the paper, ADE and FDE apparently swapped
+        "Occlusion Inf. Only": [(1.15, 1.96), (1.19, 2.02), (2.08, 1.23), (1.26, 2.13), (1.30, 2.19)],
+        "Ours": [(0.87, 1.43), (0.91, 1.50), (0.95, 1.54), (0.98, 1.59), (1.00, 1.63)],
+    },
+    "observed": {
+        "Traj. Pred. (Full Obs)": [(0.26, 0.62), (0.35, 0.80), (0.45, 0.97), (0.53, 1.12), (0.60, 1.26)],
+        "Traj. Pred. (Limited)": [(0.28, 0.67), (0.33, 0.78), (0.38, 0.88), (0.42, 0.97), (0.45, 1.04)],
+        "Ours (Full Obs)": [(0.26, 0.62), (0.31, 0.73), (0.36, 0.83), (0.40, 0.91), (0.43, 0.99)],
+    },
+}
+"""The paper's Table I (WOMD validation, the 11.3M model trained to convergence): ACC in %, errors in m."""
+
+
+@dataclass
+class TableSummary:
+    """Where a table's files are, its metrics, and how long each stage took (s)."""
+
+    out: Path
+    table: Path
+    metrics: Path
+    plot: Path
+    results: dict
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def build_table(
+    scenes: str | Path,
+    out: str | Path,
+    config: str = "default",
+    steps: int | None = None,
+    seed: int = 0,
+    val_share: float = VAL_SHARE,
+    workers: int | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    **train_options,
+) -> TableSummary:
+    """Build the samples sets, train every row, score each on the sweep, and write the table into ``out``.
+
+    ``config``, ``steps`` and ``train_options`` (as for :func:`occsim.model.pipeline.train_on_samples`)
+    apply to every learned row alike.
+
+    Raises:
+        OccsimError: ``out`` holds a table built with other options (pass ``overwrite``), or a
+            stage fails on bad input.
+    """
+    from occsim.model.pipeline import evaluate, train_on_samples
+    from occsim.occlude import occlude
+
+    scenes, out = Path(scenes), Path(out)
+    if not 0.0 < val_share < 1.0:
+        raise OccsimError(f"--val-share must lie strictly between 0 and 1 (got {val_share})")
+    options = {
+        "scenes": str(scenes.resolve()),
+        "config": config,
+        "steps": steps,
+        "seed": seed,
+        "val_share": val_share,
+        "train": train_options,
+    }
+    _claim(out, options, overwrite)
+    summary_seconds: dict[str, float] = {}
+
+    started = time.perf_counter()
+    sets = sample_sets(seed, val_share)
+    for name, occlude_config in sets.items():
+        path = out / "samples" / name
+        if (path / MANIFEST).exists() and Manifest.read(path).config == occlude_config.as_dict():
+            continue  # finished by an earlier run of the same table
+        _say(progress, f"samples {name}: {_describe(occlude_config)}")
+        occlude(scenes, path, occlude_config, workers=workers, resume=True, progress=progress)
+    summary_seconds["samples"] = time.perf_counter() - started
+
+    results: dict[str, dict[str, dict]] = {}
+    for row in ROWS:
+        started = time.perf_counter()
+        run = out / "runs" / row.run
+        if not (run / FINISHED).exists():
+            _say(progress, f"train {row.run}: {row.name}, on {row.train_set}")
+            train_on_samples(
+                out / "samples" / row.train_set,
+                run,
+                config=config,
+                variant=row.variant,
+                steps=steps,
+                resume=True,
+                progress=progress,
+                seed=seed,
+                **train_options,
+            )
+            (run / FINISHED).write_text("")
+        summary_seconds[f"train {row.run}"] = time.perf_counter() - started
+        started = time.perf_counter()
+        scored = run / "eval.json"
+        if not scored.exists():
+            _say(progress, f"eval {row.run} on the validation sets")
+            names = [FULL, *(sweep_set(p) for p in SWEEP)]
+            found = evaluate(run, [out / "samples" / n for n in names], progress=progress)
+            tmp = scored.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps(dict(zip(names, found.values())), indent=2) + "\n")
+            tmp.replace(scored)
+        results[row.run] = json.loads(scored.read_text())
+        summary_seconds[f"eval {row.run}"] = time.perf_counter() - started
+
+    paths = {"table": out / "table.md", "metrics": out / "metrics.json", "plot": out / "metrics.png"}
+    paths["metrics"].write_text(json.dumps(results, indent=2) + "\n")
+    paths["table"].write_text(table_markdown(results, config, steps))
+    plot_table(results, paths["plot"])
+    return TableSummary(out, paths["table"], paths["metrics"], paths["plot"], results, summary_seconds)
+
+
+def _claim(out: Path, options: dict, overwrite: bool) -> None:
+    """Make ``out`` a table folder for ``options``; an earlier table's finished stages stay if they match."""
+    record = out / TABLE_FILE
+    if out.exists() and any(out.iterdir()):
+        if not record.exists():
+            raise OccsimError(
+                f"{out} holds files that are not an occsim table; write the table to an empty or new folder"
+            )
+        if json.loads(record.read_text()) != options:
+            if not overwrite:
+                raise OccsimError(
+                    f"{out} holds a table built with other scenes or options; rerun with the same ones to resume "
+                    "it, or pass --overwrite to start again"
+                )
+            shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    record.write_text(json.dumps(options, indent=2) + "\n")
+
+
+def _describe(config: OccludeConfig) -> str:
+    lo, hi = config.split
+    return f"p = {config.prob:g}, interest {config.interest}, scenarios {lo:g}..{hi:g} of the hash range"
+
+
+def _say(progress: bool, line: str) -> None:
+    if progress:
+        print(line, flush=True)
+
+
+def _num(x, scale: float = 1.0) -> str:
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{scale * x:.2f}"
+
+
+def _pair(a, b, scale: float = 1.0) -> str:
+    return f"{_num(a, scale)} / {_num(b, scale)}"
+
+
+def _paper_rows(group: str) -> list[str]:
+    return [
+        f"| *paper: {name}* | " + " | ".join(f"*{a:.2f} / {b:.2f}*" for a, b in cells) + " |"
+        for name, cells in PAPER[group].items()
+    ]
+
+
+def table_markdown(results: dict[str, dict[str, dict]], config: str = "default", steps: int | None = None) -> str:
+    """Table I from :func:`build_table`'s results (run -> validation set -> metrics), with the paper's numbers."""
+    names = {row.run: row.name for row in ROWS}
+    levels = [sweep_set(p) for p in SWEEP]
+    header = "| | Full (0 %) | 25 % | 50 % | 75 % | Limited (100 %) |"
+    rule = "| --- | --- | --- | --- | --- | --- |"
+
+    def row(run: str, cell, observed_full: bool = False) -> str:
+        sets = [FULL if observed_full and i == 0 else s for i, s in enumerate(levels)]
+        return f"| {names[run]} | " + " | ".join(cell(results[run][s]) for s in sets) + " |"
+
+    occupancy = lambda r: _pair(r["acc_occ"], r["acc_free"], 100)  # noqa: E731
+    occluded = lambda r: _pair(r["occluded"]["min_ade"], r["occluded"]["min_fde"])  # noqa: E731
+    observed = lambda r: _pair(r["observed"]["min_ade"], r["observed"]["min_fde"])  # noqa: E731
+    model = f"the {config} model" + (f", {steps} steps" if steps else "")
+    lines = [
+        f"Table I as occsim builds it: {model}, scored on held-out scenarios. Rows in *italics* are the paper's "
+        "(WOMD, its 11.3M model trained to convergence), for reference only: they are not measured here.",
+        "",
+        "**Occlusion classification accuracy (ACC_OCC / ACC_FREE, %)**",
+        "",
+        header,
+        rule,
+        row("prior", occupancy),
+        row("scene-informer", occupancy),
+        *_paper_rows("occupancy"),
+        "",
+        '**Occluded agents\' trajectory prediction (minADE / minFDE, m)**; "Full" is full obs with one occlusion '
+        "(occ. inf.). Traj. pred. is asked at each hidden agent's true position.",
+        "",
+        header,
+        rule,
+        row("vanilla-full", occluded),
+        row("occ-only", occluded),
+        row("scene-informer", occluded),
+        *_paper_rows("occluded"),
+        "",
+        '**Observed agents\' trajectory prediction (minADE / minFDE, m)**; "Full" is plain full observability.',
+        "",
+        header,
+        rule,
+        row("vanilla-full", observed, observed_full=True),
+        row("vanilla-limited", observed, observed_full=True),
+        row("scene-informer", observed, observed_full=True),
+        *_paper_rows("observed"),
+        "",
+        "**Beyond the paper: MCC of occupancy / duplicate detections per hidden agent**",
+        "",
+        header,
+        rule,
+        *(row(run, lambda r: _pair(r["mcc"], r["duplicates"])) for run in ("prior", "occ-only", "scene-informer")),
+        "",
+        "**Beyond the paper: Scene Informer's occluded agents by type (ACC_OCC %, minADE / minFDE m, agents)**",
+        "",
+        header,
+        rule,
+    ]
+    for kind in ("vehicle", "pedestrian", "cyclist"):
+        by_type = lambda r, kind=kind: (  # noqa: E731
+            f"{_num(r['occluded_by_type'][kind]['acc_occ'], 100)}, "
+            + _pair(r["occluded_by_type"][kind]["min_ade"], r["occluded_by_type"][kind]["min_fde"])
+            + f", {r['occluded_by_type'][kind]['agents']}"
+        )
+        lines.append(f"| {kind} | " + " | ".join(by_type(results["scene-informer"][s]) for s in levels) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_table(results: dict[str, dict[str, dict]], out: str | Path) -> Path:
+    """Each of Table I's metrics against observability, one line per row."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    levels = [sweep_set(p) for p in SWEEP]
+    panels = [
+        ("ACC_OCC + ACC_FREE", ("prior", "occ-only", "scene-informer"), lambda r: _sum(r["acc_occ"], r["acc_free"])),
+        ("occluded minADE (m)", ("vanilla-full", "occ-only", "scene-informer"), lambda r: r["occluded"]["min_ade"]),
+        (
+            "observed minADE (m)",
+            ("vanilla-full", "vanilla-limited", "scene-informer"),
+            lambda r: r["observed"]["min_ade"],
+        ),
+    ]
+    names = {row.run: row.name for row in ROWS}
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    for ax, (title, runs, get) in zip(axes, panels):
+        for run in runs:
+            values = [get(results[run][s]) for s in levels]
+            ax.plot(SWEEP, [math.nan if v is None else v for v in values], marker="o", label=names[run])
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("probability of an occlusion")
+        ax.set_xticks(SWEEP)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def _sum(a, b):
+    return None if a is None or b is None else a + b
