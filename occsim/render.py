@@ -417,17 +417,18 @@ def render(
 
 
 PANELS = (
-    ("full", dict(prob=0.0)),
-    ("partial 50%", dict(prob=0.5)),
-    ("limited", dict(prob=1.0)),
+    ("full", dict(prob=0.0, interest="none")),
+    ("partial 50%", dict(prob=0.5, interest="union")),
+    ("limited", dict(prob=1.0, interest="union")),
     ("full, one occlusion (occ. inf.)", dict(prob=0.0, interest="single")),
 )
-"""The paper's dataset figure: one scene four ways."""
+"""The paper's dataset figure: one scene four ways (the occlusions of the partial and limited panels whole)."""
 
 
 def observability_panels(scene: Scene, seed: int = 0, range_m: float = GEOMETRY.range_m) -> list:
     """The four samples of :data:`PANELS` for a scene's SDC at its current step."""
-    from occsim.observability import OccludeConfig, make_sample
+    from occsim.observability import make_sample
+    from occsim.protocol import OccludeConfig
 
     panels = []
     for title, options in PANELS:
