@@ -66,6 +66,10 @@ _OCCLUDE = OccludeConfig()
 """The defaults of ``occsim occlude``'s options: the library's, the paper's protocol."""
 _TRAIN = TrainConfig()
 """The defaults of ``occsim train``'s options: the library's, the paper's recipe."""
+BatchSize = Annotated[int, typer.Option(min=1, help="Samples per micro-batch.")]
+GradAccumulation = Annotated[int, typer.Option(min=1, help="Micro-batches per optimizer step.")]
+LearningRate = Annotated[float, typer.Option(help="Peak learning rate of AdamW.")]
+WarmupSteps = Annotated[int, typer.Option(min=0, help="Steps of linear warm-up from 0 to --lr.")]
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -221,14 +225,10 @@ def train(
     epochs: Annotated[
         int | None, typer.Option(min=1, help="Passes over the samples (default: 1 without --steps).")
     ] = None,
-    batch_size: Annotated[int, typer.Option(min=1, help="Samples per micro-batch.")] = _TRAIN.batch_size,
-    grad_accumulation: Annotated[
-        int, typer.Option(min=1, help="Micro-batches per optimizer step.")
-    ] = _TRAIN.grad_accumulation,
-    lr: Annotated[float, typer.Option(help="Peak learning rate of AdamW.")] = _TRAIN.lr,
-    warmup_steps: Annotated[
-        int, typer.Option(min=0, help="Steps of linear warm-up from 0 to --lr.")
-    ] = _TRAIN.warmup_steps,
+    batch_size: BatchSize = _TRAIN.batch_size,
+    grad_accumulation: GradAccumulation = _TRAIN.grad_accumulation,
+    lr: LearningRate = _TRAIN.lr,
+    warmup_steps: WarmupSteps = _TRAIN.warmup_steps,
     clip_norm: Annotated[float, typer.Option(help="Global gradient-norm clip (0: none).")] = _TRAIN.clip_norm or 0.0,
     occupancy_pos_weight: Annotated[
         str,
@@ -339,14 +339,10 @@ def table(
         int, typer.Option(help="Seed of every draw and of training: the same seed gives the same table.")
     ] = 0,
     val_share: Annotated[float, typer.Option(help="Share of the scenarios held out to score on.")] = 0.2,
-    batch_size: Annotated[int, typer.Option(min=1, help="Samples per micro-batch.")] = _TRAIN.batch_size,
-    grad_accumulation: Annotated[
-        int, typer.Option(min=1, help="Micro-batches per optimizer step.")
-    ] = _TRAIN.grad_accumulation,
-    lr: Annotated[float, typer.Option(help="Peak learning rate of AdamW.")] = _TRAIN.lr,
-    warmup_steps: Annotated[
-        int, typer.Option(min=0, help="Steps of linear warm-up from 0 to --lr.")
-    ] = _TRAIN.warmup_steps,
+    batch_size: BatchSize = _TRAIN.batch_size,
+    grad_accumulation: GradAccumulation = _TRAIN.grad_accumulation,
+    lr: LearningRate = _TRAIN.lr,
+    warmup_steps: WarmupSteps = _TRAIN.warmup_steps,
     workers: Workers = None,
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace a table built in OUT with other scenes or options.")

@@ -76,8 +76,8 @@ def framed(records: list[bytes]) -> bytes:
     return b"".join(frame(r) for r in records)
 
 
-def box_scene(boxes, valid=None, types=None, scenario_id: str = "boxes", predict=()):
-    """A Scene in memory with no map, from every track's boxes at every step; track 0 is the SDC.
+def box_scene(boxes, valid=None, types=None, scenario_id: str = "boxes", predict=(), sdc: int = 0):
+    """A Scene in memory with no map, from every track's boxes at every step; track ``sdc`` is the SDC.
 
     ``boxes`` is ``(A, 91, 5)`` ``[x, y, heading, length, width]`` (world frame, m, rad), or
     ``(A, 5)`` for tracks that stand still; ``valid`` ``(A, 91)`` (all by default); ``types``
@@ -112,7 +112,7 @@ def box_scene(boxes, valid=None, types=None, scenario_id: str = "boxes", predict
         scenario_id=scenario_id,
         timestamps=np.arange(91) * 0.1,
         current_time_index=10,
-        sdc_index=0,
+        sdc_index=sdc,
         predict_index=np.asarray(predict, np.int32),
         predict_difficulty=np.ones(len(predict), np.int8),
         objects_of_interest=zi,

@@ -17,8 +17,8 @@ from occsim.convert import convert
 from occsim.errors import OccsimError
 from occsim.observability import OccludeConfig, make_sample
 from occsim.render import COLORS, MODE_CMAP, Prediction, draw_predictions, draw_sample, render, render_dataset
-from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Ragged, Scene, Signals, Tracks
-from tests.factories import write_scenarios
+from occsim.scene import Scene
+from tests.factories import box_scene, write_scenarios
 from tests.test_occlude import queue_scenario
 
 OCCSIM = [sys.executable, "-m", "occsim.cli"]
@@ -117,33 +117,7 @@ def test_shadows_are_shaded(limited_sample, tmp_path):
 
 
 def empty_scene() -> Scene:
-    z = np.zeros((0, 91))
-    zi = np.zeros(0, np.int64)
-    ragged = Ragged(zi, np.zeros(1, np.int64))
-    return Scene(
-        scenario_id="empty",
-        timestamps=np.arange(91) * 0.1,
-        current_time_index=10,
-        sdc_index=-1,
-        predict_index=zi.astype(np.int32),
-        predict_difficulty=zi.astype(np.int8),
-        objects_of_interest=zi,
-        tracks=Tracks(zi, zi.astype(np.int8), z, z, z, *(z.astype(np.float32),) * 6, z.astype(bool)),
-        map=MapFeatures(
-            zi,
-            zi.astype(np.int8),
-            zi.astype(np.int8),
-            Ragged(np.zeros((0, 3)), np.zeros(1, np.int64)),
-            np.zeros(0),
-            np.zeros(0, bool),
-            ragged,
-            ragged,
-            ragged,
-            LaneLinks(*(zi,) * 6),
-            LaneNeighbors(*(zi,) * 7, Ragged(np.zeros((0, 4)), np.zeros(1, np.int64))),
-        ),
-        signals=Signals(Ragged(zi, np.zeros(1, np.int64)), zi.astype(np.int8), np.zeros((0, 3))),
-    )
+    return box_scene(np.zeros((0, 5)), scenario_id="empty", sdc=-1)
 
 
 def test_an_empty_scene_still_gives_a_valid_image(tmp_path):
