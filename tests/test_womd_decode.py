@@ -5,12 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 from occsim.types import MapKind
 from occsim.womd.scenario import decode_scenario
 from occsim.womd.wire import WireError
-from tests.womd_reference import STATE_FIELDS, from_scene, reference
+from tests.womd_reference import STATE_FIELDS, from_scene, reference, scenarios
 
 scenario_pb2 = pytest.importorskip("waymo_open_dataset.protos.scenario_pb2")
 map_pb2 = pytest.importorskip("waymo_open_dataset.protos.map_pb2")
@@ -126,6 +125,61 @@ def test_field_numbers_match_the_official_descriptors():
     assert (k.PREDICT_INDEX, k.PREDICT_DIFFICULTY) == (number(predict, "track_index"), number(predict, "difficulty"))
 
 
+def test_enum_ranges_match_the_official_enums():
+    from occsim.womd import kernel as k
+
+    def codes(message, name):
+        return sorted(v.number for v in message.DESCRIPTOR.fields_by_name[name].enum_type.values)
+
+    # each enum's codes run from 0 to its largest without gaps, so the kernel's range check is a membership check
+    for largest, message, name in (
+        (k.MAX_OBJECT_TYPE, scenario_pb2.Track, "object_type"),
+        (k.MAX_DIFFICULTY, scenario_pb2.RequiredPrediction, "difficulty"),
+        (k.MAX_LANE_TYPE, map_pb2.LaneCenter, "type"),
+        (k.MAX_ROAD_LINE_TYPE, map_pb2.RoadLine, "type"),
+        (k.MAX_ROAD_LINE_TYPE, map_pb2.BoundarySegment, "boundary_type"),
+        (k.MAX_ROAD_EDGE_TYPE, map_pb2.RoadEdge, "type"),
+        (k.MAX_SIGNAL_STATE, map_pb2.TrafficSignalLaneState, "state"),
+    ):
+        assert codes(message, name) == list(range(largest + 1)), f"{message.DESCRIPTOR.name}.{name}"
+
+
+def test_the_unread_messages_are_checked_as_their_descriptors_say():
+    from google.protobuf.descriptor import FieldDescriptor
+
+    from occsim.womd import kernel as k
+
+    fields = scenario_pb2.Scenario.DESCRIPTOR.fields_by_name
+    assert fields["compressed_frame_laser_data"].number == k.SCENARIO_LIDAR
+    assert fields["frame_camera_tokens"].number == k.SCENARIO_CAMERA_TOKENS
+    fixed64 = (FieldDescriptor.TYPE_DOUBLE, FieldDescriptor.TYPE_FIXED64, FieldDescriptor.TYPE_SFIXED64)
+    varints = (
+        FieldDescriptor.TYPE_INT32,
+        FieldDescriptor.TYPE_INT64,
+        FieldDescriptor.TYPE_UINT32,
+        FieldDescriptor.TYPE_UINT64,
+        FieldDescriptor.TYPE_SINT32,
+        FieldDescriptor.TYPE_SINT64,
+        FieldDescriptor.TYPE_BOOL,
+        FieldDescriptor.TYPE_ENUM,
+    )
+    found, todo = {}, [fields["compressed_frame_laser_data"].message_type, fields["frame_camera_tokens"].message_type]
+    while todo:
+        message = todo.pop()
+        checks = found.setdefault(message.name, {})
+        for f in message.fields:
+            if f.message_type is not None:
+                checks[f.number] = f.message_type.name
+                todo.append(f.message_type)
+            elif f.is_repeated and f.type in fixed64:
+                checks[f.number] = k.PACKED_FIXED64
+            elif f.is_repeated and f.type in varints:
+                checks[f.number] = k.PACKED_VARINTS
+            else:  # a repeated float or fixed32 would need its own check
+                assert not f.is_repeated or f.type in (FieldDescriptor.TYPE_STRING, FieldDescriptor.TYPE_BYTES)
+    assert found == k.UNREAD
+
+
 def test_real_scene_decodes_to_exactly_what_the_official_protos_give(real_record):
     proto = scenario_pb2.Scenario.FromString(real_record)
     scene = decode_scenario(real_record)
@@ -134,98 +188,6 @@ def test_real_scene_decodes_to_exactly_what_the_official_protos_give(real_record
     assert scene.scenario_id == "637f20cafde22ff8"
     assert scene.tracks.x.shape == (83, 91)
     assert len(scene.map) == 301
-
-
-points = st.lists(st.tuples(*[st.floats(-1e4, 1e4, allow_nan=False)] * 3), max_size=6)
-ints = st.integers(-(2**31), 2**31 - 1)
-
-
-@st.composite
-def scenarios(draw):
-    """Small random Scenarios, with fields left out at random so that odd layouts appear."""
-    s = scenario_pb2.Scenario()
-    s.scenario_id = draw(st.text("0123456789abcdef", min_size=1, max_size=16))
-    steps = draw(st.integers(1, 5))
-    s.timestamps_seconds.extend([0.1 * i for i in range(steps)])
-    s.current_time_index = draw(st.integers(0, steps - 1))
-    for _ in range(draw(st.integers(0, 4))):
-        t = s.tracks.add()
-        t.id = draw(st.integers(0, 10**6))
-        t.object_type = draw(st.integers(0, 4))
-        for _ in range(steps):
-            state = t.states.add()
-            for name in STATE_FIELDS[:-1]:
-                if draw(st.booleans()):
-                    setattr(state, name, draw(st.floats(-1e3, 1e3, width=32, allow_nan=False)))
-            if draw(st.booleans()):
-                state.valid = draw(st.booleans())
-    s.sdc_track_index = draw(st.integers(-1, max(len(s.tracks) - 1, 0)))
-    for i in range(draw(st.integers(0, len(s.tracks)))):
-        p = s.tracks_to_predict.add()
-        p.track_index = i
-        p.difficulty = draw(st.integers(0, 2))
-    s.objects_of_interest.extend(draw(st.lists(ints, max_size=3)))
-    for _ in range(draw(st.integers(0, 5))):
-        f = s.map_features.add()
-        f.id = draw(st.integers(-5, 10**12))
-        kind = draw(
-            st.sampled_from(
-                ["lane", "road_line", "road_edge", "stop_sign", "crosswalk", "speed_bump", "driveway", None]
-            )
-        )
-        if kind == "lane":
-            lane = f.lane
-            lane.speed_limit_mph = draw(st.floats(0, 80))
-            lane.type = draw(st.integers(0, 3))
-            lane.interpolating = draw(st.booleans())
-            for x, y, z in draw(points):
-                lane.polyline.add(x=x, y=y, z=z)
-            lane.entry_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
-            lane.exit_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
-            for group in (lane.left_boundaries, lane.right_boundaries):
-                for _ in range(draw(st.integers(0, 2))):
-                    group.add(
-                        lane_start_index=draw(ints),
-                        lane_end_index=draw(st.integers(0, 300)),
-                        boundary_feature_id=draw(st.integers(0, 10**9)),
-                        boundary_type=draw(st.integers(0, 8)),
-                    )
-            for group in (lane.left_neighbors, lane.right_neighbors):
-                for _ in range(draw(st.integers(0, 2))):
-                    n = group.add(
-                        feature_id=draw(st.integers(0, 10**9)),
-                        self_start_index=draw(ints),
-                        self_end_index=draw(st.integers(0, 500)),
-                        neighbor_start_index=0,
-                        neighbor_end_index=draw(st.integers(0, 500)),
-                    )
-                    for _ in range(draw(st.integers(0, 2))):
-                        n.boundaries.add(
-                            lane_start_index=1,
-                            lane_end_index=draw(st.integers(0, 300)),
-                            boundary_feature_id=draw(st.integers(0, 10**9)),
-                            boundary_type=2,
-                        )
-        elif kind in ("road_line", "road_edge"):
-            msg = getattr(f, kind)
-            msg.type = draw(st.integers(0, 2))
-            for x, y, z in draw(points):
-                msg.polyline.add(x=x, y=y, z=z)
-        elif kind == "stop_sign":
-            f.stop_sign.lane.extend(draw(st.lists(st.integers(0, 10**6), max_size=3)))
-            if draw(st.booleans()):
-                f.stop_sign.position.x = draw(st.floats(-1e4, 1e4))
-        elif kind is not None:
-            msg = getattr(f, kind)
-            for x, y, z in draw(points):
-                msg.polygon.add(x=x, y=y, z=z)
-    for _ in range(draw(st.integers(0, steps))):
-        d = s.dynamic_map_states.add()
-        for _ in range(draw(st.integers(0, 3))):
-            ls = d.lane_states.add(lane=draw(st.integers(0, 10**6)), state=draw(st.integers(0, 8)))
-            if draw(st.booleans()):
-                ls.stop_point.x, ls.stop_point.y = draw(st.floats(-1e4, 1e4)), 1.5
-    return s
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])

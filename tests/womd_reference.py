@@ -1,16 +1,19 @@
 """A slow, obvious reading of Scenario protos through the official classes, for tests.
 
 It walks every message with the official ``scenario_pb2`` API, one value at a
-time, and is what occsim's batched wire decoder is checked against.
+time, and is what occsim's batched wire decoder is checked against; and it
+makes random small Scenarios, with the official protos, to check it on.
 """
 
 from __future__ import annotations
 
-from dataclasses import fields, is_dataclass
+import math
 
 import numpy as np
+from hypothesis import strategies as st
 
 from occsim.types import MapKind
+from tests.factories import protos
 
 STATE_FIELDS = (
     "center_x", "center_y", "center_z", "length", "width", "height", "heading", "velocity_x", "velocity_y", "valid",
@@ -128,8 +131,11 @@ def from_scene(scene) -> dict:
         out[name] = getattr(t, names.get(name, name)).tolist()
     feats = []
     for i in range(len(m)):
-        sel_b = m.boundaries.feature == i
+        # the protos hold a lane's left and right links in two lists; the scene holds them in record order
+        sel_b = np.flatnonzero(m.boundaries.feature == i)
+        sel_b = sel_b[np.argsort(m.boundaries.side[sel_b], kind="stable")]
         sel_n = np.flatnonzero(m.neighbors.feature == i)
+        sel_n = sel_n[np.argsort(m.neighbors.side[sel_n], kind="stable")]
         feats.append(
             {
                 "id": int(m.id[i]),
@@ -167,8 +173,8 @@ def from_scene(scene) -> dict:
     out["features"] = feats
     out["signals"] = [
         [
-            (int(lane), int(st), *map(float, p))
-            for lane, st, p in zip(
+            (int(lane), int(state), *map(float, p))
+            for lane, state, p in zip(
                 g.lane[s].tolist(),
                 g.state[g.lane.offsets[s] : g.lane.offsets[s + 1]].tolist(),
                 g.stop_point[g.lane.offsets[s] : g.lane.offsets[s + 1]],
@@ -179,10 +185,116 @@ def from_scene(scene) -> dict:
     return out
 
 
-def scenes_equal(a, b) -> bool:
-    """Field-by-field equality of two occsim dataclasses of arrays."""
-    if is_dataclass(a):
-        return type(a) is type(b) and all(scenes_equal(getattr(a, f.name), getattr(b, f.name)) for f in fields(a))
-    if isinstance(a, np.ndarray):
-        return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
-    return a == b
+def first_difference(got, want, path: str = "scene") -> str | None:
+    """Where two of these dictionaries first differ (``None`` when they agree); a NaN equals a NaN."""
+    if isinstance(got, dict) and isinstance(want, dict):
+        if got.keys() != want.keys():
+            return f"{path}: keys {sorted(got)} != {sorted(want)}"
+        for key in got:
+            found = first_difference(got[key], want[key], f"{path}.{key}")
+            if found:
+                return found
+        return None
+    if isinstance(got, (list, tuple)) and isinstance(want, (list, tuple)):
+        if len(got) != len(want):
+            return f"{path}: {len(got)} items != {len(want)}"
+        for i, (g, w) in enumerate(zip(got, want)):
+            found = first_difference(g, w, f"{path}[{i}]")
+            if found:
+                return found
+        return None
+    if isinstance(got, float) and isinstance(want, float) and math.isnan(got) and math.isnan(want):
+        return None
+    return None if got == want else f"{path}: {got!r} != {want!r}"
+
+
+points = st.lists(st.tuples(*[st.floats(-1e4, 1e4, allow_nan=False)] * 3), max_size=6)
+ints = st.integers(-(2**31), 2**31 - 1)
+
+
+@st.composite
+def scenarios(draw):
+    """Small random Scenarios, with fields left out at random so that odd layouts appear."""
+    s = protos().Scenario()
+    s.scenario_id = draw(st.text("0123456789abcdef", min_size=1, max_size=16))
+    steps = draw(st.integers(1, 5))
+    s.timestamps_seconds.extend([0.1 * i for i in range(steps)])
+    s.current_time_index = draw(st.integers(0, steps - 1))
+    for _ in range(draw(st.integers(0, 4))):
+        t = s.tracks.add()
+        t.id = draw(st.integers(0, 10**6))
+        t.object_type = draw(st.integers(0, 4))
+        for _ in range(steps):
+            state = t.states.add()
+            for name in STATE_FIELDS[:-1]:
+                if draw(st.booleans()):
+                    setattr(state, name, draw(st.floats(-1e3, 1e3, width=32, allow_nan=False)))
+            if draw(st.booleans()):
+                state.valid = draw(st.booleans())
+    s.sdc_track_index = draw(st.integers(-1, max(len(s.tracks) - 1, 0)))
+    for i in range(draw(st.integers(0, len(s.tracks)))):
+        p = s.tracks_to_predict.add()
+        p.track_index = i
+        p.difficulty = draw(st.integers(0, 2))
+    s.objects_of_interest.extend(draw(st.lists(ints, max_size=3)))
+    for _ in range(draw(st.integers(0, 5))):
+        f = s.map_features.add()
+        f.id = draw(st.integers(-5, 10**12))
+        kind = draw(
+            st.sampled_from(
+                ["lane", "road_line", "road_edge", "stop_sign", "crosswalk", "speed_bump", "driveway", None]
+            )
+        )
+        if kind == "lane":
+            lane = f.lane
+            lane.speed_limit_mph = draw(st.floats(0, 80))
+            lane.type = draw(st.integers(0, 3))
+            lane.interpolating = draw(st.booleans())
+            for x, y, z in draw(points):
+                lane.polyline.add(x=x, y=y, z=z)
+            lane.entry_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
+            lane.exit_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
+            for group in (lane.left_boundaries, lane.right_boundaries):
+                for _ in range(draw(st.integers(0, 2))):
+                    group.add(
+                        lane_start_index=draw(ints),
+                        lane_end_index=draw(st.integers(0, 300)),
+                        boundary_feature_id=draw(st.integers(0, 10**9)),
+                        boundary_type=draw(st.integers(0, 8)),
+                    )
+            for group in (lane.left_neighbors, lane.right_neighbors):
+                for _ in range(draw(st.integers(0, 2))):
+                    n = group.add(
+                        feature_id=draw(st.integers(0, 10**9)),
+                        self_start_index=draw(ints),
+                        self_end_index=draw(st.integers(0, 500)),
+                        neighbor_start_index=0,
+                        neighbor_end_index=draw(st.integers(0, 500)),
+                    )
+                    for _ in range(draw(st.integers(0, 2))):
+                        n.boundaries.add(
+                            lane_start_index=1,
+                            lane_end_index=draw(st.integers(0, 300)),
+                            boundary_feature_id=draw(st.integers(0, 10**9)),
+                            boundary_type=2,
+                        )
+        elif kind in ("road_line", "road_edge"):
+            msg = getattr(f, kind)
+            msg.type = draw(st.integers(0, 2))
+            for x, y, z in draw(points):
+                msg.polyline.add(x=x, y=y, z=z)
+        elif kind == "stop_sign":
+            f.stop_sign.lane.extend(draw(st.lists(st.integers(0, 10**6), max_size=3)))
+            if draw(st.booleans()):
+                f.stop_sign.position.x = draw(st.floats(-1e4, 1e4))
+        elif kind is not None:
+            msg = getattr(f, kind)
+            for x, y, z in draw(points):
+                msg.polygon.add(x=x, y=y, z=z)
+    for _ in range(draw(st.integers(0, steps))):
+        d = s.dynamic_map_states.add()
+        for _ in range(draw(st.integers(0, 3))):
+            ls = d.lane_states.add(lane=draw(st.integers(0, 10**6)), state=draw(st.integers(0, 8)))
+            if draw(st.booleans()):
+                ls.stop_point.x, ls.stop_point.y = draw(st.floats(-1e4, 1e4)), 1.5
+    return s

@@ -9,9 +9,18 @@ walk again with room for it (``occsim.womd.scenario`` sizes the arrays by the
 largest scenario seen so far, so that is rare). ``occsim.womd.scenario`` turns
 the arrays into a :class:`~occsim.scene.Scene`.
 
+It reads the wire format as protobuf's own parser does: the bytes it refuses
+are refused here (with the position of the field at fault), a singular
+message that comes twice is merged, a later member of a oneof replaces an
+earlier one, and int32 fields keep the low 32 bits of their varint. It is
+stricter in three ways, none of which WOMD's writers produce: a known field of
+the wrong wire type, a group, and an enum code its proto does not define are
+refused rather than kept aside as unknown fields.
+
 Field numbers are those of ``scenario.proto`` and ``map.proto``;
 ``tests/test_womd_decode.py`` checks them against the official descriptors and
-every decoded value against the official protos.
+every decoded value against the official protos, and ``tests/test_womd_fuzz.py``
+checks the walk against the official parser on damaged and crafted records.
 """
 
 from __future__ import annotations
@@ -19,30 +28,61 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from occsim.types import Difficulty, LaneType, ObjectType, RoadEdgeType, RoadLineType, SignalState
 from occsim.womd.wire import FIXED32, FIXED64, LEN, VARINT
 
-# what the counts array holds
-N_TRACK, N_STATE, N_FEATURE, N_POINT, N_DYNAMIC, N_LANE_STATE = 0, 1, 2, 3, 4, 5
-N_BOUNDARY, N_NEIGHBOR, N_NEIGHBOR_BOUNDARY, N_ENTRY, N_EXIT, N_STOP_LANE = 6, 7, 8, 9, 10, 11
+# what the counts array holds; a map feature's own records (N_POINT .. N_STOP_LANE) are contiguous,
+# so that a oneof member that a later one replaces can be taken back in one loop
+N_TRACK, N_STATE, N_FEATURE, N_DYNAMIC, N_LANE_STATE = 0, 1, 2, 3, 4
+N_POINT, N_BOUNDARY, N_NEIGHBOR, N_NEIGHBOR_BOUNDARY, N_ENTRY, N_EXIT, N_STOP_LANE = 5, 6, 7, 8, 9, 10, 11
 N_PREDICT, N_INTEREST, N_TIMESTAMP = 12, 13, 14
 COUNTS = 15
+FEATURE_RECORDS = N_STOP_LANE + 1 - N_POINT
 
-# what the scalars array holds
-S_ID_START, S_ID_END, S_CURRENT, S_SDC, S_ERROR, S_ERROR_AT = 0, 1, 2, 3, 4, 5
-SCALARS = 6
+# what the scalars array holds. S_PEAK .. S_PEAK + FEATURE_RECORDS - 1: the most of each map feature record
+# there were before a oneof member was taken back. A walk needs room for that many: a record past the room
+# is counted but not read, so one that is taken back after would go unchecked.
+S_ID_START, S_ID_END, S_CURRENT, S_SDC, S_ERROR, S_ERROR_AT, S_PEAK = 0, 1, 2, 3, 4, 5, 6
+SCALARS = S_PEAK + FEATURE_RECORDS
 
-# why a walk stopped
-E_NONE, E_TRUNCATED, E_WIRE_TYPE, E_VARINT, E_GROUP = 0, 1, 2, 3, 4
+# why a walk stopped; S_ERROR_AT is where the field at fault starts
+E_NONE, E_TRUNCATED, E_WIRE_TYPE, E_VARINT, E_GROUP, E_END_GROUP = 0, 1, 2, 3, 4, 5
+E_UNDEFINED_WIRE, E_FIELD_NUMBER, E_LONG_KEY, E_LONG_LENGTH, E_PACKED = 6, 7, 8, 9, 10
+E_OBJECT_TYPE, E_DIFFICULTY, E_LANE_TYPE, E_ROAD_LINE_TYPE, E_ROAD_EDGE_TYPE, E_SIGNAL_STATE = 11, 12, 13, 14, 15, 16
 ERRORS = {
     E_TRUNCATED: "a field runs past the end of its message",
     E_WIRE_TYPE: "a field has a wire type its proto does not allow",
     E_VARINT: "a varint is longer than 10 bytes",
     E_GROUP: "the record uses protobuf groups, which WOMD's protos do not",
+    E_END_GROUP: "a group ends that never started",
+    E_UNDEFINED_WIRE: "a field has wire type 6 or 7, which protobuf does not define",
+    E_FIELD_NUMBER: "a field number is 0 or above 2^29 - 1, outside what protobuf allows",
+    E_LONG_KEY: "a field key is longer than 5 bytes",
+    E_LONG_LENGTH: "a length is longer than 5 bytes",
+    E_PACKED: "a packed field's length is not a whole number of its elements",
+    E_OBJECT_TYPE: "an unknown object type code (not a Track.ObjectType)",
+    E_DIFFICULTY: "an unknown difficulty code (not a RequiredPrediction.DifficultyLevel)",
+    E_LANE_TYPE: "an unknown lane type code (not a LaneCenter.LaneType)",
+    E_ROAD_LINE_TYPE: "an unknown road line type code (not a RoadLine.RoadLineType)",
+    E_ROAD_EDGE_TYPE: "an unknown road edge type code (not a RoadEdge.RoadEdgeType)",
+    E_SIGNAL_STATE: "an unknown signal state code (not a TrafficSignalLaneState.State)",
 }
+_MAX_KEY = 0xFFFFFFFF
+"""The largest key protobuf reads: field number 2^29 - 1, wire type 7. A key and a length take at most 5 bytes."""
+
+I64, I32 = -2, -1
+"""How an integer field is read: whole (int64), or cut to its low 32 bits (int32). A spec n >= 0 is a closed
+enum with codes 0..n, also cut to 32 bits first, as protobuf does."""
+MAX_OBJECT_TYPE, MAX_DIFFICULTY, MAX_LANE_TYPE, MAX_ROAD_LINE_TYPE, MAX_ROAD_EDGE_TYPE, MAX_SIGNAL_STATE = (
+    int(max(e)) for e in (ObjectType, Difficulty, LaneType, RoadLineType, RoadEdgeType, SignalState)
+)
+"""The enums' largest codes; WOMD's codes run from 0 up without gaps (tests/test_womd_decode.py checks)."""
 
 # Field numbers, named once; tests/test_womd_decode.py checks each against the official descriptors.
 SCENARIO_TIMESTAMPS, SCENARIO_TRACKS, SCENARIO_INTEREST, SCENARIO_ID, SCENARIO_SDC = 1, 2, 4, 5, 6
 SCENARIO_DYNAMIC, SCENARIO_MAP, SCENARIO_CURRENT, SCENARIO_PREDICT = 7, 8, 10, 11
+SCENARIO_LIDAR, SCENARIO_CAMERA_TOKENS = 12, 13
+"""compressed_frame_laser_data and frame_camera_tokens: not read, but checked as protobuf parses them."""
 TRACK_ID, TRACK_TYPE, TRACK_STATES = 1, 2, 3
 STATE_CENTER_X, STATE_HEADING_LAST, STATE_LENGTH, STATE_VALID = 2, 10, 5, 11
 """ObjectState: center x, y, z are fields 2-4 (doubles); length .. velocity_y are 5-10 (floats)."""
@@ -65,6 +105,34 @@ LANE_STATE_LANE, LANE_STATE_STATE, LANE_STATE_STOP_POINT = 1, 2, 3
 PREDICT_INDEX, PREDICT_DIFFICULTY = 1, 2
 """RequiredPrediction. BoundarySegment's four fields are 1-4."""
 
+_BOUNDARY_INTS = np.array([I32, I32, I64, MAX_ROAD_LINE_TYPE])
+"""BoundarySegment's fields 1-4: lane start and end index, boundary feature id, boundary type."""
+_NEIGHBOR_INTS = np.array([I64, I32, I32, I32, I32])
+"""LaneNeighbor's fields 1-5: feature id, then self and neighbour start and end indices."""
+_PREDICT_INTS = np.array([I32, MAX_DIFFICULTY])
+"""RequiredPrediction's fields 1-2: track index, difficulty."""
+
+PACKED_VARINTS, PACKED_FIXED64 = -1, -8
+UNREAD = {
+    "CompressedFrameLaserData": {1: "CompressedLaser", 2: "LaserCalibration", 3: "Transform"},
+    "CompressedLaser": {2: "CompressedRangeImage", 3: "CompressedRangeImage"},
+    "CompressedRangeImage": {},
+    "LaserCalibration": {2: PACKED_FIXED64, 5: "Transform"},
+    "Transform": {1: PACKED_FIXED64},
+    "FrameCameraTokens": {1: "CameraTokens"},
+    "CameraTokens": {2: PACKED_VARINTS},
+}
+"""The messages below the Scenario fields occsim does not read: for each, the length-delimited fields protobuf
+parses (a message, or packed numbers); its other fields are opaque bytes or, with another wire type, kept
+aside. tests/test_womd_decode.py checks this against the official descriptors."""
+_UNREAD_ROWS = {name: row for row, name in enumerate(UNREAD, start=1)}
+_UNREAD = np.zeros((1 + len(UNREAD), 1 + max(n for fields in UNREAD.values() for n in fields)), np.int64)
+"""UNREAD as a table: [row, field number] -> the row (from 1) of a message to walk, or PACKED_*; 0 opaque."""
+for _name, _fields in UNREAD.items():
+    for _number, _check in _fields.items():
+        _UNREAD[_UNREAD_ROWS[_name], _number] = _UNREAD_ROWS[_check] if isinstance(_check, str) else _check
+_LIDAR_ROW, _CAMERA_TOKENS_ROW = _UNREAD_ROWS["CompressedFrameLaserData"], _UNREAD_ROWS["FrameCameraTokens"]
+
 FEATURE_KINDS = {
     FEATURE_LANE: 1,
     FEATURE_ROAD_LINE: 2,
@@ -84,23 +152,25 @@ _POINTS_OF = np.array([-1, LANE_POLYLINE, LINE_POLYLINE, LINE_POLYLINE, STOP_POS
 
 @njit(cache=True, inline="always")
 def _varint(data, pos, end):
-    """``(value, next position, ok)`` of the varint at ``pos`` (int64, two's complement).
+    """``(value, next position, error)`` of the varint at ``pos``: int64, two's complement, E_NONE when sound.
 
-    A varint of more than 10 bytes is not ok; it is checked on the way out, so
-    that the loop itself stays as simple as the common one-byte case wants.
+    Bits past the 64th are dropped, as protobuf drops them; an 11th byte is an error. The loop has
+    one exit inside it and is a ``while``: a ``range`` loop or a second exit, inlined at every field,
+    made the whole walk three to seven times slower on the real scene.
     """
     if pos < end and data[pos] < 0x80:  # the common case: keys, small lengths and values
-        return np.int64(data[pos]), pos + 1, True
+        return np.int64(data[pos]), pos + 1, E_NONE
+    start = pos
     result = 0
     shift = 0
-    while pos < end:
+    while pos < end and shift < 70:
         b = np.int64(data[pos])
         pos += 1
         result |= (b & 0x7F) << (shift & 63)
-        if b < 0x80:
-            return result, pos, shift < 64
         shift += 7
-    return 0, pos, False
+        if b < 0x80:
+            return result, pos, E_NONE
+    return 0, start, E_VARINT if shift == 70 else E_TRUNCATED
 
 
 @njit(cache=True, inline="always")
@@ -108,31 +178,50 @@ def _field(data, pos, end):
     """The field at ``pos``: ``(number, wire type, a, b, next position)``.
 
     For a varint ``a`` is its value; otherwise ``data[a:b]`` holds the value.
-    On malformed bytes the number is -1 and the wire type slot holds the reason.
+    On malformed bytes the number is -1, the wire type slot holds the reason,
+    and the position is where the field starts.
     """
-    key, pos, ok = _varint(data, pos, end)
-    if not ok:
-        return -1, E_TRUNCATED, 0, 0, pos
+    start = pos
+    key, pos, error = _varint(data, pos, end)
+    if error != E_NONE:
+        return -1, error, 0, 0, start
+    if key < 8 or key > _MAX_KEY:
+        return -1, E_FIELD_NUMBER, 0, 0, start
+    if pos - start > 5:
+        return -1, E_LONG_KEY, 0, 0, start
     number, wire = key >> 3, key & 7
     if wire == VARINT:
-        value, after, ok = _varint(data, pos, end)
-        if not ok:
-            return -1, E_VARINT, 0, 0, pos
+        value, after, error = _varint(data, pos, end)
+        if error != E_NONE:
+            return -1, error, 0, 0, start
         return number, wire, value, after, after
     if wire == LEN:
-        n, pos, ok = _varint(data, pos, end)
-        if not ok or n < 0 or pos + n > end:
-            return -1, E_TRUNCATED, 0, 0, pos
-        return number, wire, pos, pos + n, pos + n
+        n, after, error = _varint(data, pos, end)
+        if error != E_NONE:
+            return -1, error, 0, 0, start
+        if after - pos > 5:
+            return -1, E_LONG_LENGTH, 0, 0, start
+        if n > end - after:  # not after + n > end, which a length near 2^63 would overflow
+            return -1, E_TRUNCATED, 0, 0, start
+        return number, wire, after, after + n, after + n
     if wire == FIXED64:
         if pos + 8 > end:
-            return -1, E_TRUNCATED, 0, 0, pos
+            return -1, E_TRUNCATED, 0, 0, start
         return number, wire, pos, pos + 8, pos + 8
     if wire == FIXED32:
         if pos + 4 > end:
-            return -1, E_TRUNCATED, 0, 0, pos
+            return -1, E_TRUNCATED, 0, 0, start
         return number, wire, pos, pos + 4, pos + 4
-    return -1, E_GROUP if wire == 3 or wire == 4 else E_WIRE_TYPE, 0, 0, pos
+    return -1, E_GROUP if wire == 3 else E_END_GROUP if wire == 4 else E_UNDEFINED_WIRE, 0, 0, start
+
+
+@njit(cache=True, inline="always")
+def _integer(value, spec):
+    """``(value, ok)``: a varint read as an integer field of ``spec`` (I64, I32 or an enum's largest code)."""
+    if spec == I64:
+        return value, True
+    low = np.int64(np.int32(value))
+    return low, spec == I32 or 0 <= low <= spec
 
 
 @njit(cache=True, inline="always")
@@ -164,7 +253,7 @@ def _f32(data, a):
 
 @njit(cache=True, inline="always")
 def _wrong(sc, wire, want, pos):
-    """Record a wire-type error when ``wire`` is not ``want``; True if it was wrong."""
+    """Record a wire-type error at ``pos`` when ``wire`` is not ``want``; True if it was wrong."""
     if wire != want:
         _fail(sc, E_WIRE_TYPE, pos)
         return True
@@ -179,13 +268,16 @@ each with its double."""
 
 @njit(cache=True)
 def _point(data, a, b, sc, out, row):
-    """A MapPoint into ``out[row]`` (x, y, z), however its fields are laid out."""
-    out[row, 0] = 0.0
-    out[row, 1] = 0.0
-    out[row, 2] = 0.0
-    bad = False  # a wrong wire type, reported after the loop: the hot loop stays simple
+    """A MapPoint merged into ``out[row]`` (x, y, z), however its fields are laid out.
+
+    The fields it holds overwrite, the others keep their value: protobuf merges a
+    singular message that comes twice (a stop sign's position, a signal's stop
+    point), so the caller zeroes the row once.
+    """
+    ok = True  # a wrong wire type is recorded and the walk goes on: the hot loop stays free of exits
     pos = a
     while pos < b:
+        start = pos
         number, wire, c, d, pos = _field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos)
@@ -193,51 +285,90 @@ def _point(data, a, b, sc, out, row):
             if wire == FIXED64:
                 out[row, number - POINT_X] = _f64(data, c)
             else:
-                bad = True
-    return not bad or _fail(sc, E_WIRE_TYPE, a)
+                ok = _fail(sc, E_WIRE_TYPE, start)
+    return ok
 
 
 @njit(cache=True, inline="always")
-def _ints(data, a, b, sc, out, row, count):
-    """Varint fields 1..count of a small message into ``out[row]`` (BoundarySegment, LaneNeighbor)."""
-    for i in range(count):
+def _ints(data, a, b, sc, out, row, specs, unknown):
+    """Varint fields 1..len(specs) of a small message into ``out[row]``, each read as its spec says.
+
+    ``unknown`` is the error for a code its enum field (these messages have one at most) does not define.
+    """
+    for i in range(len(specs)):
         out[row, i] = 0
-    bad = False
+    ok = True
     pos = a
     while pos < b:
+        start = pos
         number, wire, c, d, pos = _field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos)
-        if 1 <= number <= count:
-            if wire == VARINT:
-                out[row, number - 1] = c
+        if 1 <= number <= len(specs):
+            value, known = _integer(c, specs[number - 1])
+            if wire != VARINT:
+                ok = _fail(sc, E_WIRE_TYPE, start)
+            elif not known:
+                ok = _fail(sc, unknown, start)
             else:
-                bad = True
-    return not bad or _fail(sc, E_WIRE_TYPE, a)
+                out[row, number - 1] = value
+    return ok
 
 
 @njit(cache=True, inline="always")
-def _repeated_ints(data, wire, c, d, pos, sc, fill, cnt, slot, values, owners, owner):
-    """One occurrence of a repeated int field, packed or not, appended to ``values``."""
+def _repeated_ints(data, wire, c, d, start, sc, fill, cnt, slot, values, owners, owner, spec):
+    """One occurrence (at ``start``) of a repeated int field, packed or not, appended to ``values``."""
     if wire == VARINT:
         if fill and cnt[slot] < len(values):
-            values[cnt[slot]] = c
+            values[cnt[slot]] = _integer(c, spec)[0]
             owners[cnt[slot]] = owner
         cnt[slot] += 1
         return True
     if wire != LEN:
-        _fail(sc, E_WIRE_TYPE, pos)
-        return False
+        return _fail(sc, E_WIRE_TYPE, start)
     p = c
     while p < d:
-        value, p, ok = _varint(data, p, d)
-        if not ok:
-            _fail(sc, E_TRUNCATED, p)
-            return False
+        value, p, error = _varint(data, p, d)
+        if error != E_NONE:
+            return _fail(sc, E_PACKED if error == E_TRUNCATED else error, start)
         if fill and cnt[slot] < len(values):
-            values[cnt[slot]] = value
+            values[cnt[slot]] = _integer(value, spec)[0]
             owners[cnt[slot]] = owner
         cnt[slot] += 1
+    return True
+
+
+@njit(cache=True)
+def _unread(data, a, b, sc, row):
+    """Check a message occsim does not read (``UNREAD``'s ``row``) as protobuf parses it, to the bottom."""
+    rows = np.empty(len(_UNREAD), np.int64)  # the messages being walked, outermost first: the schema has no cycle
+    ends = np.empty(len(_UNREAD), np.int64)
+    depth = 0
+    rows[0] = row
+    ends[0] = b
+    pos = a
+    while depth >= 0:
+        if pos >= ends[depth]:
+            depth -= 1  # the message ends; its parent goes on after it
+            continue
+        start = pos
+        number, wire, c, d, pos = _field(data, pos, ends[depth])
+        if number < 0:
+            return _fail(sc, wire, pos)
+        check = _UNREAD[rows[depth], number] if wire == LEN and number < _UNREAD.shape[1] else 0
+        if check > 0:
+            depth += 1
+            rows[depth] = check
+            ends[depth] = d
+            pos = c
+        elif check == PACKED_FIXED64 and (d - c) % 8 != 0:
+            return _fail(sc, E_PACKED, start)
+        elif check == PACKED_VARINTS:
+            p = c
+            while p < d:
+                _, p, error = _varint(data, p, d)
+                if error != E_NONE:
+                    return _fail(sc, E_PACKED if error == E_TRUNCATED else error, start)
     return True
 
 
@@ -250,12 +381,14 @@ def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
     arrays costs more than the state's ten fields.
     """
     row = cnt[N_TRACK]
-    if fill and row < len(tracks):
+    here = fill and row < len(tracks)
+    if here:
         tracks[row, 0] = 0
         tracks[row, 1] = 0
     ok = True
     pos = a
     while pos < b:
+        start = pos
         number, wire, c, d, pos = _field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos)
@@ -263,7 +396,7 @@ def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
             at = cnt[N_STATE]
             cnt[N_STATE] = at + 1
             if wire != LEN:
-                ok = False
+                ok = _fail(sc, E_WIRE_TYPE, start)
                 continue
             if not fill or at >= len(valid):
                 continue
@@ -275,6 +408,7 @@ def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
             owner[at] = row
             p = c
             while p < d:
+                q = p
                 k, w, e, f, p = _field(data, p, d)
                 if k < 0:
                     return _fail(sc, w, p)
@@ -285,40 +419,44 @@ def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
                 elif k == STATE_VALID and w == VARINT:
                     valid[at] = 1 if e != 0 else 0
                 elif STATE_CENTER_X <= k <= STATE_VALID:
-                    ok = False
+                    ok = _fail(sc, E_WIRE_TYPE, q)
         elif number == TRACK_ID or number == TRACK_TYPE:
-            if wire == VARINT:
-                if fill and row < len(tracks):
-                    tracks[row, 0 if number == TRACK_ID else 1] = c
-            else:
-                ok = False
+            value, known = _integer(c, I32 if number == TRACK_ID else MAX_OBJECT_TYPE)
+            if wire != VARINT:
+                ok = _fail(sc, E_WIRE_TYPE, start)
+            elif not known:
+                ok = _fail(sc, E_OBJECT_TYPE, start)
+            elif here:
+                tracks[row, 0 if number == TRACK_ID else 1] = value
     cnt[N_TRACK] += 1
-    return ok or _fail(sc, E_WIRE_TYPE, a)
+    return ok
 
 
 @njit(cache=True)
 def _neighbor(data, a, b, sc, fill, cnt, neighbors, neighbor_owner, owner, nb_bounds, nb_owner):
     """A LaneNeighbor: feature id and point ranges (1-5), and its boundary segments (6)."""
     row = cnt[N_NEIGHBOR]
-    if fill and row < len(neighbor_owner):
+    here = fill and row < len(neighbor_owner)
+    if here:
         for k in range(5):
             neighbors[row, k] = 0
         neighbor_owner[row] = owner
     pos = a
     while pos < b:
+        start = pos
         number, wire, c, d, pos = _field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos)
         if 1 <= number <= 5:
-            if _wrong(sc, wire, VARINT, pos):
+            if _wrong(sc, wire, VARINT, start):
                 return False
-            if fill and row < len(neighbor_owner):
-                neighbors[row, number - 1] = c
+            if here:
+                neighbors[row, number - 1] = _integer(c, _NEIGHBOR_INTS[number - 1])[0]
         elif number == NEIGHBOR_BOUNDARIES:
-            if _wrong(sc, wire, LEN, pos):
+            if _wrong(sc, wire, LEN, start):
                 return False
             if fill and cnt[N_NEIGHBOR_BOUNDARY] < len(nb_owner):
-                if not _ints(data, c, d, sc, nb_bounds, cnt[N_NEIGHBOR_BOUNDARY], 4):
+                if not _ints(data, c, d, sc, nb_bounds, cnt[N_NEIGHBOR_BOUNDARY], _BOUNDARY_INTS, E_ROAD_LINE_TYPE):
                     return False
                 nb_owner[cnt[N_NEIGHBOR_BOUNDARY]] = row
             cnt[N_NEIGHBOR_BOUNDARY] += 1
@@ -349,73 +487,114 @@ def _feature(
 ):
     """A MapFeature: its id, which kind it is, and everything the kind holds.
 
-    A field of the wrong wire type clears ``ok`` and is skipped rather than
-    read; the walk goes on (its framing is sound) and reports it at the end,
-    which keeps the loops free of early exits, and fast.
+    A field of the wrong wire type is recorded (``_fail``), clears ``ok`` and is
+    skipped rather than read; the walk goes on (its framing is sound), which
+    keeps the loops free of early exits, and fast.
     """
     row = cnt[N_FEATURE]
-    if fill and row < len(feat_f):
+    here = fill and row < len(feat_f)
+    if here:
         feat_i[row, 0] = 0  # id
         feat_i[row, 1] = 0  # kind
         feat_i[row, 2] = 0  # subtype
         feat_i[row, 3] = 0  # interpolating
         feat_f[row] = 0.0  # speed limit
+    # the feature's own records so far, to take back when a later oneof member replaces the one they came from
+    marks = (
+        cnt[N_POINT],
+        cnt[N_BOUNDARY],
+        cnt[N_NEIGHBOR],
+        cnt[N_NEIGHBOR_BOUNDARY],
+        cnt[N_ENTRY],
+        cnt[N_EXIT],
+        cnt[N_STOP_LANE],
+    )
+    current = 0  # the kind the feature holds so far
+    position_at = -1  # a stop sign's position, once it has one
     ok = True
     pos = a
     while pos < b:
+        start = pos
         number, wire, c, d, pos = _field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos)
         if number == FEATURE_ID:
-            if wire == VARINT:
-                if fill and row < len(feat_f):
-                    feat_i[row, 0] = c
-            else:
-                ok = False
+            if wire != VARINT:
+                ok = _fail(sc, E_WIRE_TYPE, start)
+            elif here:
+                feat_i[row, 0] = c
             continue
-        kind = _KIND_OF[number] if 0 <= number < len(_KIND_OF) else 0
+        kind = _KIND_OF[number] if number < len(_KIND_OF) else 0
         if kind == 0:
             continue
         if wire != LEN:
-            ok = False
+            ok = _fail(sc, E_WIRE_TYPE, start)
             continue
-        if fill and row < len(feat_f):
-            feat_i[row, 1] = kind
+        if kind != current:
+            if current != 0:  # protobuf keeps only the last member of a oneof, and nothing of the others
+                for i in range(FEATURE_RECORDS):
+                    sc[S_PEAK + i] = max(sc[S_PEAK + i], cnt[N_POINT + i])
+                    cnt[N_POINT + i] = marks[i]
+                position_at = -1
+                if here:
+                    feat_i[row, 2] = 0
+                    feat_i[row, 3] = 0
+                    feat_f[row] = 0.0
+            current = kind
+            if here:
+                feat_i[row, 1] = kind
         points_field = _POINTS_OF[kind]
         inner = c
         while inner < d:
+            q = inner
             k, w, e, f, inner = _field(data, inner, d)
             if k < 0:
                 return _fail(sc, w, inner)
             if k == points_field:
+                if w != LEN:
+                    ok = _fail(sc, E_WIRE_TYPE, q)
+                    continue
+                if kind == 4:  # a stop sign's one position: a second occurrence merges into the first
+                    if position_at < 0:
+                        position_at = cnt[N_POINT]
+                        cnt[N_POINT] += 1
+                        if fill and position_at < len(point_owner):
+                            points[position_at, :] = 0.0
+                            point_owner[position_at] = row
+                    if fill and position_at < len(point_owner):
+                        ok &= _point(data, e, f, sc, points, position_at)
+                    continue
                 # The hot loop: tens of thousands of points. It is written out here, not called,
                 # because each call that takes arrays costs more than reading the point.
                 at = cnt[N_POINT]
-                if w != LEN:
-                    ok = False
-                elif fill and at < len(point_owner):
+                if fill and at < len(point_owner):
                     if f - e == _POINT_BYTES and data[e] == _X_KEY and data[e + 9] == _Y_KEY and data[e + 18] == _Z_KEY:
                         points[at, 0] = _f64(data, e + 1)
                         points[at, 1] = _f64(data, e + 10)
                         points[at, 2] = _f64(data, e + 19)
                     else:
+                        points[at, :] = 0.0
                         ok &= _point(data, e, f, sc, points, at)
                     point_owner[at] = row
                 cnt[N_POINT] = at + 1
                 continue
             if kind == 1:  # LaneCenter
                 if k == LANE_SPEED:
-                    if w == FIXED64:
-                        if fill and row < len(feat_f):
-                            feat_f[row] = _f64(data, e)
-                    else:
-                        ok = False
+                    if w != FIXED64:
+                        ok = _fail(sc, E_WIRE_TYPE, q)
+                    elif here:
+                        feat_f[row] = _f64(data, e)
                 elif k == LANE_TYPE or k == LANE_INTERPOLATING:
-                    if w == VARINT:
-                        if fill and row < len(feat_f):
-                            feat_i[row, 2 if k == LANE_TYPE else 3] = e if k == LANE_TYPE else (1 if e != 0 else 0)
-                    else:
-                        ok = False
+                    code, known = _integer(e, MAX_LANE_TYPE)
+                    if w != VARINT:
+                        ok = _fail(sc, E_WIRE_TYPE, q)
+                    elif k == LANE_INTERPOLATING:
+                        if here:
+                            feat_i[row, 3] = 1 if e != 0 else 0
+                    elif not known:
+                        ok = _fail(sc, E_LANE_TYPE, q)
+                    elif here:
+                        feat_i[row, 2] = code
                 elif k == LANE_ENTRY or k == LANE_EXIT:
                     slot = N_ENTRY if k == LANE_ENTRY else N_EXIT
                     ok &= _repeated_ints(
@@ -423,7 +602,7 @@ def _feature(
                         w,
                         e,
                         f,
-                        inner,
+                        q,
                         sc,
                         fill,
                         cnt,
@@ -431,6 +610,7 @@ def _feature(
                         lists[slot - N_ENTRY],
                         list_owner[slot - N_ENTRY],
                         row,
+                        I64,
                     )
                 elif k == LANE_LEFT_NEIGHBORS or k == LANE_RIGHT_NEIGHBORS:
                     if w == LEN:
@@ -439,27 +619,31 @@ def _feature(
                             data, e, f, sc, fill, cnt, neighbors, neighbor_owner, row * 2 + side, nb_bounds, nb_owner
                         )
                     else:
-                        ok = False
+                        ok = _fail(sc, E_WIRE_TYPE, q)
                 elif k == LANE_LEFT_BOUNDARIES or k == LANE_RIGHT_BOUNDARIES:
                     if w == LEN:
                         if fill and cnt[N_BOUNDARY] < len(bound_owner):
-                            ok &= _ints(data, e, f, sc, bounds, cnt[N_BOUNDARY], 4)
+                            ok &= _ints(data, e, f, sc, bounds, cnt[N_BOUNDARY], _BOUNDARY_INTS, E_ROAD_LINE_TYPE)
                             bound_owner[cnt[N_BOUNDARY]] = row * 2 + (0 if k == LANE_LEFT_BOUNDARIES else 1)
                         cnt[N_BOUNDARY] += 1
                     else:
-                        ok = False
+                        ok = _fail(sc, E_WIRE_TYPE, q)
             elif kind == 2 or kind == 3:  # RoadLine, RoadEdge
                 if k == LINE_TYPE:
-                    if w == VARINT:
-                        if fill and row < len(feat_f):
-                            feat_i[row, 2] = e
-                    else:
-                        ok = False
+                    code, known = _integer(e, MAX_ROAD_LINE_TYPE if kind == 2 else MAX_ROAD_EDGE_TYPE)
+                    if w != VARINT:
+                        ok = _fail(sc, E_WIRE_TYPE, q)
+                    elif not known:
+                        ok = _fail(sc, E_ROAD_LINE_TYPE if kind == 2 else E_ROAD_EDGE_TYPE, q)
+                    elif here:
+                        feat_i[row, 2] = code
             elif kind == 4:  # StopSign
                 if k == STOP_LANE:
-                    ok &= _repeated_ints(data, w, e, f, inner, sc, fill, cnt, N_STOP_LANE, lists[2], list_owner[2], row)
+                    ok &= _repeated_ints(
+                        data, w, e, f, q, sc, fill, cnt, N_STOP_LANE, lists[2], list_owner[2], row, I64
+                    )
     cnt[N_FEATURE] += 1
-    return ok or _fail(sc, E_WIRE_TYPE, a)
+    return ok
 
 
 @njit(cache=True)
@@ -502,16 +686,17 @@ def walk(
     end = len(data)
     pos = 0
     while pos < end:
+        start = pos
         number, wire, a, b, pos = _field(data, pos, end)
         if number < 0:
             return _fail(sc, wire, pos)
         if number == SCENARIO_TRACKS:
-            if _wrong(sc, wire, LEN, pos) or not _track(
+            if _wrong(sc, wire, LEN, start) or not _track(
                 data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, state_owner
             ):
                 return False
         elif number == SCENARIO_MAP:
-            if _wrong(sc, wire, LEN, pos) or not _feature(
+            if _wrong(sc, wire, LEN, start) or not _feature(
                 data,
                 a,
                 b,
@@ -533,17 +718,18 @@ def walk(
             ):
                 return False
         elif number == SCENARIO_DYNAMIC:
-            if _wrong(sc, wire, LEN, pos):
+            if _wrong(sc, wire, LEN, start):
                 return False
             step = cnt[N_DYNAMIC]
             inner = a
             while inner < b:
+                q = inner
                 k, w, e, f, inner = _field(data, inner, b)
                 if k < 0:
                     return _fail(sc, w, inner)
                 if k != DYNAMIC_LANE_STATES:
                     continue
-                if _wrong(sc, w, LEN, inner):
+                if _wrong(sc, w, LEN, q):
                     return False
                 if fill and cnt[N_LANE_STATE] < len(lane_owner):
                     row = cnt[N_LANE_STATE]
@@ -555,15 +741,19 @@ def walk(
                     lane_owner[row] = step
                     p = e
                     while p < f:
+                        r = p
                         kk, ww, g, h, p = _field(data, p, f)
                         if kk < 0:
                             return _fail(sc, ww, p)
                         if kk == LANE_STATE_LANE or kk == LANE_STATE_STATE:
-                            if _wrong(sc, ww, VARINT, p):
+                            if _wrong(sc, ww, VARINT, r):
                                 return False
-                            lane_states[row, 0 if kk == LANE_STATE_LANE else 1] = g
+                            value, known = _integer(g, I64 if kk == LANE_STATE_LANE else MAX_SIGNAL_STATE)
+                            if not known:
+                                return _fail(sc, E_SIGNAL_STATE, r)
+                            lane_states[row, 0 if kk == LANE_STATE_LANE else 1] = value
                         elif kk == LANE_STATE_STOP_POINT:
-                            if _wrong(sc, ww, LEN, p) or not _point(data, g, h, sc, lane_xyz, row):
+                            if _wrong(sc, ww, LEN, r) or not _point(data, g, h, sc, lane_xyz, row):
                                 return False
                 cnt[N_LANE_STATE] += 1
             cnt[N_DYNAMIC] += 1
@@ -572,30 +762,39 @@ def walk(
                 if fill and cnt[N_TIMESTAMP] < len(timestamps):
                     timestamps[cnt[N_TIMESTAMP]] = _f64(data, a)
                 cnt[N_TIMESTAMP] += 1
-            elif wire == LEN and (b - a) % 8 == 0:
+            elif wire != LEN:
+                return _fail(sc, E_WIRE_TYPE, start)
+            elif (b - a) % 8 != 0:
+                return _fail(sc, E_PACKED, start)
+            else:
                 for q in range(a, b, 8):
                     if fill and cnt[N_TIMESTAMP] < len(timestamps):
                         timestamps[cnt[N_TIMESTAMP]] = _f64(data, q)
                     cnt[N_TIMESTAMP] += 1
-            else:
-                _fail(sc, E_WIRE_TYPE, pos)
-                return False
         elif number == SCENARIO_ID:
-            if _wrong(sc, wire, LEN, pos):
+            if _wrong(sc, wire, LEN, start):
                 return False
             sc[S_ID_START] = a
             sc[S_ID_END] = b
         elif number == SCENARIO_CURRENT or number == SCENARIO_SDC:
-            if _wrong(sc, wire, VARINT, pos):
+            if _wrong(sc, wire, VARINT, start):
                 return False
-            sc[S_CURRENT if number == SCENARIO_CURRENT else S_SDC] = a
+            sc[S_CURRENT if number == SCENARIO_CURRENT else S_SDC] = _integer(a, I32)[0]
         elif number == SCENARIO_PREDICT:
-            if _wrong(sc, wire, LEN, pos):
+            if _wrong(sc, wire, LEN, start):
                 return False
-            if fill and cnt[N_PREDICT] < len(predict) and not _ints(data, a, b, sc, predict, cnt[N_PREDICT], 2):
+            if (
+                fill
+                and cnt[N_PREDICT] < len(predict)
+                and not _ints(data, a, b, sc, predict, cnt[N_PREDICT], _PREDICT_INTS, E_DIFFICULTY)
+            ):
                 return False
             cnt[N_PREDICT] += 1
+        elif number == SCENARIO_LIDAR or number == SCENARIO_CAMERA_TOKENS:
+            row = _LIDAR_ROW if number == SCENARIO_LIDAR else _CAMERA_TOKENS_ROW
+            if wire == LEN and not _unread(data, a, b, sc, row):
+                return False
         elif number == SCENARIO_INTEREST:
-            if not _repeated_ints(data, wire, a, b, pos, sc, fill, cnt, N_INTEREST, interest, interest_owner, 0):
+            if not _repeated_ints(data, wire, a, b, start, sc, fill, cnt, N_INTEREST, interest, interest_owner, 0, I32):
                 return False
     return True

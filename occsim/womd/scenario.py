@@ -57,11 +57,14 @@ def _walk(data: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
         sc = np.zeros(k.SCALARS, np.int64)
         out = _arrays(_capacity)
         if not k.walk(data, True, cnt, sc, *out.values()):
-            raise WireError(f"{k.ERRORS[int(sc[k.S_ERROR])]} (byte {int(sc[k.S_ERROR_AT])})")
-        if (cnt <= _capacity).all():
+            raise WireError(f"{k.ERRORS[int(sc[k.S_ERROR])]} (at byte {int(sc[k.S_ERROR_AT])})")
+        need = cnt.copy()
+        features = slice(k.N_POINT, k.N_POINT + k.FEATURE_RECORDS)
+        need[features] = np.maximum(cnt[features], sc[k.S_PEAK : k.S_PEAK + k.FEATURE_RECORDS])
+        if (need <= _capacity).all():
             break
         # a larger scenario than any before: make room (with some to spare) and walk again
-        _capacity = np.maximum(_capacity, cnt + cnt // 4)
+        _capacity = np.maximum(_capacity, need + need // 4)
     cut = _arrays(cnt)
     for name, array in out.items():
         if isinstance(array, tuple):
@@ -87,7 +90,7 @@ def decode_scenario(buf: bytes) -> Scene:
     try:
         scenario_id = buf[sc[k.S_ID_START] : sc[k.S_ID_END]].decode("utf-8")
     except UnicodeDecodeError:
-        raise WireError("scenario_id is not UTF-8 text") from None
+        raise WireError(f"scenario_id is not UTF-8 text (at byte {int(sc[k.S_ID_START])})") from None
     num_tracks, num_steps = len(a["tracks"]), len(a["timestamps"])
     per_track = np.bincount(a["state_owner"], minlength=num_tracks)
     if num_tracks and not (per_track == num_steps).all():
