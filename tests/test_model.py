@@ -28,7 +28,15 @@ from occsim.model.batching import (
 from occsim.model.config import ModelConfig, TrainConfig
 from occsim.model.loss import scene_informer_loss
 from occsim.model.network import build_model
-from occsim.model.training import WarmupConstant, checkpoints, load_checkpoint, load_run, predict, train
+from occsim.model.training import (
+    WarmupConstant,
+    checkpoints,
+    load_checkpoint,
+    load_run,
+    predict,
+    train,
+    training_loss,
+)
 from occsim.types import MapKind, ObjectType
 
 H, T, DT = TIMING.history_steps, TIMING.future_steps, TIMING.step_seconds
@@ -255,6 +263,29 @@ def test_make_dataset_streams_and_pads_each_batch_to_its_own_largest():
     assert batch["anchors"].shape[1] == counts.max()
 
 
+def test_make_dataset_replays_a_small_pass_from_memory_with_the_same_batches():
+    calls = []
+
+    def factory():
+        calls.append(len(calls))
+        return (synthetic_example(i) for i in range(5))
+
+    def batches(cache_bytes):
+        calls.clear()
+        dataset = make_dataset(
+            factory, batch_size=2, shuffle_buffer=3, seed=2, repeat=3, model_config=TINY, cache_bytes=cache_bytes
+        )
+        return [{name: value.numpy() for name, value in batch.items()} for batch in dataset], len(calls)
+
+    cached, cached_calls = batches(cache_bytes=1 << 30)
+    streamed, streamed_calls = batches(cache_bytes=0)
+    assert (cached_calls, streamed_calls) == (1, 3)
+    assert len(cached) == len(streamed) == 8
+    for a, b in zip(cached, streamed, strict=True):
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
 # ---------------------------------------------------------------- network
 
 
@@ -356,6 +387,49 @@ def test_loss_matches_a_hand_computed_case():
     expected["total"] = sum(expected.values())
     for name, value in expected.items():
         assert parts[name] == pytest.approx(value, rel=1e-5), name
+
+
+@pytest.mark.parametrize(
+    "examples",
+    [
+        [synthetic_example(0), select_anchors(synthetic_example(1), "vanilla"), empty_example()],
+        [empty_example(), {**synthetic_example(2), "occupied": np.zeros(16, bool)}],  # nothing supervised
+    ],
+    ids=["mixed", "unsupervised"],
+)
+def test_training_loss_and_its_gradients_are_those_of_the_full_outputs(examples):
+    model = build_model(TINY)
+    batch = {name: tf.constant(value) for name, value in _inputs(examples).items()}
+    options = {"occupancy_pos_weight": 3.0, "weights": (0.5, 2.0, 1.5)}
+    with tf.GradientTape(persistent=True) as tape:
+        expected = scene_informer_loss(model(batch, training=True), batch, **options)
+        parts = training_loss(model, batch, **options)
+    for name, value in expected.items():
+        assert float(parts[name]) == pytest.approx(float(value), rel=1e-5, abs=1e-6), name
+    for want, got in zip(
+        tape.gradient(expected["total"], model.trainable_variables),
+        tape.gradient(parts["total"], model.trainable_variables),
+        strict=True,
+    ):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-6)
+
+
+def test_predict_gives_each_example_the_full_models_outputs():
+    model = build_model(dataclasses.replace(TINY, dropout=0.1))
+    examples = [synthetic_example(0), select_anchors(synthetic_example(1), "vanilla"), empty_example()]
+    predictions = list(predict(model, examples, batch_size=2))
+    assert len(predictions) == 3
+    for example, predicted in zip(examples, predictions, strict=True):
+        outputs = model(_inputs([example]))
+        count = len(example["anchors"])
+        expected = {
+            "p_occ": tf.sigmoid(outputs["occupancy_logit"]),
+            "mode_probs": tf.nn.softmax(outputs["mode_logits"]),
+            "trajectories": outputs["trajectories"],
+        }
+        for name, value in expected.items():
+            assert predicted[name].shape[0] == count, name
+            np.testing.assert_allclose(predicted[name], np.asarray(value)[0, :count], rtol=1e-5, atol=1e-5)
 
 
 # ---------------------------------------------------------------- training

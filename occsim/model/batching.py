@@ -248,6 +248,10 @@ def pad_batch(examples: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return batch
 
 
+CACHE_BYTES = 1 << 30
+"""How much memory ``make_dataset`` may keep prepared examples in, by default (1 GiB)."""
+
+
 def make_dataset(
     example_iterable_factory: Callable[[], Iterable[dict[str, Any]]],
     batch_size: int,
@@ -256,25 +260,47 @@ def make_dataset(
     repeat: bool | int = False,
     model_config: ModelConfig | None = None,
     skip: int = 0,
+    cache_bytes: int = CACHE_BYTES,
 ):
     """A ``tf.data.Dataset`` of padded training batches, streamed from a generator.
 
     ``example_iterable_factory()`` is called once per pass over the data and must return a fresh
-    iterable of examples; they are read one at a time, never all held. Each is prepared
-    (``prepare_example``: the variant's anchors, the data limits), shuffled through a buffer of
-    ``shuffle_buffer`` examples (seeded, reshuffled each pass), and batched with padding to the
-    largest in the batch. ``repeat``: False for one pass, True for endless passes, an int for that
-    many. ``skip`` drops that many prepared examples after the shuffle, before batching, which lets
-    a resumed run see the same batches as an uninterrupted one.
+    iterable of the same examples each time. Each is prepared (``prepare_example``: the variant's
+    anchors, the data limits), shuffled through a buffer of ``shuffle_buffer`` examples (seeded,
+    reshuffled each pass), and batched with padding to the largest in the batch. ``repeat``: False
+    for one pass, True for endless passes, an int for that many. ``skip`` drops that many prepared
+    examples after the shuffle, before batching, which lets a resumed run see the same batches as
+    an uninterrupted one.
+
+    Examples are read one at a time. If a whole pass of prepared examples takes at most
+    ``cache_bytes``, it is kept, and later passes replay it instead of calling the factory: reading
+    and preparing a small dataset each pass cost more than training on it. A larger dataset
+    streams every pass, its first holding at most ``cache_bytes``. Either way the batches are the
+    same.
     """
     import tensorflow as tf
 
     config = model_config or ModelConfig()
     signature = tensor_specs(config)
+    complete_pass: list[list[dict[str, np.ndarray]]] = []
 
     def generate():
+        if complete_pass:
+            yield from complete_pass[0]
+            return
+        held: list[dict[str, np.ndarray]] | None = []
+        size = 0
         for example in example_iterable_factory():
-            yield prepare_example(example, config)
+            prepared = prepare_example(example, config)
+            if held is not None:
+                size += sum(value.nbytes for value in prepared.values())
+                if size <= cache_bytes:
+                    held.append(prepared)
+                else:
+                    held = None
+            yield prepared
+        if held is not None and not complete_pass:
+            complete_pass.append(held)
 
     dataset = tf.data.Dataset.from_generator(generate, output_signature=signature)
     if shuffle_buffer > 1:

@@ -18,6 +18,8 @@ post-norm stack needs.
 
 from __future__ import annotations
 
+import warnings
+
 import keras
 import numpy as np
 from keras import layers, ops
@@ -31,6 +33,10 @@ INPUT_KEYS = (*INPUT_FIELDS, "anchor_mask")
 
 # Finite, so that a fully masked row stays finite on its way to zero weights.
 _MASKED_SCORE = -1e9
+
+# Attention may have a single key (one anchor, one scene token), and its softmax over that
+# axis of size 1 is right; Keras warns of it at every such call.
+warnings.filterwarnings("ignore", message="You are using a softmax over axis", module="keras")
 
 
 class MLP(layers.Layer):
@@ -76,21 +82,23 @@ class Attention(layers.Layer):
 
     def call(self, query, memory, memory_mask, training=False):
         head_dim = self.d_model // self.heads
-        q = self._split(self.query(query))
+        # Scaling the queries rather than the (B, H, T, S) scores is one product over a tensor
+        # S / head_dim times smaller; the scale is a power of two for the named configs, so exact.
+        q = self._split(self.query(query) * (head_dim**-0.5))
         k = self._split(self.key(memory))
         v = self._split(self.value(memory))
-        scores = ops.cast(ops.einsum("bqhd,bkhd->bhqk", q, k), "float32") * (head_dim**-0.5)
-        key_mask = memory_mask[:, None, None, :]
-        # A softmax by hand: the masked keys' exponentials are zeroed before the sum, and a row
-        # with no real key divides by 1 instead of 0.
-        scores = ops.where(key_mask, scores, _MASKED_SCORE)
-        scores = scores - ops.stop_gradient(ops.max(scores, axis=-1, keepdims=True))
-        exponentials = ops.exp(scores) * ops.cast(key_mask, "float32")
-        total = ops.sum(exponentials, axis=-1, keepdims=True)
-        weights = exponentials / ops.where(total > 0, total, ops.ones_like(total))
+        scores = ops.cast(ops.einsum("bqhd,bkhd->bhqk", q, k), "float32")
+        # A masked key's score is lowered so far that its exponential is exactly 0 once the
+        # softmax subtracts the row's real maximum. The scores are a layer's largest tensor, and
+        # a fused softmax after an additive (B, 1, 1, S) mask passes over them least, forward
+        # and backward.
+        bias = ops.where(memory_mask, 0.0, _MASKED_SCORE)[:, None, None, :]
+        weights = ops.softmax(scores + bias, axis=-1)
         weights = self.dropout(ops.cast(weights, self.compute_dtype), training=training)
         out = ops.einsum("bhqk,bkhd->bqhd", weights, v)
-        return self.output_dense(ops.reshape(out, (ops.shape(query)[0], -1, self.d_model)))
+        # A query with no real key got uniform weights: its output is zeroed instead.
+        has_key = ops.cast(ops.any(memory_mask, axis=-1), out.dtype)[:, None, None, None]
+        return self.output_dense(ops.reshape(out * has_key, (ops.shape(query)[0], -1, self.d_model)))
 
 
 class FeedForward(layers.Layer):
@@ -274,7 +282,9 @@ class SceneInformer(keras.Model):
         tokens = self.polyline_out(ops.relu(_masked_max(per_point, mask)))
         return tokens, ops.any(mask, axis=-1)
 
-    def call(self, inputs, training=False):
+    def anchor_tokens(self, inputs, training=False):
+        """The anchors ``(B, N, D)`` after the decoder: embedded, attending among themselves and
+        to the encoded scene. ``inputs`` as for ``call``."""
         config = self.model_config
         agent_tokens, agent_valid = self._encode_agents(inputs)
         map_tokens, map_valid = self._encode_polylines(inputs)
@@ -289,18 +299,39 @@ class SceneInformer(keras.Model):
         x = self.anchor_mlp(ops.cast(anchor_features(anchors, config), self.compute_dtype))
         for layer in self.decoder_layers:
             x = layer(x, anchor_mask, scene, scene_mask, training=training)
-        x = self.decoder_norm(x)
+        return self.decoder_norm(x)
 
-        batch, num_anchors = ops.shape(anchors)[0], ops.shape(anchors)[1]
-        raw = ops.cast(self.trajectory_head(x), "float32")
-        raw = ops.reshape(raw, (batch, num_anchors, config.modes, config.future_steps, 5))
-        mean = anchors[:, :, None, None, :] + raw[..., :2]
-        sigma = ops.softplus(raw[..., 2:4]) + config.sigma_min
-        rho = config.rho_limit * ops.tanh(raw[..., 4:])
+    def occupancy_logit(self, tokens):
+        """Occupancy logits ``(...)`` float32 of anchor tokens ``(..., D)``."""
+        return ops.cast(self.occupancy_head(tokens)[..., 0], "float32")
+
+    def trajectory_outputs(self, tokens, anchors):
+        """``mode_logits (..., K)`` and ``trajectories (..., K, T, 5)`` (float32, as ``call``'s) of
+        anchor tokens ``(..., D)`` at ``anchors (..., 2)`` (ego frame, metres).
+
+        Each anchor's outputs depend on its own token only, so they can be asked for a subset of
+        a batch's anchors: the heads are most of a step's work, with K T 5 outputs per anchor.
+        """
+        config = self.model_config
+        anchors = ops.cast(anchors, "float32")
+        raw = ops.cast(self.trajectory_head(tokens), "float32")
+        raw = ops.reshape(raw, (*ops.shape(anchors)[:-1], config.modes, config.future_steps, 5))
+        # One split rather than three slices of the last axis: its gradient is one concatenation,
+        # where each strided slice's gradient writes a zero tensor of the whole size.
+        offset, sigma, rho = ops.split(raw, [2, 4], axis=-1)
+        mean = anchors[..., None, None, :] + offset
+        sigma = ops.softplus(sigma) + config.sigma_min
+        rho = config.rho_limit * ops.tanh(rho)
         return {
-            "occupancy_logit": ops.cast(self.occupancy_head(x)[..., 0], "float32"),
-            "mode_logits": ops.cast(self.mode_head(x), "float32"),
+            "mode_logits": ops.cast(self.mode_head(tokens), "float32"),
             "trajectories": ops.concatenate([mean, sigma, rho], axis=-1),
+        }
+
+    def call(self, inputs, training=False):
+        tokens = self.anchor_tokens(inputs, training=training)
+        return {
+            "occupancy_logit": self.occupancy_logit(tokens),
+            **self.trajectory_outputs(tokens, inputs["anchors"]),
         }
 
 

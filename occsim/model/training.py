@@ -226,6 +226,58 @@ def _scalar(tag: str, value: float, step: int) -> None:
     tf.summary.write(tag, tf.constant(value, tf.float32), step=step, metadata=metadata)
 
 
+def training_loss(
+    model: SceneInformer, batch: dict, occupancy_pos_weight: float = 1.0, weights=(1.0, 1.0, 1.0)
+) -> dict:
+    """``scene_informer_loss`` of ``model(batch, training=True)`` on a padded batch, its parts
+    as there, with the mode and trajectory heads run only on the anchors those terms train.
+
+    The regression and classification terms are means over the batch's supervised anchors
+    (real, occupied, with a valid future step), the occupancy term a mean over its real anchors.
+    So the first two are the loss of the supervised anchors packed into one row, and the last
+    the loss of all anchors given no future steps, which supervises none of them. A batch has
+    several unsupervised or padded anchors for each supervised one, and the heads' K T 5 outputs
+    per anchor, with their gradients, would be most of a training step.
+    """
+    import tensorflow as tf
+
+    tokens = model.anchor_tokens(batch, training=True)
+    logits = model.occupancy_logit(tokens)
+    supervised = tf.where(batch["anchor_mask"] & batch["occupied"] & tf.reduce_any(batch["target_mask"], -1))
+
+    def pick(values):
+        return tf.gather_nd(values, supervised)[None]
+
+    w_regression, w_classification, w_occupancy = weights
+    trained = scene_informer_loss(
+        {"occupancy_logit": pick(logits), **model.trajectory_outputs(pick(tokens), pick(batch["anchors"]))},
+        {name: pick(batch[name]) for name in ("anchor_mask", "occupied", "target", "target_mask")},
+        occupancy_pos_weight,
+        (w_regression, w_classification, 0.0),
+    )
+    # One future step of a unit Gaussian per anchor: valid parameters, so the unsupervised
+    # NLL terms that the loss multiplies by zero stay finite.
+    shape = tf.shape(logits)
+    no_future = {
+        "occupancy_logit": logits,
+        "mode_logits": tf.zeros(tf.concat([shape, [1]], 0)),
+        "trajectories": tf.broadcast_to(tf.constant([0.0, 0.0, 1.0, 1.0, 0.0]), tf.concat([shape, [1, 1, 5]], 0)),
+    }
+    unsupervised = {
+        "anchor_mask": batch["anchor_mask"],
+        "occupied": batch["occupied"],
+        "target": tf.zeros(tf.concat([shape, [1, 2]], 0)),
+        "target_mask": tf.zeros(tf.concat([shape, [1]], 0), tf.bool),
+    }
+    occupancy = scene_informer_loss(no_future, unsupervised, occupancy_pos_weight, (0.0, 0.0, w_occupancy))
+    return {
+        "total": trained["total"] + occupancy["total"],
+        "regression": trained["regression"],
+        "classification": trained["classification"],
+        "occupancy": occupancy["occupancy"],
+    }
+
+
 def train(
     example_factory: Callable[[], Iterable[dict[str, Any]]],
     out_dir: str | Path,
@@ -284,12 +336,7 @@ def train(
     @tf.function(input_signature=[dataset.element_spec])
     def micro_step(batch):
         with tf.GradientTape() as tape:
-            parts = scene_informer_loss(
-                model(batch, training=True),
-                batch,
-                train_config.occupancy_pos_weight,
-                train_config.loss_weights,
-            )
+            parts = training_loss(model, batch, train_config.occupancy_pos_weight, train_config.loss_weights)
             scaled = optimizer.scale_loss(parts["total"])
         gradients = tape.gradient(scaled, model.trainable_variables)
         optimizer.apply(gradients, model.trainable_variables)
@@ -367,9 +414,13 @@ def predict(
 
     @tf.function(input_signature=[signature])
     def forward(inputs):
-        outputs = model(inputs, training=False)
+        # Only the real anchors go through the heads, packed in example order: padding is often
+        # most of a batch's anchors, and the heads most of the work.
+        real = tf.where(inputs["anchor_mask"])
+        tokens = tf.gather_nd(model.anchor_tokens(inputs, training=False), real)
+        outputs = model.trajectory_outputs(tokens, tf.gather_nd(inputs["anchors"], real))
         return {
-            "p_occ": keras.ops.sigmoid(outputs["occupancy_logit"]),
+            "p_occ": keras.ops.sigmoid(model.occupancy_logit(tokens)),
             "mode_probs": keras.ops.softmax(outputs["mode_logits"], axis=-1),
             "trajectories": outputs["trajectories"],
         }
@@ -380,6 +431,6 @@ def predict(
         ]
         batch = pad_batch([{name: ex[name] for name in INPUT_KEYS} for ex in prepared])
         outputs = {name: value.numpy() for name, value in forward(batch).items()}
-        for i, ex in enumerate(prepared):
-            count = int(ex["anchor_mask"].sum())
-            yield {name: value[i, :count] for name, value in outputs.items()}
+        ends = np.cumsum([int(ex["anchor_mask"].sum()) for ex in prepared])
+        for end, count in zip(ends, np.diff(ends, prepend=0), strict=True):
+            yield {name: value[end - count : end] for name, value in outputs.items()}
