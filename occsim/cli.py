@@ -339,6 +339,17 @@ def table(
         int, typer.Option(help="Seed of every draw and of training: the same seed gives the same table.")
     ] = 0,
     val_share: Annotated[float, typer.Option(help="Share of the scenarios held out to score on.")] = 0.2,
+    ego: Annotated[
+        Ego, typer.Option(help="Whose view each scenario gives samples from: sdc, predict or all (the paper's).")
+    ] = Ego.all,
+    times: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--times",
+            help="Each scenario and ego's sample times, as occlude's --times. Default: random:1, the paper's draw.",
+            show_default=False,
+        ),
+    ] = None,
     batch_size: BatchSize = _TRAIN.batch_size,
     grad_accumulation: GradAccumulation = _TRAIN.grad_accumulation,
     lr: LearningRate = _TRAIN.lr,
@@ -353,6 +364,7 @@ def table(
     Scene Informer, trajectory prediction trained on full and on limited observability, occlusion inference only,
     and a non-learned occupancy prior, each scored at p = 0, 0.25, 0.5, 0.75 and 1. Every stage resumes.
     """
+    from occsim.table import TIMES as TABLE_TIMES
     from occsim.table import build_table
 
     summary = _run(
@@ -363,6 +375,8 @@ def table(
         steps=steps,
         seed=seed,
         val_share=val_share,
+        ego=ego,
+        times=tuple(times or TABLE_TIMES),
         workers=workers,
         overwrite=overwrite,
         batch_size=batch_size,

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from occsim.datasets.manifest import MANIFEST, Manifest
 from occsim.errors import OccsimError
-from occsim.protocol import Interest, OccludeConfig
+from occsim.protocol import Ego, Interest, OccludeConfig, parse_times
 
 SWEEP = (0.0, 0.25, 0.5, 0.75, 1.0)
 """The paper's observability levels."""
@@ -37,6 +37,8 @@ TABLE_FILE = "table.json"
 """The options a table folder was built with: a rerun with others is refused."""
 FINISHED = "finished"
 """Marks a run folder whose training ended."""
+TIMES = ("random:1",)
+"""The sample times of each scenario and ego: one drawn in 10..50, as the paper's code draws them."""
 
 
 @dataclass(frozen=True)
@@ -68,16 +70,25 @@ def sweep_set(p: float) -> str:
     return f"val-p{round(100 * p):03d}"
 
 
-def sample_sets(seed: int, val_share: float = VAL_SHARE) -> dict[str, OccludeConfig]:
-    """Every samples set of a table, by name: the training sets and the validation sweep."""
+def sample_sets(
+    seed: int, val_share: float = VAL_SHARE, ego: Ego = Ego.all, times: tuple[str, ...] = TIMES
+) -> dict[str, OccludeConfig]:
+    """Every samples set of a table, by name: the training sets and the validation sweep.
+
+    ``ego`` and ``times`` (``--times`` values) say which samples each scenario gives, in every set
+    alike; the default is the paper's code's draw: every ego (the SDC and the tracks to predict)
+    at one time in 10..50.
+    """
     train, val = (0.0, 1.0 - val_share), (1.0 - val_share, 1.0)
+    steps, random_times = parse_times(list(times))
+    common = dict(seed=seed, ego=ego, times=steps, random_times=random_times)
     sets = {
-        "train-occinf": OccludeConfig(prob=0.0, split=train, seed=seed),
-        "train-full": OccludeConfig(prob=0.0, interest=Interest.none, split=train, seed=seed),
-        "train-limited": OccludeConfig(prob=1.0, interest=Interest.none, split=train, seed=seed),
-        FULL: OccludeConfig(prob=0.0, interest=Interest.none, split=val, seed=seed),
+        "train-occinf": OccludeConfig(prob=0.0, split=train, **common),
+        "train-full": OccludeConfig(prob=0.0, interest=Interest.none, split=train, **common),
+        "train-limited": OccludeConfig(prob=1.0, interest=Interest.none, split=train, **common),
+        FULL: OccludeConfig(prob=0.0, interest=Interest.none, split=val, **common),
     }
-    sets.update({sweep_set(p): OccludeConfig(prob=p, split=val, seed=seed) for p in SWEEP})
+    sets.update({sweep_set(p): OccludeConfig(prob=p, split=val, **common) for p in SWEEP})
     return sets
 
 
@@ -122,6 +133,8 @@ def build_table(
     steps: int | None = None,
     seed: int = 0,
     val_share: float = VAL_SHARE,
+    ego: Ego = Ego.all,
+    times: tuple[str, ...] = TIMES,
     workers: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
@@ -130,7 +143,7 @@ def build_table(
     """Build the samples sets, train every row, score each on the sweep, and write the table into ``out``.
 
     ``config``, ``steps`` and ``train_options`` (as for :func:`occsim.model.pipeline.train_on_samples`)
-    apply to every learned row alike.
+    apply to every learned row alike; ``ego`` and ``times`` to every samples set (:func:`sample_sets`).
 
     Raises:
         OccsimError: ``out`` holds a table built with other options (pass ``overwrite``), or a
@@ -148,13 +161,15 @@ def build_table(
         "steps": steps,
         "seed": seed,
         "val_share": val_share,
+        "ego": str(ego),
+        "times": list(times),
         "train": train_options,
     }
     _claim(out, options, overwrite)
     summary_seconds: dict[str, float] = {}
 
     started = time.perf_counter()
-    sets = sample_sets(seed, val_share)
+    sets = sample_sets(seed, val_share, ego, tuple(times))
     for name, occlude_config in sets.items():
         path = out / "samples" / name
         if (path / MANIFEST).exists() and Manifest.read(path).config == occlude_config.as_dict():
