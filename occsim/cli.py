@@ -428,7 +428,7 @@ def demo(
     scenarios: Annotated[
         int, typer.Option(min=10, help="Generated scenarios, a fifth of them held out to score on.")
     ] = 300,
-    steps: Annotated[int, typer.Option(min=1, help="Training steps of each of the table's tiny models.")] = 800,
+    steps: Annotated[int, typer.Option(min=1, help="Training steps of each of the table's tiny models.")] = 600,
     workers: Workers = None,
 ):
     """Run the whole pipeline on generated traffic: synth, convert, the paper's Table I, previews."""

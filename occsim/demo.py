@@ -40,12 +40,16 @@ def _done(summary: DemoSummary, name: str) -> None:
 def run_demo(
     out: str | Path = "demo",
     scenarios: int = 300,
-    steps: int = 800,
+    steps: int = 600,
+    times: int = 2,
     workers: int | None = None,
     overwrite: bool = True,
     progress: bool = True,
 ) -> DemoSummary:
-    """Run every stage into ``out`` and return where the results are."""
+    """Run every stage into ``out`` and return where the results are.
+
+    Each scenario gives samples from every ego at ``times`` times drawn in 10..50.
+    """
     from occsim.convert import convert
     from occsim.model.pipeline import evaluate
     from occsim.render import render_dataset
@@ -77,6 +81,7 @@ def run_demo(
         out / "table",
         config="tiny",
         steps=steps,
+        times=(f"random:{times}",),
         workers=workers,
         progress=progress,
         batch_size=8,
