@@ -124,8 +124,8 @@ def child(mode: str, args: list[str]) -> dict:
     if mode == "decode":
         return decode_only(args)
     loading = time.perf_counter()
-    from occsim.observability import OccludeConfig
     from occsim.occlude import occlude
+    from occsim.protocol import OccludeConfig
 
     scenes, out = args
     shutil.rmtree(out, ignore_errors=True)

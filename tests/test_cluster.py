@@ -12,8 +12,8 @@ import pytest
 
 from occsim.convert import convert
 from occsim.errors import OccsimError
-from occsim.observability import OccludeConfig
 from occsim.occlude import occlude
+from occsim.protocol import OccludeConfig
 from tests.factories import small_scenario, write_scenarios
 from tests.test_occlude import queue_scenario
 

@@ -17,8 +17,8 @@ import shapely
 from occsim.convert import convert
 from occsim.datasets.samples import read_samples
 from occsim.errors import OccsimError
-from occsim.observability import OccludeConfig
 from occsim.occlude import occlude
+from occsim.protocol import OccludeConfig
 from tests import geometry_reference as ref
 from tests.factories import protos, write_scenarios
 

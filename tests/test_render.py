@@ -15,7 +15,8 @@ from matplotlib.colors import to_rgb
 
 from occsim.convert import convert
 from occsim.errors import OccsimError
-from occsim.observability import OccludeConfig, make_sample
+from occsim.observability import make_sample
+from occsim.protocol import OccludeConfig
 from occsim.render import COLORS, MODE_CMAP, Prediction, draw_predictions, draw_sample, render, render_dataset
 from occsim.scene import Scene
 from tests.factories import box_scene, write_scenarios

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from occsim.convert import convert
-from occsim.observability import OccludeConfig
 from occsim.occlude import occlude
+from occsim.protocol import OccludeConfig
 from tests.factories import write_scenarios
 from tests.test_occlude import queue_scenario
 
