@@ -290,3 +290,22 @@ def test_the_papers_time_and_ego_sampling_from_the_command_line(generated_scenes
         text=True,
     )
     assert refused.returncode != 0 and "single occlusion of interest" in refused.stderr
+
+
+def test_resume_of_a_finished_dataset_keeps_it_and_other_options_are_refused(generated_scenes, tmp_path):
+    config = OccludeConfig(prob=0.5, seed=5)
+    occlude(generated_scenes, tmp_path / "s", config, workers=1, progress=False)
+    before = rows(tmp_path / "s")
+    summary = occlude(generated_scenes, tmp_path / "s", config, workers=1, resume=True, progress=False)
+    assert summary.shards_resumed == summary.shards and rows(tmp_path / "s") == before
+    with pytest.raises(OccsimError, match="other inputs or options"):
+        occlude(generated_scenes, tmp_path / "s", OccludeConfig(prob=0.25), workers=1, resume=True, progress=False)
+    again = convert(
+        [str(next(generated_scenes.parent.glob("*.tfrecord")))],
+        generated_scenes,
+        shard_size=4,
+        workers=1,
+        resume=True,
+        progress=False,
+    )
+    assert again.shards_resumed == again.shards

@@ -59,6 +59,8 @@ class Manifest:
         inputs: for each input file, its path, size and sha256 (and record count for TFRecords).
         shards: for each Parquet shard, its file name, rows and bytes.
         counts: row counts and the kind's own tallies, skipped records with reasons included.
+        plan: the options and inputs as the command that made the dataset gave them, which
+            ``--resume`` compares a later command's with.
     """
 
     kind: str
@@ -67,6 +69,7 @@ class Manifest:
     inputs: list[dict]
     shards: list[dict]
     counts: dict
+    plan: dict = field(default_factory=dict)
     occsim_version: str = field(default_factory=occsim_version)
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     python: str = field(default_factory=platform.python_version)

@@ -58,8 +58,7 @@ def prepare_output(folder: Path, plan: dict, shard_names: list[str], resume: boo
         if unfinished:
             previous = json.loads((folder / RUN_FILE).read_text())
         elif finished:
-            manifest = Manifest.read(folder)
-            previous = {"config": manifest.config, "inputs": manifest.inputs}
+            previous = Manifest.read(folder).plan
         else:
             raise OccsimError(f"{folder} holds shards but no record of the run that made them; pass --overwrite")
         if previous != plan:
@@ -84,9 +83,12 @@ def write_plan(folder: Path, plan: dict) -> None:
 
 
 def finish(folder: Path, manifest: Manifest) -> Path:
-    """Write the manifest, which marks the dataset complete, and drop the run file."""
+    """Write the manifest, which marks the dataset complete, with the run's plan, and drop the run file."""
+    run = folder / RUN_FILE
+    if run.exists():
+        manifest.plan = json.loads(run.read_text())
     path = manifest.write(folder)
-    (folder / RUN_FILE).unlink(missing_ok=True)
+    run.unlink(missing_ok=True)
     return path
 
 
