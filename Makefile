@@ -14,6 +14,7 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	$(BIN)/python -m pip install --quiet --no-deps $(WAYMO)
+	$(BIN)/python -c "from occsim.womd.scenario import compile_decoder; compile_decoder()"
 	touch $@
 
 demo: setup

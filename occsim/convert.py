@@ -31,7 +31,7 @@ from occsim.errors import OccsimError, RecordError
 from occsim.executor import Executor, report, run_tasks
 from occsim.scene import Scene
 from occsim.types import MapKind, ObjectType
-from occsim.womd.scenario import decode_scenario, describe_bad_record
+from occsim.womd.scenario import compile_decoder, decode_scenario, describe_bad_record
 from occsim.womd.tfrecord import count_records, read_records
 from occsim.womd.wire import WireError
 
@@ -293,6 +293,8 @@ def convert(
     plan = {"config": config, "inputs": [{k: e[k] for k in ("path", "bytes", "records", "used")} for e in described]}
     done = prepare_output(out, plan, [t.shard for t in tasks], resume, overwrite)
     todo = [t for t in tasks if t.shard not in done]
+    if todo:
+        compile_decoder(announce=progress)
     results = run_tasks(
         _convert_shard, todo, [t.stop - t.start for t in todo], runner, "convert", " scenarios", progress
     )

@@ -381,3 +381,15 @@ def test_an_unknown_type_code_is_a_bad_record_not_a_crash(tmp_path):
     assert info.value.index == 1
     summary = convert([str(path)], tmp_path / "skip", workers=1, on_error="skip", progress=False)
     assert summary.tally.scenarios == 1 and len(summary.tally.skipped) == 1
+
+
+def test_a_run_that_must_compile_the_decoder_says_so_first(tmp_path, monkeypatch, capsys, real_tfrecord):
+    import occsim.womd.scenario as scenario
+
+    assert scenario.decoder_is_compiled()  # make setup, or an earlier test, compiled it into the cache
+    monkeypatch.setattr(scenario, "decoder_is_compiled", lambda: False)
+    convert([str(real_tfrecord)], tmp_path / "scenes", workers=1, progress=True)
+    err = capsys.readouterr().err
+    assert err.index(scenario.COMPILE_NOTICE) < err.index("convert")
+    convert([str(real_tfrecord)], tmp_path / "quiet", workers=1, progress=False)
+    assert scenario.COMPILE_NOTICE not in capsys.readouterr().err

@@ -6,6 +6,9 @@ module gives it arrays to fill, runs it, and assembles the scene from them.
 
 from __future__ import annotations
 
+import os
+import sys
+
 import numpy as np
 
 from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Ragged, Scene, Signals, Tracks
@@ -72,6 +75,34 @@ def _walk(data: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
         else:
             out[name] = array[: len(cut[name])]
     return cnt, sc, out
+
+
+COMPILE_NOTICE = "compiling the WOMD decoder, once per environment, about a minute"
+
+
+def decoder_is_compiled() -> bool:
+    """Whether the decoder's machine code is at hand: compiled in this process, or in numba's cache."""
+    if k.walk.signatures:
+        return True
+    try:
+        cache = k.walk._cache
+        return os.path.exists(os.path.join(cache._cache_path, cache._cache_file._index_name))
+    except AttributeError:  # another layout of numba's cache: say nothing rather than something wrong
+        return True
+
+
+def compile_decoder(announce: bool = True) -> None:
+    """Compile the decoder in this process (and into numba's cache), first saying so on stderr if it must.
+
+    ``make setup`` runs this once, so that no run waits a silent minute; a process that forks
+    workers runs it before, so that they share the code instead of each compiling it.
+    """
+    if announce and not decoder_is_compiled():
+        print(COMPILE_NOTICE, file=sys.stderr, flush=True)
+    try:
+        _walk(np.frombuffer(b"\x2a\x01a", np.uint8))  # scenario_id "a": the walk's types, not a scene
+    except WireError:
+        pass
 
 
 def _ragged(values: np.ndarray, owners: np.ndarray, rows: int) -> Ragged:
