@@ -63,12 +63,12 @@ def _samples_counts(files: list[Path], single: bool) -> dict:
     hiding an agent, and samples without an occluder to choose, are counted too.
     """
     names = ["samples", "anchors", "occlusion_anchors", "occupied_anchors", "hidden_agents", "observed_agents"]
-    names += ["occluded_targets", "labels_unmatched", "labels_far"]
+    names += ["occluded_targets", "labels_unmatched", "labels_far", "label_reach_m"]
     if single:
         names += ["interest_with_hidden", "without_interest_occluder"]
     counts = dict.fromkeys(names, 0)
     columns = ["anchor_is_occlusion", "anchor_agent", "hidden", "observed", "interest_occluder"]
-    columns += ["interest_hidden", "labels_unmatched", "labels_far"]
+    columns += ["interest_hidden", "labels_unmatched", "labels_far", "label_reach"]
     for file in files:
         parquet = pq.ParquetFile(file)
         for group in range(parquet.num_row_groups):
@@ -89,6 +89,8 @@ def _samples_counts(files: list[Path], single: bool) -> dict:
             unmatched = int(table.column("labels_unmatched").to_numpy().sum())
             counts["labels_unmatched"] += unmatched
             counts["labels_far"] += int(table.column("labels_far").to_numpy().sum())
+            reach = table.column("label_reach").to_numpy()
+            counts["label_reach_m"] = round(max(counts["label_reach_m"], float(reach.max(initial=0.0))), 3)
             counts["occluded_targets"] += int(interest_hidden.sum()) - unmatched
             if single:
                 counts["interest_with_hidden"] += int((interest_hidden > 0).sum())

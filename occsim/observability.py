@@ -186,7 +186,7 @@ def _finish(d: _Draft, hidden: np.ndarray, polygons: np.ndarray, config: Occlude
     seen, seen_xy = _observed_anchors(d.boxes, observed, config.observed)
     occ_anchors, spacing = _anchors(interest, config, d.rng)
     targets = _occluded_targets(d.boxes[:, _AT_T], hidden[:, _AT_T], seen, interest, config)
-    owner, unmatched, far = _labels(occ_anchors, spacing, d.boxes[targets, _AT_T], config.label)
+    owner, unmatched, far, reach = _labels(occ_anchors, spacing, d.boxes[targets, _AT_T], config.label)
     occ_agent = np.full(len(owner), -1, np.int64)
     occ_agent[owner >= 0] = targets[owner[owner >= 0]]
     return _assemble(
@@ -204,6 +204,7 @@ def _finish(d: _Draft, hidden: np.ndarray, polygons: np.ndarray, config: Occlude
         interest_hidden=len(targets),
         labels_unmatched=unmatched,
         labels_far=far,
+        label_reach=reach,
         config=config,
     )
 
@@ -262,13 +263,14 @@ def _occluded_targets(
 
 def _labels(
     anchors: np.ndarray, spacing: float, boxes: np.ndarray, rule: Label
-) -> tuple[np.ndarray, int, int]:
+) -> tuple[np.ndarray, int, int, float]:
     """Each occlusion anchor's agent (a row of ``boxes``, -1 when free), and the agents the labels miss.
 
     Returns:
-        ``(owner (N,), unmatched, far)``: ``unmatched`` agents own no anchor (there were fewer
-        anchors than agents, or none in an agent's box); ``far`` agents' nearest own anchor lies
-        beyond ``LABEL_REACH`` spacings of their centre.
+        ``(owner (N,), unmatched, far, reach)``: ``unmatched`` agents own no anchor (there were
+        fewer anchors than agents, or none in an agent's box); ``far`` agents' nearest own anchor
+        lies beyond ``LABEL_REACH`` spacings of their centre; ``reach`` is the farthest any agent
+        lies from its nearest own anchor (m, 0 without agents).
     """
     if rule == Label.matched:
         _, owner = label_matched(anchors, boxes[:, :2])
@@ -278,7 +280,8 @@ def _labels(
     reach = np.full(len(boxes), np.inf)
     np.minimum.at(reach, owner[owned], np.linalg.norm(anchors[owned] - boxes[owner[owned], :2], axis=1))
     found = np.isfinite(reach)
-    return owner, int((~found).sum()), int((reach[found] > LABEL_REACH * spacing).sum())
+    far = int((reach[found] > LABEL_REACH * spacing).sum())
+    return owner, int((~found).sum()), far, float(reach[found].max(initial=0.0))
 
 
 def _assemble(

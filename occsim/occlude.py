@@ -54,6 +54,8 @@ class SampleTally:
     labels_unmatched: int = 0
     """Hidden agents in the occlusion of interest that own no anchor."""
     labels_far: int = 0
+    label_reach_m: float = 0.0
+    """The farthest any hidden agent in an occlusion of interest lies from its own anchor."""
     """Hidden agents in the occlusion of interest whose anchor lies beyond 1.5 anchor spacings."""
     without_sample: dict = field(default_factory=dict)
 
@@ -72,9 +74,12 @@ class SampleTally:
         self.without_interest_occluder += single and sample.interest_occluder < 0
         self.labels_unmatched += sample.labels_unmatched
         self.labels_far += sample.labels_far
+        self.label_reach_m = max(self.label_reach_m, sample.label_reach)
 
     def merge(self, other: SampleTally) -> None:
+        reach = max(self.label_reach_m, other.label_reach_m)
         add_counts(self, other)
+        self.label_reach_m = reach
 
 
 @dataclass(frozen=True)
@@ -258,7 +263,8 @@ def format_summary(summary: OccludeSummary, config: OccludeConfig) -> str:
         f"  anchors        {t.anchors} ({t.occlusion_anchors} in occlusions, {t.occupied_anchors} occupied)",
         f"  targets        {t.occluded_targets} hidden agents in the occlusions of interest, one anchor each"
         + (f"; {t.labels_unmatched} without an anchor" if t.labels_unmatched else "")
-        + (f"; {t.labels_far} with theirs beyond 1.5 spacings" if t.labels_far else ""),
+        + (f"; {t.labels_far} with theirs beyond 1.5 spacings" if t.labels_far else "")
+        + f"; the farthest {t.label_reach_m:.2f} m from its anchor",
     ]
     if config.interest == Interest.single and t.samples:
         lines.append(

@@ -52,6 +52,7 @@ class Sample:
         interest_hidden: agents hidden at t inside the occlusion of interest (the occluded targets).
         labels_unmatched: of those, agents that own no anchor (fewer anchors than agents).
         labels_far: of those, agents whose anchor lies beyond 1.5 anchor spacings of their centre.
+        label_reach: the farthest any of those lies from its own anchor (m), 0 when there is none.
     """
 
     scenario_id: str
@@ -84,6 +85,7 @@ class Sample:
     interest_hidden: int
     labels_unmatched: int
     labels_far: int
+    label_reach: float
 
     @property
     def occupied(self) -> np.ndarray:

@@ -65,6 +65,7 @@ def test_a_crowd_behind_a_bus_gives_each_pedestrian_its_own_anchor(interest):
     assert len({int(o[0]) for o in owned}) == 5
     reach = [np.linalg.norm(sample.anchors[o[0]] - sample.history[a, -1, :2]) for a, o in zip(crowd, owned)]
     assert max(reach) <= 1.5 * sample.anchor_spacing
+    assert sample.label_reach == pytest.approx(max(reach), abs=1e-4)
     assert sample.labels_unmatched == sample.labels_far == 0
     assert (sample.anchor_agent[sample.anchor_is_occlusion] >= 0).sum() == 5
 

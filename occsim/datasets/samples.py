@@ -74,6 +74,7 @@ SAMPLES_SCHEMA = pa.schema(
         _field("interest_hidden", pa.int32(), "Agents hidden at t inside the occlusion of interest."),
         _field("labels_unmatched", pa.int32(), "Of those, agents that own no occlusion anchor."),
         _field("labels_far", pa.int32(), "Of those, agents whose anchor lies beyond 1.5 spacings of their centre."),
+        _field("label_reach", pa.float32(), "The farthest any of those lies from its own anchor (m), 0 if none."),
     ],
     metadata={"occsim.kind": "samples", "occsim.schema_version": str(SAMPLES_SCHEMA_VERSION)},
 )
@@ -143,6 +144,7 @@ def samples_to_table(samples: list[Sample]) -> pa.Table:
     )
     cols["anchor_agent"] = list_array(_cat([s.anchor_agent for s in samples], np.int32), n_anchors, pa.int32())
     cols["anchor_spacing"] = pa.array([s.anchor_spacing for s in samples], pa.float32())
+    cols["label_reach"] = pa.array([s.label_reach for s in samples], pa.float32())
     for name in _LABEL_COUNTS:
         cols[name] = pa.array([getattr(s, name) for s in samples], pa.int32())
     return pa.Table.from_pydict(cols, schema=SAMPLES_SCHEMA)
@@ -193,6 +195,7 @@ def table_to_samples(table: pa.Table) -> list[Sample]:
     map_y = split("map_y", 2)[0]
     shadows = col["shadows_wkb"].to_pylist()
     spacing = col["anchor_spacing"].to_numpy()
+    reach = col["label_reach"].to_numpy()
     counts = {name: col[name].to_numpy() for name in _LABEL_COUNTS}
     out = []
     for r in range(rows):
@@ -234,6 +237,7 @@ def table_to_samples(table: pa.Table) -> list[Sample]:
                 anchor_is_occlusion=one["anchor_is_occlusion"],
                 anchor_agent=one["anchor_agent"],
                 anchor_spacing=float(spacing[r]),
+                label_reach=float(reach[r]),
                 **{name: int(counts[name][r]) for name in _LABEL_COUNTS},
             )
         )
