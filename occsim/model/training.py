@@ -333,7 +333,9 @@ def train(
         skip=step * accumulation * train_config.batch_size,
     )
 
-    @tf.function(input_signature=[dataset.element_spec])
+    # No tensor decides Python control flow here (Keras' optimizer uses ops.cond), so AutoGraph
+    # would only rewrite the code first, a third of the tracing time.
+    @tf.function(input_signature=[dataset.element_spec], autograph=False)
     def micro_step(batch):
         with tf.GradientTape() as tape:
             parts = training_loss(model, batch, train_config.occupancy_pos_weight, train_config.loss_weights)
@@ -412,7 +414,7 @@ def predict(
 
     signature = tensor_specs(model.model_config, INPUT_KEYS, batched=True)
 
-    @tf.function(input_signature=[signature])
+    @tf.function(input_signature=[signature], autograph=False)
     def forward(inputs):
         # Only the real anchors go through the heads, packed in example order: padding is often
         # most of a batch's anchors, and the heads most of the work.
