@@ -173,7 +173,7 @@ def build_table(
     for name, occlude_config in sets.items():
         path = out / "samples" / name
         if (path / MANIFEST).exists() and Manifest.read(path).config == occlude_config.as_dict():
-            continue  # finished by an earlier run of the same table
+            continue  # finished by an earlier run of the same table: not even its inputs are hashed again
         _say(progress, f"samples {name}: {_describe(occlude_config)}")
         occlude(scenes, path, occlude_config, workers=workers, resume=True, progress=progress)
     summary_seconds["samples"] = time.perf_counter() - started
