@@ -1,13 +1,26 @@
-"""Training and prediction throughput of the Scene Informer on this machine.
+"""Training throughput of the Scene Informer, against the textbook training step measured in the same run.
 
-Synthetic examples of realistic size (by default 60 agents, 300 polylines of 20 points and 200
-anchors, as a busy WOMD scene within 60 m) are streamed through ``occsim.model.training.train``
-for a few steps per model config; the first step, which traces the graph, is not timed. Each
-config runs in its own process so that its peak RSS is its own. Prediction throughput is
-printed beside training as the baseline it should exceed (a training step also runs the
-backward pass and the optimizer).
+The samples are the demo's: generated traffic (``occsim synth``, ``--scenarios`` of them),
+converted, and occluded in the paper's training variant (occ. inf.), made once and kept under
+``OCCSIM_BENCH_DIR`` (default /tmp/occsim-bench). Their scenes differ in size, so a batch's
+padding varies as in WOMD. Each model config runs in its own process, so that its peak RSS is its
+own. There two training steps take turns on the same batches (``make_dataset``'s first ones),
+each with its own copy of the model (same seed) and its own AdamW:
 
-    python benchmarks/train.py [--configs tiny default] [--steps 4] [--batch-size 2]
+- plain: the textbook Keras step, the loss of the model's full outputs
+  (``scene_informer_loss(model(batch, training=True), batch)``) in an AutoGraph ``tf.function``;
+- occsim: ``occsim.model.training.make_train_step``, the step ``train`` runs (the mode and
+  trajectory heads only on the anchors the loss terms train).
+
+Each step runs ``--rounds`` turns of ``--steps`` steps; its fastest turn counts, and the spread
+(slowest turn over fastest) shows how noisy the machine was. The first call of each, which traces
+and optimises the graph, is timed on its own. Then ``occsim.model.training.train`` runs
+``--train-steps`` steps end to end as ``occsim train`` does, reading the samples from Parquet
+(input pipeline, logging, checkpoint; its first step untimed), and prediction throughput is
+printed beside.
+
+    python benchmarks/train.py [--configs tiny default] [--scenarios 60] [--batch-size 8]
+                               [--steps 10] [--rounds 3] [--train-steps 100]
 """
 
 from __future__ import annotations
@@ -19,6 +32,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 import argparse
 import json
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -29,78 +43,94 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from occsim.config import TIMING  # noqa: E402
-from occsim.types import MapKind, ObjectType  # noqa: E402
+WORK = Path(os.environ.get("OCCSIM_BENCH_DIR", "/tmp/occsim-bench"))
+TURN_BATCHES = 6
+"""Distinct batches a turn cycles through."""
 
 
-def synthetic_example(rng: np.random.Generator, agents: int, polylines: int, points: int, anchors: int) -> dict:
-    """One example of the training format with the given sizes: agents moving at constant
-    velocity, polylines as smooth walks with 1.5 m spacing, anchors at the agents' positions and
-    on a 1.5 m grid, a tenth of those occupied."""
-    history, future, dt = TIMING.history_steps, TIMING.future_steps, TIMING.step_seconds
-    position = rng.uniform(-60, 60, (agents, 2))
-    velocity = rng.normal(0, 5, (agents, 2))
-    times = (np.arange(history) - (history - 1)) * dt
-    xy = position[:, None] + times[None, :, None] * velocity[:, None]
-    heading = np.arctan2(velocity[:, 1], velocity[:, 0])
-    rows = np.concatenate(
-        [
-            xy,
-            np.broadcast_to(np.stack([np.cos(heading), np.sin(heading)], -1)[:, None], (agents, history, 2)),
-            np.broadcast_to(velocity[:, None], (agents, history, 2)),
-            np.broadcast_to(np.array([4.5, 2.0]), (agents, history, 2)),
-        ],
-        axis=-1,
-    )
-    agent_mask = rng.random((agents, history)) > 0.1
+def make_samples(scenarios: int) -> Path:
+    """The samples of ``scenarios`` generated scenarios (occ. inf.), made once."""
+    from occsim.convert import convert
+    from occsim.datasets.manifest import MANIFEST
+    from occsim.occlude import occlude
+    from occsim.protocol import OccludeConfig
+    from occsim.synth import synthesize
 
-    angle = rng.uniform(-np.pi, np.pi, polylines)[:, None] + np.cumsum(rng.normal(0, 0.05, (polylines, points)), 1)
-    steps = 1.5 * np.stack([np.cos(angle), np.sin(angle)], -1)
-    map_points = rng.uniform(-60, 60, (polylines, 1, 2)) + np.cumsum(steps, axis=1)
-    map_mask = np.arange(points)[None] < rng.integers(2, points + 1, polylines)[:, None]
-
-    grid = anchors - agents
-    side = int(np.ceil(np.sqrt(grid)))
-    cells = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:grid] * 1.5 + [
-        10.0,
-        5.0,
-    ]
-    anchor_xy = np.concatenate([position, cells])
-    occupied = np.concatenate([np.ones(agents, bool), rng.random(grid) < 0.1])
-    anchor_velocity = np.concatenate([velocity, rng.normal(0, 5, (grid, 2))])
-    target = anchor_xy[:, None] + np.arange(1, future + 1)[None, :, None] * dt * anchor_velocity[:, None]
-    return {
-        "agent_history": (rows * agent_mask[..., None]).astype(np.float32),
-        "agent_mask": agent_mask,
-        "agent_type": rng.choice([ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST], agents).astype(
-            np.int32
-        ),
-        "map_points": (map_points * map_mask[..., None]).astype(np.float32),
-        "map_mask": map_mask,
-        "map_kind": rng.choice([MapKind.LANE, MapKind.ROAD_LINE, MapKind.ROAD_EDGE], polylines).astype(np.int32),
-        "map_subtype": rng.integers(0, 9, polylines).astype(np.int32),
-        "anchors": anchor_xy.astype(np.float32),
-        "anchor_is_occlusion": np.arange(anchors) >= agents,
-        "occupied": occupied,
-        "target": (target * occupied[:, None, None]).astype(np.float32),
-        "target_mask": np.broadcast_to(occupied[:, None], (anchors, future)).copy(),
-    }
+    folder = WORK / f"train-{scenarios}"
+    samples = folder / "samples"
+    if not (samples / MANIFEST).exists():
+        shutil.rmtree(folder, ignore_errors=True)
+        synthesize(folder / "womd", scenarios, shards=2, seed=0, workers=2, progress=False)
+        convert([str(folder / "womd")], folder / "scenes", workers=2, progress=False)
+        occlude(folder / "scenes", samples, OccludeConfig(prob=0.0), workers=2, progress=False)
+    return samples
 
 
-def measure(name: str, args: argparse.Namespace) -> dict:
-    """Train ``args.steps`` steps and predict twice; throughput and peak RSS of this process."""
+def steps_per_second(step, batches: list, steps: int) -> float:
+    """Optimizer steps per second of ``step`` over ``steps`` steps, cycling through ``batches``."""
+    start = time.perf_counter()
+    for i in range(steps):
+        float(step(batches[i % len(batches)])["total"])
+    return steps / (time.perf_counter() - start)
+
+
+def measure(name: str, samples: Path, args: argparse.Namespace) -> dict:
+    """Both steps in turns, then ``train`` and prediction; throughput and peak RSS of this process."""
+    from occsim.model import backend
+
+    tf = backend.load()
+    import keras
+
+    from occsim.datasets.samples import read_samples
+    from occsim.model.batching import make_dataset
     from occsim.model.config import ModelConfig, TrainConfig
-    from occsim.model.training import predict, train
+    from occsim.model.loss import scene_informer_loss
+    from occsim.model.network import build_model
+    from occsim.model.training import make_optimizer, make_train_step, predict, train
 
-    rng = np.random.default_rng(0)
-    examples = [
-        synthetic_example(rng, args.agents, args.polylines, args.points, args.anchors)
-        for _ in range(args.batch_size * 3)
-    ]
-    train_config = TrainConfig(batch_size=args.batch_size, grad_accumulation=1, shuffle_buffer=len(examples))
+    config = ModelConfig.named(name)
+    train_config = TrainConfig(batch_size=args.batch_size, grad_accumulation=1)
+    dataset = read_samples(samples)
+    examples = [sample.to_example() for sample in dataset]
+    stream = make_dataset(lambda: examples, args.batch_size, seed=0, repeat=True, model_config=config)
+    batches = list(stream.take(TURN_BATCHES))
+
+    def plain_step(model, optimizer):
+        @tf.function(input_signature=[stream.element_spec])
+        def step(batch):
+            with tf.GradientTape() as tape:
+                parts = scene_informer_loss(model(batch, training=True), batch, train_config.occupancy_pos_weight)
+            optimizer.apply(tape.gradient(parts["total"], model.trainable_variables), model.trainable_variables)
+            return parts
+
+        return step
+
+    steps, first = {}, {}
+    for kind in ("plain", "occsim"):
+        keras.utils.set_random_seed(0)
+        model = build_model(config)
+        optimizer = make_optimizer(train_config)
+        optimizer.build(model.trainable_variables)
+        if kind == "plain":
+            steps[kind] = plain_step(model, optimizer)
+        else:
+            steps[kind] = make_train_step(model, optimizer, train_config, stream.element_spec)
+        start = time.perf_counter()
+        steps[kind](batches[0])
+        first[kind] = time.perf_counter() - start
+    rates: dict[str, list[float]] = {kind: [] for kind in steps}
+    for _ in range(args.rounds):
+        for kind, step in steps.items():
+            rates[kind].append(steps_per_second(step, batches, args.steps))
+
     with tempfile.TemporaryDirectory() as out_dir:
         result = train(
-            lambda: examples, out_dir, ModelConfig.named(name), train_config, steps=args.steps, progress=False
+            lambda: (sample.to_example() for sample in dataset),
+            out_dir,
+            config,
+            train_config,
+            steps=args.train_steps,
+            progress=False,
         )
     # The clock starts when the first batch, which traces the graph, is out.
     outputs = predict(result.model, examples, args.batch_size)
@@ -112,6 +142,9 @@ def measure(name: str, args: argparse.Namespace) -> dict:
     return {
         "config": name,
         "parameters": int(sum(np.prod(v.shape) for v in result.model.trainable_variables)),
+        "first_step_s": first,
+        "step_samples_per_s": {kind: max(r) * args.batch_size for kind, r in rates.items()},
+        "spread": {kind: max(r) / min(r) for kind, r in rates.items()},
         "train_samples_per_s": result.samples_per_second,
         "predict_samples_per_s": predict_rate,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -121,32 +154,40 @@ def measure(name: str, args: argparse.Namespace) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--configs", nargs="+", default=["tiny", "default"])
-    parser.add_argument("--steps", type=int, default=4, help="optimizer steps per config (the first untimed)")
-    parser.add_argument("--batch-size", type=int, default=2)
-    parser.add_argument("--agents", type=int, default=60)
-    parser.add_argument("--polylines", type=int, default=300)
-    parser.add_argument("--points", type=int, default=20)
-    parser.add_argument("--anchors", type=int, default=200)
+    parser.add_argument("--scenarios", type=int, default=60, help="generated scenarios the samples come from")
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=10, help="optimizer steps per turn")
+    parser.add_argument("--rounds", type=int, default=3, help="turns of each step; the fastest counts")
+    parser.add_argument("--train-steps", type=int, default=100, help="optimizer steps of train(), the first untimed")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.anchors < args.agents:
-        parser.error("--anchors must be at least --agents (each observed agent has an anchor)")
+    samples = make_samples(args.scenarios)
     if args.one:
-        print(json.dumps(measure(args.one, args)))
+        print(json.dumps(measure(args.one, samples, args)))
         return
 
+    from occsim.datasets.samples import read_samples
+
+    anchors = [len(sample.anchors) for sample in read_samples(samples)]
     print(
-        f"{args.agents} agents, {args.polylines} polylines x {args.points} points, {args.anchors} anchors; "
-        f"batch {args.batch_size}, {args.steps} steps, {os.cpu_count()} CPUs"
+        f"{len(anchors)} samples of {args.scenarios} generated scenarios (occ. inf.), anchors {min(anchors)}.."
+        f"{max(anchors)} (mean {np.mean(anchors):.0f}); batch {args.batch_size}, {args.rounds} turns of "
+        f"{args.steps} steps, train() {args.train_steps} steps; {os.cpu_count()} CPUs"
     )
-    print(f"{'config':<8} {'params':>11} {'train/s':>9} {'predict/s':>10} {'train/predict':>14} {'peak RSS':>10}")
+    print(
+        f"{'config':<8} {'params':>11} {'first step s':>14} {'step samples/s':>16} {'speed-up':>9} {'spread':>11} "
+        f"{'train()/s':>10} {'predict/s':>10} {'peak RSS':>10}"
+    )
+    print(f"{'':<8} {'':>11} {'plain occsim':>14} {'plain  occsim':>16} {'':>9} {'plain occsim':>11}")
     for name in args.configs:
         command = [sys.executable, __file__, "--one", name, *sys.argv[1:]]
         row = json.loads(subprocess.run(command, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
-        ratio = row["train_samples_per_s"] / row["predict_samples_per_s"]
+        first, rate, spread = row["first_step_s"], row["step_samples_per_s"], row["spread"]
         print(
-            f"{row['config']:<8} {row['parameters']:>11,} {row['train_samples_per_s']:>9.2f} "
-            f"{row['predict_samples_per_s']:>10.2f} {ratio:>14.2f} {row['peak_rss_mib']:>7.0f} MiB"
+            f"{row['config']:<8} {row['parameters']:>11,} {first['plain']:>6.1f} {first['occsim']:>7.1f} "
+            f"{rate['plain']:>7.2f} {rate['occsim']:>8.2f} {rate['occsim'] / rate['plain']:>8.2f}x "
+            f"{spread['plain']:>5.2f} {spread['occsim']:>5.2f} {row['train_samples_per_s']:>10.2f} "
+            f"{row['predict_samples_per_s']:>10.2f} {row['peak_rss_mib']:>7.0f} MiB"
         )
 
 

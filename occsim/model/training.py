@@ -278,6 +278,26 @@ def training_loss(
     }
 
 
+def make_train_step(model: SceneInformer, optimizer, train_config: TrainConfig, batch_spec: dict):
+    """``train``'s traced micro-step: a padded batch (``batch_spec``, as ``make_dataset``'s
+    elements) in, its ``training_loss`` parts out, the gradients given to ``optimizer`` (which
+    applies them, or accumulates them under gradient accumulation)."""
+    import tensorflow as tf
+
+    # No tensor decides Python control flow here (Keras' optimizer uses ops.cond), so AutoGraph
+    # would only rewrite the code first, a third of the tracing time.
+    @tf.function(input_signature=[batch_spec], autograph=False)
+    def micro_step(batch):
+        with tf.GradientTape() as tape:
+            parts = training_loss(model, batch, train_config.occupancy_pos_weight, train_config.loss_weights)
+            scaled = optimizer.scale_loss(parts["total"])
+        gradients = tape.gradient(scaled, model.trainable_variables)
+        optimizer.apply(gradients, model.trainable_variables)
+        return parts
+
+    return micro_step
+
+
 def train(
     example_factory: Callable[[], Iterable[dict[str, Any]]],
     out_dir: str | Path,
@@ -333,17 +353,7 @@ def train(
         skip=step * accumulation * train_config.batch_size,
     )
 
-    # No tensor decides Python control flow here (Keras' optimizer uses ops.cond), so AutoGraph
-    # would only rewrite the code first, a third of the tracing time.
-    @tf.function(input_signature=[dataset.element_spec], autograph=False)
-    def micro_step(batch):
-        with tf.GradientTape() as tape:
-            parts = training_loss(model, batch, train_config.occupancy_pos_weight, train_config.loss_weights)
-            scaled = optimizer.scale_loss(parts["total"])
-        gradients = tape.gradient(scaled, model.trainable_variables)
-        optimizer.apply(gradients, model.trainable_variables)
-        return parts
-
+    micro_step = make_train_step(model, optimizer, train_config, dataset.element_spec)
     writer = tf.summary.create_file_writer(str(out_dir / LOG_DIR))
     bar = tqdm(total=steps, initial=step, disable=not progress, unit="step", dynamic_ncols=True)
     interval = _Meter()
