@@ -274,9 +274,9 @@ def make_dataset(
 
     Examples are read one at a time. If a whole pass of prepared examples takes at most
     ``cache_bytes``, it is kept, and later passes replay it instead of calling the factory: reading
-    and preparing a small dataset each pass cost more than training on it. A larger dataset
-    streams every pass, its first holding at most ``cache_bytes``. Either way the batches are the
-    same.
+    a sample from Parquet and preparing it takes a good part of what a small model's step spends
+    on it. A larger dataset streams every pass, its first holding at most ``cache_bytes``. Either
+    way the batches are the same.
     """
     import tensorflow as tf
 
@@ -311,4 +311,9 @@ def make_dataset(
         dataset = dataset.repeat(int(repeat))
     if skip:
         dataset = dataset.skip(skip)
-    return dataset.padded_batch(batch_size).prefetch(tf.data.AUTOTUNE)
+    # A fixed read-ahead, and no autotuning: deleting an iterator waits for tf.data's autotuning
+    # thread to wake up from its sleep, which stalled a training run's end by up to 20 s. Two
+    # batches are enough to hide the input pipeline behind a training step.
+    options = tf.data.Options()
+    options.autotune.enabled = False
+    return dataset.padded_batch(batch_size).prefetch(2).with_options(options)
