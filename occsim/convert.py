@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from occsim.config import STORAGE
-from occsim.datasets.manifest import Manifest, add_counts
-from occsim.datasets.output import ShardWriter, finish, prepare_output
+from occsim.datasets.manifest import Manifest, add_counts, file_digest
+from occsim.datasets.output import ShardWriter, Written, claim_output, finish
 from occsim.datasets.scenes import (
     MM_COLUMNS,
     SCENES_SCHEMA,
@@ -32,7 +32,7 @@ from occsim.executor import Executor, report, run_tasks
 from occsim.scene import Scene
 from occsim.types import MapKind, ObjectType
 from occsim.womd.scenario import compile_decoder, decode_scenario, describe_bad_record
-from occsim.womd.tfrecord import count_records, read_records
+from occsim.womd.tfrecord import read_records, scan_records
 from occsim.womd.wire import WireError
 
 ON_ERROR = ("fail", "skip")
@@ -100,8 +100,8 @@ class ShardTask:
 class ShardResult:
     task: ShardTask
     rows: int
-    bytes_out: int
     tally: Tally
+    written: Written
     crc_digest: str
     """sha256 of the stored CRC32C of every record the shard read: its inputs' fingerprint."""
 
@@ -202,11 +202,11 @@ def _convert_shard(task: ShardTask) -> ShardResult:
         if batch:
             flush()
         rows = writer.rows
-        bytes_out = writer.close({"occsim.tally": json.dumps(asdict(tally)), "occsim.crc_digest": crcs.hexdigest()})
+        written = writer.close({"occsim.tally": json.dumps(asdict(tally)), "occsim.crc_digest": crcs.hexdigest()})
     except BaseException:
         writer.abort()
         raise
-    return ShardResult(task, rows, bytes_out, tally, crcs.hexdigest())
+    return ShardResult(task, rows, tally, written, crcs.hexdigest())
 
 
 def plan_convert(
@@ -214,8 +214,9 @@ def plan_convert(
 ) -> tuple[list[ShardTask], list[dict], list[dict]]:
     """Split the inputs into shard tasks: ``(tasks, inputs, skipped)``.
 
-    Under ``on_error="skip"`` a file that cannot be read at all (empty, not a
-    TFRecord) is listed as skipped instead of stopping the run.
+    Under ``on_error="skip"`` a file that cannot be read to its end (empty, not a
+    TFRecord, a damaged length header or GZIP stream) gives the records before the
+    damage, and the rest of it is listed as skipped, with the reason.
     """
     if shard_size < 1:
         raise OccsimError(f"--shard-size must be at least 1 (got {shard_size})")
@@ -228,17 +229,22 @@ def plan_convert(
     for i, path in enumerate(resolve_inputs(inputs)):
         if remaining is not None and remaining <= 0:
             break
-        try:
-            records = count_records(path)
-        except RecordError as error:
-            if on_error == "fail":
-                raise
-            skipped.append({"path": error.path, "record": error.index, "reason": error.reason})
-            continue
+        records, error = scan_records(path)
+        if error is not None and on_error == "fail":
+            raise error
         take = records if remaining is None else min(records, remaining)
+        if error is not None and take == records:
+            skipped.append(
+                {
+                    "path": error.path,
+                    "record": error.index,
+                    "reason": f"{error.reason}; the file cannot be read past it",
+                    "rest_of_file": True,
+                }
+            )
         if remaining is not None:
             remaining -= take
-        described.append({"path": str(path), "bytes": path.stat().st_size, "records": records, "used": take})
+        described.append({"path": str(path), "bytes": path.stat().st_size, "records": records, "taken": take})
         for part, start in enumerate(range(0, take, shard_size)):
             stop = min(start + shard_size, take)
             tasks.append(ShardTask(str(path), start, stop, f"scenes-{i:05d}-{part:05d}.parquet", str(out), on_error))
@@ -290,55 +296,68 @@ def convert(
         "compression": STORAGE.compression,
         "position_scale": STORAGE.position_scale,
     }
-    plan = {"config": config, "inputs": [{k: e[k] for k in ("path", "bytes", "records", "used")} for e in described]}
-    done = prepare_output(out, plan, [t.shard for t in tasks], resume, overwrite)
-    todo = [t for t in tasks if t.shard not in done]
-    if todo:
-        compile_decoder(announce=progress)
-    results = run_tasks(
-        _convert_shard, todo, [t.stop - t.start for t in todo], runner, "convert", " scenarios", progress
-    )
-    by_shard = {r.task.shard: r for r in results}
-    tally = Tally(skipped=list(skipped))
-    shards = []
-    for task in tasks:
-        if task.shard in by_shard:
-            result = by_shard[task.shard]
-            tally.merge(result.tally)
-            entry = {
-                "file": task.shard,
-                "rows": result.rows,
-                "bytes": result.bytes_out,
-                "input": task.path,
-                "first_record": task.start,
-                "records": task.stop - task.start,
-                "crc_digest": result.crc_digest,
-                "tally": asdict(result.tally),
-            }
-        else:
-            entry = _resumed_entry(out, task)
+    plan = {"config": config, "inputs": described}
+    with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:
+        todo = [t for t in tasks if t.shard not in done]
+        if todo:
+            compile_decoder(announce=progress)
+        results = run_tasks(
+            _convert_shard, todo, [t.stop - t.start for t in todo], runner, "convert", " scenarios", progress
+        )
+        by_shard = {r.task.shard: r for r in results}
+        tally = Tally(skipped=list(skipped))
+        shards = []
+        for task in tasks:
+            if task.shard in by_shard:
+                result = by_shard[task.shard]
+                entry = {
+                    "file": task.shard,
+                    "rows": result.rows,
+                    "bytes": result.written.bytes,
+                    "sha256": result.written.sha256,
+                    "input": task.path,
+                    "first_record": task.start,
+                    "records": task.stop - task.start,
+                    "crc_digest": result.crc_digest,
+                    "tally": asdict(result.tally),
+                }
+            else:
+                entry = _resumed_entry(out, task)
             tally.merge(Tally(**entry["tally"]))
-        shards.append(entry)
-    for entry in described:
-        # the input's fingerprint: its shards' digests of record CRCs, in order
-        h = hashlib.sha256()
-        for shard in shards:
-            if shard["input"] == entry["path"]:
-                h.update(bytes.fromhex(shard["crc_digest"]))
-        entry["crc_digest"] = h.hexdigest()
-    counts = asdict(tally)
-    manifest = Manifest(
-        kind="scenes",
-        schema_version=SCENES_SCHEMA_VERSION,
-        config=config,
-        inputs=described,
-        shards=shards,
-        counts=counts,
-    )
-    finish(out, manifest)
+            shards.append(entry)
+        manifest = Manifest(
+            kind="scenes",
+            schema_version=SCENES_SCHEMA_VERSION,
+            config=config,
+            inputs=[_input_entry(entry, shards, tally.skipped) for entry in described],
+            shards=shards,
+            counts=asdict(tally),
+        )
+        finish(out, manifest)
     return ConvertSummary(
         str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done), time.perf_counter() - started
     )
+
+
+def _input_entry(planned: dict, shards: list[dict], skipped: list[dict]) -> dict:
+    """An input file's manifest entry: what it holds, what became rows, what was skipped, and its fingerprint."""
+    path = planned["path"]
+    mine = [s for s in shards if s["input"] == path]
+    h = hashlib.sha256()  # the fingerprint of its records: its shards' digests of record CRCs, in order
+    for shard in mine:
+        h.update(bytes.fromhex(shard["crc_digest"]))
+    entry = {
+        "path": path,
+        "bytes": planned["bytes"],
+        "records": planned["records"],
+        "used": sum(s["rows"] for s in mine),
+        "skipped": sum(s["path"] == path and not s.get("rest_of_file") for s in skipped),
+        "crc_digest": h.hexdigest(),
+    }
+    rest = [s["record"] for s in skipped if s["path"] == path and s.get("rest_of_file")]
+    if rest:
+        entry["unreadable_from"] = rest[0]
+    return entry
 
 
 def _resumed_entry(out: Path, task: ShardTask) -> dict:
@@ -354,6 +373,7 @@ def _resumed_entry(out: Path, task: ShardTask) -> dict:
         "file": task.shard,
         "rows": meta.num_rows,
         "bytes": path.stat().st_size,
+        "sha256": file_digest(path),
         "input": task.path,
         "first_record": task.start,
         "records": task.stop - task.start,

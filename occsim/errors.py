@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+
 
 class OccsimError(Exception):
     """A problem with the user's input or arguments, reported without a traceback."""
@@ -15,3 +17,15 @@ class RecordError(OccsimError):
         self.index = index
         self.reason = reason
         super().__init__(f"{self.path}, record {index}: {reason}")
+
+
+def write_failed(path, exc: OSError) -> OccsimError:
+    """A failed write (a full disk, a folder made read-only) as a one-line error naming the file."""
+    full = exc.errno == errno.ENOSPC or "No space left" in str(exc)
+    reason = "the disk is full" if full else (exc.strerror or str(exc))
+    return OccsimError(
+        f"{path}: cannot write it: {reason}; what was finished is kept, and the same command with --resume "
+        "continues once there is room"
+        if full
+        else f"{path}: cannot write it: {reason}"
+    )

@@ -5,11 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from occsim.datasets.arrow import flat_numpy
 from occsim.datasets.manifest import Manifest
-from occsim.datasets.output import shard_files
+from occsim.datasets.output import parquet_file, reading, shard_files, verify_shard
 from occsim.errors import OccsimError
 from occsim.types import MapKind, ObjectType
 
@@ -17,20 +16,35 @@ from occsim.types import MapKind, ObjectType
 def _tally_codes(files: list[Path], column: str, names: dict[int, str]) -> tuple[int, dict[str, int]]:
     counts = np.zeros(max(names) + 1, np.int64)
     for file in files:
-        parquet = pq.ParquetFile(file)
+        parquet = parquet_file(file)
         for group in range(parquet.num_row_groups):
-            codes, _ = flat_numpy(parquet.read_row_group(group, columns=[column]).column(0))
+            with reading(file):
+                codes, _ = flat_numpy(parquet.read_row_group(group, columns=[column]).column(0))
             counts += np.bincount(codes.astype(np.int64), minlength=len(counts))[: len(counts)]
     return int(counts.sum()), {name: int(counts[code]) for code, name in names.items()}
 
 
-def dataset_info(path: str | Path) -> dict:
-    """Facts about a dataset: its kind, schema version, counts (from the data) and provenance."""
+def dataset_info(path: str | Path, verify: bool = False) -> dict:
+    """Facts about a dataset: its kind, schema version, counts (from the data) and provenance.
+
+    The shards are checked against the manifest: each is there, with the size and rows it records,
+    and with ``verify`` the sha256 too.
+
+    Raises:
+        OccsimError: the folder is not a dataset, or a shard is missing, damaged or not the one
+            the manifest lists; the message names it.
+    """
     path = Path(path)
     if not path.is_dir():
         raise OccsimError(f"{path}: no such dataset folder")
     manifest = Manifest.read(path)
     files = shard_files(path)
+    for file, entry in zip(files, manifest.shards):
+        if verify:
+            verify_shard(file)
+        rows = parquet_file(file).metadata.num_rows
+        if rows != entry["rows"]:
+            raise OccsimError(f"{file} holds {rows} rows where the manifest records {entry['rows']}: it was replaced")
     facts = {
         "kind": manifest.kind,
         "schema_version": manifest.schema_version,
@@ -38,9 +52,10 @@ def dataset_info(path: str | Path) -> dict:
         "created": manifest.created,
         "shards": len(files),
         "bytes": sum(f.stat().st_size for f in files),
+        "checked": _checked(manifest, verify),
     }
     if manifest.kind == "scenes":
-        facts["scenarios"] = sum(pq.read_metadata(f).num_rows for f in files)
+        facts["scenarios"] = sum(e["rows"] for e in manifest.shards)
         facts["tracks"], facts["tracks_by_type"] = _tally_codes(
             files, "track_type", {t.value: t.name.lower() for t in ObjectType}
         )
@@ -54,6 +69,15 @@ def dataset_info(path: str | Path) -> dict:
     facts["config"] = manifest.config
     facts["inputs"] = manifest.inputs
     return facts
+
+
+def _checked(manifest: Manifest, verify: bool) -> str:
+    unrecorded = sum("sha256" not in e for e in manifest.shards)
+    if not verify:
+        return "shard sizes and rows (--verify checks every sha256)"
+    if unrecorded:
+        return f"sizes and rows; {unrecorded} shards have no sha256 to check (made before occsim recorded them)"
+    return "sha256 of every shard"
 
 
 def _samples_counts(files: list[Path], single: bool) -> dict:
@@ -70,9 +94,10 @@ def _samples_counts(files: list[Path], single: bool) -> dict:
     columns = ["anchor_is_occlusion", "anchor_agent", "hidden", "observed", "interest_occluder"]
     columns += ["interest_hidden", "labels_unmatched", "labels_far", "label_reach"]
     for file in files:
-        parquet = pq.ParquetFile(file)
+        parquet = parquet_file(file)
         for group in range(parquet.num_row_groups):
-            table = parquet.read_row_group(group, columns=columns)
+            with reading(file):
+                table = parquet.read_row_group(group, columns=columns)
             counts["samples"] += table.num_rows
             occlusion, _ = flat_numpy(table.column("anchor_is_occlusion"))
             agent, _ = flat_numpy(table.column("anchor_agent"))
@@ -102,7 +127,8 @@ def scenario_ids(path: str | Path) -> list[str]:
     """Every scenario id in a dataset, in order."""
     ids: list[str] = []
     for file in shard_files(path):
-        ids.extend(pq.read_table(file, columns=["scenario_id"]).column(0).to_pylist())
+        with reading(file):
+            ids.extend(parquet_file(file).read(columns=["scenario_id"]).column(0).to_pylist())
     return list(dict.fromkeys(ids))
 
 

@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 
 from occsim.config import GEOMETRY, STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
-from occsim.datasets.output import ShardWriter, finish, prepare_output, shard_files
+from occsim.datasets.output import ShardWriter, Written, claim_output, finish, shard_files, verify_shard
 from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
 from occsim.datasets.scenes import HEIGHT_COLUMNS, LINK_COLUMNS, SCENES_SCHEMA, SCENES_SCHEMA_VERSION, iter_shard
 from occsim.errors import OccsimError
@@ -140,17 +140,28 @@ def _without_huge_pages():
         _set_madvise_hugepage(before)
 
 
-def _occlude_shard(task: OccludeTask) -> tuple[str, int, int, SampleTally, str]:
-    """Make one samples shard: its name, rows, bytes and tally, and the sha256 of the scenes shard it read."""
-    # the input's digest is taken while the shard is worked on, on a core the work leaves free
+def _occlude_shard(task: OccludeTask) -> tuple[str, int, SampleTally, Written, str]:
+    """Make one samples shard: its name, rows, tally and file, and the sha256 of the scenes shard it read.
+
+    The scenes shard's digest is taken while it is worked on, on a core the work leaves
+    free, and checked against its manifest before the samples shard is made visible.
+    """
     with _without_huge_pages(), ThreadPoolExecutor(1, thread_name_prefix="occsim-digest") as hasher:
         digest = hasher.submit(file_digest, task.scenes)
-        return (*_occlude_scenes(task), digest.result())
+        tally = SampleTally()
+        writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA, behind=True)
+        try:
+            rows = _occlude_scenes(task, tally, writer)
+            verify_shard(task.scenes, digest.result())
+            written = writer.close({"occsim.tally": json.dumps(asdict(tally))})
+        except BaseException:
+            writer.abort()
+            raise
+        return task.shard, rows, tally, written, digest.result()
 
 
-def _occlude_scenes(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
-    tally = SampleTally()
-    writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA, behind=True)
+def _occlude_scenes(task: OccludeTask, tally: SampleTally, writer: ShardWriter) -> int:
+    """Write the samples of one scenes shard, counting them into ``tally``; return how many."""
     batch: list[Sample] = []
 
     def occlude_scenes(scenes: list[Scene]) -> None:
@@ -167,23 +178,17 @@ def _occlude_scenes(task: OccludeTask) -> tuple[str, int, int, SampleTally]:
             batch = []
         report(len(scenes))
 
-    try:
-        scenes: list[Scene] = []
-        for scene in iter_shard(task.scenes, GEOMETRY_COLUMNS, task.then):
-            scenes.append(scene)
-            if len(scenes) == STORAGE.rows_per_group:
-                occlude_scenes(scenes)
-                scenes = []
-        if scenes:
+    scenes: list[Scene] = []
+    for scene in iter_shard(task.scenes, GEOMETRY_COLUMNS, task.then):
+        scenes.append(scene)
+        if len(scenes) == STORAGE.rows_per_group:
             occlude_scenes(scenes)
-        if batch:
-            writer.write(samples_to_table(batch))
-        rows = writer.rows
-        size = writer.close({"occsim.tally": json.dumps(asdict(tally))})
-    except BaseException:
-        writer.abort()
-        raise
-    return task.shard, rows, size, tally
+            scenes = []
+    if scenes:
+        occlude_scenes(scenes)
+    if batch:
+        writer.write(samples_to_table(batch))
+    return writer.rows
 
 
 def occlude(
@@ -213,39 +218,52 @@ def occlude(
     runner = Executor(executor, workers, scheduler)
     files = shard_files(scenes)
     inputs = [
-        {"path": str(f.resolve()), "bytes": f.stat().st_size, "rows": pq.read_metadata(f).num_rows} for f in files
+        {"path": str(f.resolve()), "bytes": f.stat().st_size, "rows": entry["rows"]}
+        for f, entry in zip(files, source.shards)
     ]
     tasks = [OccludeTask(str(f), f"samples-{i:05d}.parquet", str(out), config) for i, f in enumerate(files)]
     plan = {"config": config.as_dict(), "inputs": inputs}
-    done = prepare_output(out, plan, [t.shard for t in tasks], resume, overwrite)
-    todo = [t for t in tasks if t.shard not in done]
-    if runner.kind == "local" and runner.count == 1:  # one after the other, in this process
-        todo = [replace(t, then=following.scenes) for t, following in zip(todo, todo[1:])] + todo[-1:]
-    rows_of = {task.shard: entry["rows"] for task, entry in zip(tasks, inputs)}
-    results = run_tasks(_occlude_shard, todo, [rows_of[t.shard] for t in todo], runner, "occlude", " scenes", progress)
-    by_shard = {shard: made for shard, *made in results}
-    tally = SampleTally()
-    shards = []
-    for task, entry in zip(tasks, inputs):
-        if task.shard in by_shard:
-            rows, size, t, entry["sha256"] = by_shard[task.shard]
-        else:
-            path = out / task.shard
-            meta = pq.read_metadata(path)
-            rows, size = meta.num_rows, path.stat().st_size
-            t = SampleTally(**json.loads(meta.metadata[b"occsim.tally"]))
-            entry["sha256"] = file_digest(entry["path"])
-        tally.merge(t)
-        shards.append({"file": task.shard, "rows": rows, "bytes": size, "input": task.scenes, "tally": asdict(t)})
-    manifest = Manifest(
-        kind="samples",
-        schema_version=SAMPLES_SCHEMA_VERSION,
-        config=config.as_dict(),
-        inputs=[{"scenes": str(scenes.resolve()), "scenes_created": source.created}] + inputs,
-        shards=shards,
-        counts=asdict(tally),
-    )
-    finish(out, manifest)
+    with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:
+        todo = [t for t in tasks if t.shard not in done]
+        if runner.kind == "local" and runner.count == 1:  # one after the other, in this process
+            todo = [replace(t, then=following.scenes) for t, following in zip(todo, todo[1:])] + todo[-1:]
+        rows_of = {task.shard: entry["rows"] for task, entry in zip(tasks, inputs)}
+        results = run_tasks(
+            _occlude_shard, todo, [rows_of[t.shard] for t in todo], runner, "occlude", " scenes", progress
+        )
+        by_shard = {shard: made for shard, *made in results}
+        tally = SampleTally()
+        shards = []
+        for task, entry in zip(tasks, inputs):
+            if task.shard in by_shard:
+                rows, t, written, entry["sha256"] = by_shard[task.shard]
+            else:
+                path = out / task.shard
+                meta = pq.read_metadata(path)
+                rows, t = meta.num_rows, SampleTally(**json.loads(meta.metadata[b"occsim.tally"]))
+                written = Written(path.stat().st_size, file_digest(path))
+                verify_shard(entry["path"])
+                entry["sha256"] = file_digest(entry["path"])
+            tally.merge(t)
+            shards.append(
+                {
+                    "file": task.shard,
+                    "rows": rows,
+                    "bytes": written.bytes,
+                    "sha256": written.sha256,
+                    "input": task.scenes,
+                    "tally": asdict(t),
+                }
+            )
+        manifest = Manifest(
+            kind="samples",
+            schema_version=SAMPLES_SCHEMA_VERSION,
+            config=config.as_dict(),
+            inputs=[{"scenes": str(scenes.resolve()), "scenes_created": source.created}] + inputs,
+            shards=shards,
+            counts=asdict(tally),
+        )
+        finish(out, manifest)
     return OccludeSummary(
         str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done), time.perf_counter() - started
     )

@@ -257,12 +257,21 @@ def test_skip_goes_on_and_counts_what_it_skipped(tmp_path):
     assert summary.tally.scenarios == 2 + 1 + 1
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert len(manifest["counts"]["skipped"]) == 5
+    # every file stays among the inputs, with what it holds, what became rows and what was skipped
+    inputs = {Path(e["path"]).name: (e["records"], e["used"], e["skipped"]) for e in manifest["inputs"]}
+    assert inputs == {
+        "crc.tfrecord": (3, 2, 1),
+        "truncated.tfrecord": (1, 1, 0),
+        "not-tfrecord.tfrecord": (0, 0, 0),
+        "tf-example.tfrecord": (2, 1, 1),
+        "empty.tfrecord": (0, 0, 0),
+    }
     run = subprocess.run(
         [*OCCSIM, "convert", *paths, "--out", str(tmp_path / "cli"), "--on-error", "skip"],
         capture_output=True,
         text=True,
     )
-    assert run.returncode == 0 and "skipped       5 records" in run.stdout
+    assert run.returncode == 0 and "skipped       2 records, and the rest of 3 file(s)" in run.stdout
 
 
 def test_odd_scenarios_are_converted_and_counted(tmp_path):
@@ -300,7 +309,7 @@ def test_an_existing_dataset_is_never_replaced_without_overwrite(inputs, tmp_pat
 def test_a_folder_with_other_files_is_refused(inputs, tmp_path):
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "notes.txt").write_text("mine")
-    with pytest.raises(OccsimError, match="not occsim's"):
+    with pytest.raises(OccsimError, match="occsim did not write"):
         convert([str(inputs)], tmp_path / "out", workers=1, overwrite=True, progress=False)
     assert (tmp_path / "out" / "notes.txt").read_text() == "mine"
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -27,9 +29,10 @@ def test_a_shard_appears_whole_only_when_closed(tmp_path, behind):
     for first in (0, 16, 32):
         writer.write(table(first, 16))
     assert not (tmp_path / "part.parquet").exists()
-    size = writer.close({"note": "done"})
+    written = writer.close({"note": "done"})
     parquet = pq.ParquetFile(tmp_path / "part.parquet")
-    assert size == (tmp_path / "part.parquet").stat().st_size and writer.rows == 48
+    assert written.bytes == (tmp_path / "part.parquet").stat().st_size and writer.rows == 48
+    assert written.sha256 == hashlib.sha256((tmp_path / "part.parquet").read_bytes()).hexdigest()
     assert parquet.read().column("value").to_pylist() == list(range(48)) and parquet.num_row_groups == 3
     assert parquet.metadata.metadata[b"note"] == b"done"
     assert [p.name for p in tmp_path.iterdir()] == ["part.parquet"]

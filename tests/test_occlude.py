@@ -154,10 +154,10 @@ def test_a_stopped_run_resumes_to_the_same_rows_and_records_its_inputs(generated
     occlude(generated_scenes, tmp_path / "whole", config, workers=1, progress=False)
     real = module._occlude_scenes
 
-    def stop_at_the_second_shard(task):
+    def stop_at_the_second_shard(task, *args):
         if task.shard != "samples-00000.parquet":
             raise KeyboardInterrupt
-        return real(task)
+        return real(task, *args)
 
     monkeypatch.setattr(module, "_occlude_scenes", stop_at_the_second_shard)
     with pytest.raises(KeyboardInterrupt):

@@ -35,6 +35,22 @@ def file_digest(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
+def differences(before, now, where: str = "") -> list[str]:
+    """Where two records of options (JSON-like) differ, as ``key: before ..., now ...`` lines."""
+    if isinstance(before, dict) and isinstance(now, dict):
+        found = []
+        for key in sorted(set(before) | set(now), key=str):
+            found += differences(before.get(key), now.get(key), f"{where}.{key}" if where else str(key))
+        return found
+    if isinstance(before, list) and isinstance(now, list) and len(before) == len(now):
+        return [line for i, (b, n) in enumerate(zip(before, now)) for line in differences(b, n, f"{where}[{i}]")]
+    if before != now:
+        if isinstance(before, list) and isinstance(now, list):
+            return [f"{where}: {len(before)} entries before, {len(now)} now"]
+        return [f"{where}: {before!r} before, {now!r} now"]
+    return []
+
+
 def add_counts(total, part) -> None:
     """Add the counts of a shard's tally (a dataclass of numbers, dicts of numbers and lists) into ``total``."""
     for name, value in asdict(part).items():
@@ -57,7 +73,7 @@ class Manifest:
         schema_version: version of the dataset's Arrow schema.
         config: every option that made the dataset (seed included).
         inputs: for each input file, its path, size and sha256 (and record count for TFRecords).
-        shards: for each Parquet shard, its file name, rows and bytes.
+        shards: for each Parquet shard, its file name, rows, bytes and sha256, which readers check.
         counts: row counts and the kind's own tallies, skipped records with reasons included.
         plan: the options and inputs as the command that made the dataset gave them, which
             ``--resume`` compares a later command's with.
@@ -73,13 +89,6 @@ class Manifest:
     occsim_version: str = field(default_factory=occsim_version)
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     python: str = field(default_factory=platform.python_version)
-
-    def write(self, folder: str | os.PathLike) -> Path:
-        path = Path(folder) / MANIFEST
-        tmp = path.with_name(f".{MANIFEST}.tmp")
-        tmp.write_text(json.dumps(asdict(self), indent=2, sort_keys=False) + "\n")
-        os.replace(tmp, path)
-        return path
 
     @classmethod
     def read(cls, folder: str | os.PathLike) -> Manifest:

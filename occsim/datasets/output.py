@@ -1,53 +1,126 @@
-"""Output folders and shards: safe to interrupt, resume and replace.
+"""Output folders and shards: safe to interrupt, resume, replace and read.
 
-A shard is written under a temporary name and renamed when complete, so a
-shard that is visible is whole. ``--resume`` keeps the shards of an unfinished
-run that followed the same plan; ``--overwrite`` removes occsim's own files
-only, and a folder holding anything else is refused.
+A run holds its folder's lock, so that two runs never write into one folder. A
+shard is written under a temporary name and renamed when complete, so a shard
+that is visible is whole. ``--resume`` keeps the shards of an unfinished run
+that followed the same plan; ``--overwrite`` removes the files occsim's manifest
+or run file lists, and a folder holding anything else is refused. The manifest
+records each shard's size and sha256, and readers check them before they trust
+a shard.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
+import socket
+import sys
+import time
+from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from occsim.config import STORAGE
-from occsim.datasets.manifest import MANIFEST, RUN_FILE, Manifest
-from occsim.errors import OccsimError
+from occsim.datasets.manifest import MANIFEST, RUN_FILE, Manifest, differences, file_digest
+from occsim.errors import OccsimError, write_failed
 
-SHARD_SUFFIX = ".parquet"
-
-
-def _ours(name: str) -> bool:
-    return name in (MANIFEST, RUN_FILE) or name.endswith(SHARD_SUFFIX) or name.endswith(".tmp")
+LOCK_FILE = ".occsim-lock"
+"""Held (``flock``) by the run writing into a folder, so that a second run into it stops at once."""
 
 
-def prepare_output(folder: Path, plan: dict, shard_names: list[str], resume: bool, overwrite: bool) -> set[str]:
-    """Make ``folder`` ready for a run that follows ``plan``; return the shards already done.
+@contextlib.contextmanager
+def _locked(folder: Path) -> Iterator[bool]:
+    """Hold ``folder``'s lock for the run, or fail at once, naming the process that holds it.
+
+    Yields whether the lock file was made for this run.
+    """
+    made = not (folder / LOCK_FILE).exists()
+    fd = os.open(folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+            raise OccsimError(
+                f"{folder} is being written by another run ({holder}); wait for it to end, or write elsewhere"
+            ) from None
+        os.ftruncate(fd, 0)
+        since = time.strftime("%Y-%m-%d %H:%M:%S")
+        os.pwrite(fd, f"process {os.getpid()} on {socket.gethostname()}, since {since}\n".encode(), 0)
+        yield made
+    finally:
+        os.close(fd)  # which releases the lock; the file stays, so that no two runs lock different files
+
+
+def _listed(folder: Path, names: list[str]) -> set[str]:
+    """The files of ``folder`` that occsim wrote: its bookkeeping, and the shards its manifest or run file lists."""
+    shards: set[str] = set()
+    if MANIFEST in names:
+        shards |= {s["file"] for s in Manifest.read(folder).shards}
+    if RUN_FILE in names:
+        shards |= set(_read_run(folder).get("shards", []))
+    own = shards | {MANIFEST, RUN_FILE}
+    return own | {LOCK_FILE} | {f".{name}.tmp" for name in own}
+
+
+def _read_run(folder: Path) -> dict:
+    try:
+        return json.loads((folder / RUN_FILE).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise OccsimError(f"{folder / RUN_FILE} is damaged ({exc}); move the folder aside and start again") from None
+
+
+@contextlib.contextmanager
+def claim_output(
+    folder: Path, plan: dict, shard_names: list[str], resume: bool, overwrite: bool
+) -> Iterator[set[str]]:
+    """Hold ``folder`` for a run that follows ``plan`` and writes ``shard_names``; yield the shards already done.
+
+    The folder is locked for the run. Only files occsim wrote are ever removed:
+    those its manifest or run file lists. Anything else makes the folder refused,
+    even with ``overwrite``.
 
     Raises:
-        OccsimError: the folder holds a dataset or other files and neither flag says what to do.
+        OccsimError: ``folder`` is a file, is held by another run, holds files that are
+            not occsim's, or holds a dataset and neither flag says what to do with it.
     """
     if resume and overwrite:
         raise OccsimError("--resume and --overwrite contradict each other; pass one")
-    folder.mkdir(parents=True, exist_ok=True)
-    names = sorted(p.name for p in folder.iterdir())
-    foreign = [n for n in names if not _ours(n)]
+    if folder.exists() and not folder.is_dir():
+        raise OccsimError(f"{folder} is a file; --out takes a folder for the dataset")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OccsimError(f"{folder}: cannot make the folder ({exc.strerror})") from None
+    with _locked(folder) as made:
+        try:
+            done = _prepare(folder, plan, shard_names, resume, overwrite)
+        except OccsimError:
+            if made:  # a refused folder is left as it was found
+                (folder / LOCK_FILE).unlink()
+            raise
+        yield done
+
+
+def _prepare(folder: Path, plan: dict, shard_names: list[str], resume: bool, overwrite: bool) -> set[str]:
+    names = sorted(p.name for p in folder.iterdir() if p.name != LOCK_FILE)
+    foreign = [n for n in names if n not in _listed(folder, names)]
     if foreign:
         raise OccsimError(
-            f"{folder} holds files that are not occsim's ({', '.join(foreign[:3])}"
-            f"{', ...' if len(foreign) > 3 else ''}); write the dataset to an empty or new folder"
+            f"{folder} holds files that occsim did not write ({', '.join(foreign[:3])}"
+            f"{', ...' if len(foreign) > 3 else ''}); occsim removes none of them: write the dataset to an empty "
+            "or new folder"
         )
     finished = MANIFEST in names
     unfinished = RUN_FILE in names
     if names and not overwrite and not resume:
-        state = "a finished dataset" if finished else "an unfinished run" if unfinished else "occsim shards"
+        state = "a finished dataset" if finished else "an unfinished run"
         hint = "--overwrite to replace it" if finished else "--resume to continue it, or --overwrite to start again"
         raise OccsimError(f"{folder} already holds {state}; pass {hint}")
     if overwrite:
@@ -55,39 +128,60 @@ def prepare_output(folder: Path, plan: dict, shard_names: list[str], resume: boo
             (folder / name).unlink()
         names = []
     if resume and names:
-        if unfinished:
-            previous = json.loads((folder / RUN_FILE).read_text())
-        elif finished:
-            previous = Manifest.read(folder).plan
-        else:
-            raise OccsimError(f"{folder} holds shards but no record of the run that made them; pass --overwrite")
-        if previous != plan:
+        previous = _read_run(folder).get("plan") if unfinished else Manifest.read(folder).plan
+        changed = differences(previous, plan)
+        if changed:
             raise OccsimError(
-                f"{folder} was started with other inputs or options; resume it with the same command, "
-                "or pass --overwrite to start again"
+                f"{folder} was made with other inputs or options ({'; '.join(changed[:3])}"
+                f"{'; ...' if len(changed) > 3 else ''}); resume it with the same command, or pass --overwrite "
+                "to start again"
             )
     for name in names:
         if name.endswith(".tmp"):
             (folder / name).unlink()  # a shard or manifest that a stopped run left half-written
-    write_plan(folder, plan)
+    _write_json(folder / RUN_FILE, {"plan": plan, "shards": shard_names})
     if (folder / MANIFEST).exists():
         (folder / MANIFEST).unlink()
-    done = {n for n in names if n in set(shard_names)}
+    done = set()
+    for name in sorted(set(names) & set(shard_names)):
+        damage = _damage(folder / name)
+        if damage:
+            print(f"note: {damage}; it is made again", file=sys.stderr)
+            (folder / name).unlink()
+        else:
+            done.add(name)
     return done
 
 
-def write_plan(folder: Path, plan: dict) -> None:
-    tmp = folder / f"{RUN_FILE}.tmp"
-    tmp.write_text(json.dumps(plan, indent=2) + "\n")
-    os.replace(tmp, folder / RUN_FILE)
+def _damage(path: Path) -> str | None:
+    """Why a kept shard cannot be trusted (an unreadable footer, a page whose CRC fails), or ``None``."""
+    try:
+        parquet = parquet_file(path)
+        with reading(path):
+            for group in range(parquet.num_row_groups):
+                parquet.read_row_group(group, use_threads=False)
+    except OccsimError as exc:
+        return str(exc)
+    return None
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise write_failed(path, exc) from None
 
 
 def finish(folder: Path, manifest: Manifest) -> Path:
     """Write the manifest, which marks the dataset complete, with the run's plan, and drop the run file."""
     run = folder / RUN_FILE
     if run.exists():
-        manifest.plan = json.loads(run.read_text())
-    path = manifest.write(folder)
+        manifest.plan = _read_run(folder)["plan"]
+    path = folder / MANIFEST
+    _write_json(path, asdict(manifest))
     run.unlink(missing_ok=True)
     return path
 
@@ -100,18 +194,28 @@ def _leaf(schema: pa.Schema, name: str) -> str:
     return path
 
 
+@dataclass(frozen=True)
+class Written:
+    """A finished shard: its size and sha256, which the manifest records and readers check."""
+
+    bytes: int
+    sha256: str
+
+
 class ShardWriter:
     """Writes one Parquet shard, row group by row group, under a temporary name.
 
     ``split_columns`` are stored with Parquet's byte-stream-split encoding, which
     puts each byte of the values together and so lets zstd shrink positions well.
+    Every page carries a CRC, which readers check.
 
     With ``behind``, each row group is encoded and written in a background thread
     while the caller makes the next (Parquet encoding releases the GIL), for
     callers whose own work is mostly Python, as occlude's is.
 
     ``close()`` renames it into place; a writer dropped without ``close()``
-    (an error, a killed process) leaves only the temporary file behind.
+    (an error, a killed process) leaves only the temporary file behind. A write
+    that fails (a full disk) raises :class:`OccsimError` naming the shard.
     """
 
     def __init__(self, path: Path, schema: pa.Schema, split_columns: list[str] = (), behind: bool = False):
@@ -120,19 +224,29 @@ class ShardWriter:
         self.rows = 0
         self._behind = ThreadPoolExecutor(1, thread_name_prefix="occsim-write") if behind else None
         self._pending: Future | None = None
-        self._writer = pq.ParquetWriter(
-            self.tmp,
-            schema,
-            compression=STORAGE.compression,
-            compression_level=STORAGE.compression_level,
-            use_dictionary=["scenario_id"] if "scenario_id" in schema.names else False,
-            column_encoding={_leaf(schema, name): "BYTE_STREAM_SPLIT" for name in split_columns} or None,
-            write_statistics=["scenario_id"] if "scenario_id" in schema.names else False,
-        )
+        with self._naming_failures():
+            self._writer = pq.ParquetWriter(
+                self.tmp,
+                schema,
+                compression=STORAGE.compression,
+                compression_level=STORAGE.compression_level,
+                use_dictionary=["scenario_id"] if "scenario_id" in schema.names else False,
+                column_encoding={_leaf(schema, name): "BYTE_STREAM_SPLIT" for name in split_columns} or None,
+                write_statistics=["scenario_id"] if "scenario_id" in schema.names else False,
+                write_page_checksum=True,
+            )
+
+    @contextlib.contextmanager
+    def _naming_failures(self) -> Iterator[None]:
+        try:
+            yield
+        except OSError as exc:
+            raise write_failed(self.path, exc) from None
 
     def write(self, table: pa.Table) -> None:
         if self._behind is None:
-            self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
+            with self._naming_failures():
+                self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
         else:
             self._finish_pending()
             self._pending = self._behind.submit(self._writer.write_table, table, row_group_size=max(table.num_rows, 1))
@@ -142,22 +256,26 @@ class ShardWriter:
         """Wait for the row group being written, and raise what its writing raised."""
         pending, self._pending = self._pending, None
         if pending is not None:
-            pending.result()
+            with self._naming_failures():
+                pending.result()
 
-    def close(self, metadata: dict[str, str] | None = None) -> int:
-        """Finish the shard, with ``metadata`` in its footer, and make it visible; return its size in bytes."""
+    def close(self, metadata: dict[str, str] | None = None) -> Written:
+        """Finish the shard, with ``metadata`` in its footer, and make it visible."""
         self._finish_pending()
-        if metadata:
-            self._writer.add_key_value_metadata(metadata)
-        self._writer.close()
-        os.replace(self.tmp, self.path)
+        with self._naming_failures():
+            if metadata:
+                self._writer.add_key_value_metadata(metadata)
+            self._writer.close()
+            written = Written(self.tmp.stat().st_size, file_digest(self.tmp))
+            os.replace(self.tmp, self.path)
         self._stop()
-        return self.path.stat().st_size
+        return written
 
     def abort(self) -> None:
         with contextlib.suppress(Exception):  # the shard is dropped: why its last write failed matters no more
             self._finish_pending()
-        self._writer.close()
+        with contextlib.suppress(OSError):
+            self._writer.close()
         self.tmp.unlink(missing_ok=True)
         self._stop()
 
@@ -167,11 +285,78 @@ class ShardWriter:
 
 
 def shard_files(folder: str | os.PathLike) -> list[Path]:
-    """The dataset's shards, in order, as its manifest lists them."""
+    """The dataset's shards, in order, as its manifest lists them, each checked to have the size it records.
+
+    Raises:
+        OccsimError: a shard is missing, or its size is not the one the manifest records
+            (cut short, or replaced); the message names it.
+    """
     folder = Path(folder)
     manifest = Manifest.read(folder)
-    files = [folder / s["file"] for s in manifest.shards]
-    missing = [f.name for f in files if not f.exists()]
-    if missing:
-        raise OccsimError(f"{folder} is missing shards its manifest lists: {', '.join(missing[:3])}")
+    files = []
+    for entry in manifest.shards:
+        path = folder / entry["file"]
+        if not path.exists():
+            raise OccsimError(f"{path} is missing: the manifest of {folder} lists it")
+        size = path.stat().st_size
+        if size != entry["bytes"]:
+            raise OccsimError(
+                f"{path} is damaged: it holds {size} bytes where the manifest records {entry['bytes']}; "
+                "make the dataset again"
+            )
+        _EXPECTED[str(path)] = entry.get("sha256")
+        files.append(path)
     return files
+
+
+_EXPECTED: dict[str, str | None] = {}
+"""The sha256 that the manifest records for each shard that :func:`shard_files` listed."""
+
+_VERIFIED: set[tuple[str, int, int, int]] = set()
+"""The shards (path, inode, size, mtime) this process has checked against their manifest's digest."""
+
+
+def verify_shard(path: str | os.PathLike, digest: str | None = None) -> None:
+    """Check a shard against the sha256 its manifest records, once per process for a file left unchanged.
+
+    ``digest`` is the file's sha256 if the caller has it already. A dataset made
+    before occsim recorded digests is checked by size alone (:func:`shard_files`).
+
+    Raises:
+        OccsimError: the shard's bytes are not the ones written; the message names it.
+    """
+    path = str(path)
+    expected = _EXPECTED.get(path)
+    if expected is None:
+        return
+    stat = os.stat(path)
+    key = (path, stat.st_ino, stat.st_size, stat.st_mtime_ns)
+    if key in _VERIFIED:
+        return
+    if (digest or file_digest(path)) != expected:
+        raise OccsimError(
+            f"{path} is damaged: its sha256 is not the one its manifest records; make the dataset again"
+        )
+    _VERIFIED.add(key)
+
+
+@contextlib.contextmanager
+def reading(path: str | os.PathLike) -> Iterator[None]:
+    """Report a shard that Parquet cannot read (cut short, a page whose CRC fails) as an error naming it."""
+    try:
+        yield
+    except (pa.ArrowException, OSError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise OccsimError(f"{path} cannot be read ({reason}); it is damaged, or changed since it was written") from None
+
+
+def parquet_file(path: str | os.PathLike) -> pq.ParquetFile:
+    """A shard whose pages are checked against their CRCs as they are read."""
+    with reading(path):
+        return pq.ParquetFile(path, page_checksum_verification=True)
+
+
+def open_shard(path: str | os.PathLike) -> pq.ParquetFile:
+    """A shard of a dataset, checked against its manifest's digest, whose pages are checked as they are read."""
+    verify_shard(path)
+    return parquet_file(path)

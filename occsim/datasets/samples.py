@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import shapely
 
 from occsim.datasets.arrow import flat_numpy, list_array, nested_list_array, starts_of
+from occsim.datasets.output import open_shard, reading, shard_files
 from occsim.sample import Sample
 from occsim.scene import Ragged
 
@@ -249,30 +249,31 @@ class SamplesDataset:
 
     def __init__(self, path: str | Path):
         from occsim.datasets.manifest import Manifest
-        from occsim.datasets.output import shard_files
 
         self.path = Path(path)
-        self.manifest = Manifest.read(self.path)
+        self.manifest = Manifest.require(self.path, "samples", SAMPLES_SCHEMA_VERSION, "read_samples")
         self.files = shard_files(self.path)
 
     def __iter__(self) -> Iterator[Sample]:
         for file in self.files:
-            parquet = pq.ParquetFile(file)
+            parquet = open_shard(file)
             for group in range(parquet.num_row_groups):
-                yield from table_to_samples(parquet.read_row_group(group))
+                with reading(file):
+                    table = parquet.read_row_group(group)
+                yield from table_to_samples(table)
 
     def __len__(self) -> int:
-        return sum(pq.read_metadata(f).num_rows for f in self.files)
+        return sum(s["rows"] for s in self.manifest.shards)
 
     def __getitem__(self, index: int) -> Sample:
         """The sample at a position in dataset order."""
         if not 0 <= index < len(self):
             raise IndexError(f"sample {index} is out of range: {self.path} holds {len(self)}")
-        for file in self.files:
-            rows = pq.read_metadata(file).num_rows
-            if index < rows:
-                return table_to_samples(pq.read_table(file).slice(index, 1))[0]
-            index -= rows
+        for file, entry in zip(self.files, self.manifest.shards):
+            if index < entry["rows"]:
+                with reading(file):
+                    return table_to_samples(open_shard(file).read().slice(index, 1))[0]
+            index -= entry["rows"]
         raise IndexError(index)
 
 

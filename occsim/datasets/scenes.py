@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 
 from occsim.config import STORAGE
 from occsim.datasets.arrow import flat, flat_numpy, items, list_array, nested_list_array, numpy_of, starts_of
+from occsim.datasets.output import open_shard, parquet_file, reading, shard_files, verify_shard
 from occsim.errors import OccsimError
 from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Ragged, Scene, Signals, Tracks
 
@@ -487,7 +488,6 @@ class ScenesDataset:
 
     def __init__(self, path: str | Path, links: bool = True):
         from occsim.datasets.manifest import Manifest
-        from occsim.datasets.output import shard_files
 
         self.path = Path(path)
         Manifest.require(self.path, "scenes", SCENES_SCHEMA_VERSION, "read_scenes")
@@ -497,10 +497,11 @@ class ScenesDataset:
 
     def __iter__(self) -> Iterator[Scene]:
         for file in self.files:
+            verify_shard(file)
             yield from iter_shard(file, self.columns)
 
     def __len__(self) -> int:
-        return sum(pq.read_metadata(f).num_rows for f in self.files)
+        return sum(parquet_file(f).metadata.num_rows for f in self.files)
 
     def ids(self) -> list[str]:
         """Every scenario id, in dataset order."""
@@ -510,9 +511,10 @@ class ScenesDataset:
         if self._index is None:
             index = {}
             for f, file in enumerate(self.files):
-                parquet = pq.ParquetFile(file)
+                parquet = open_shard(file)
                 for group in range(parquet.num_row_groups):
-                    ids = parquet.read_row_group(group, columns=["scenario_id"]).column(0).to_pylist()
+                    with reading(file):
+                        ids = parquet.read_row_group(group, columns=["scenario_id"]).column(0).to_pylist()
                     for row, scenario_id in enumerate(ids):
                         index[scenario_id] = (f, group, row)
             self._index = index
@@ -528,7 +530,8 @@ class ScenesDataset:
             raise OccsimError(
                 f"no scenario {scenario_id!r} in {self.path}; `occsim info {self.path} --ids` lists them"
             ) from None
-        table = pq.ParquetFile(self.files[f]).read_row_group(group, columns=self.columns).slice(row, 1)
+        with reading(self.files[f]):
+            table = open_shard(self.files[f]).read_row_group(group, columns=self.columns).slice(row, 1)
         return table_to_scenes(table)[0]
 
 
@@ -555,26 +558,27 @@ def iter_shard(file: str | Path, columns: list[str] | None = None, then: str | P
     """
     started = _AHEAD.pop(_key(file, columns), [])
     _AHEAD.clear()  # a shard read ahead for a run that went elsewhere
-    parquet = pq.ParquetFile(file)
+    parquet = parquet_file(file)
     groups = parquet.num_row_groups
 
-    def scenes_of(source: pq.ParquetFile, group: int) -> list[Scene]:
+    def scenes_of(source: pq.ParquetFile, name: str | Path, group: int) -> list[Scene]:
         # one thread reads: more would only take the core the caller works on
-        return table_to_scenes(source.read_row_group(group, columns=columns, use_threads=False))
+        with reading(name):
+            return table_to_scenes(source.read_row_group(group, columns=columns, use_threads=False))
 
     with ThreadPoolExecutor(1, thread_name_prefix="occsim-read") as reader:
         ahead = deque(started)
         queued = len(started)  # this shard's row groups handed to the reader
-        following = None if then is None else pq.ParquetFile(then)
+        following = None if then is None else parquet_file(then)
 
         def top_up() -> None:
             nonlocal queued, following
             while len(ahead) < _DEPTH and queued < groups:
-                ahead.append(reader.submit(scenes_of, parquet, queued))
+                ahead.append(reader.submit(scenes_of, parquet, file, queued))
                 queued += 1
             if queued == groups and following is not None:
                 first = range(min(_DEPTH, following.num_row_groups))
-                _AHEAD[_key(then, columns)] = [reader.submit(scenes_of, following, g) for g in first]
+                _AHEAD[_key(then, columns)] = [reader.submit(scenes_of, following, then, g) for g in first]
                 following = None
 
         top_up()

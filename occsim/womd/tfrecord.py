@@ -15,14 +15,18 @@ import gzip
 import io
 import os
 import struct
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
 import google_crc32c
 
-from occsim.errors import RecordError
+from occsim.errors import RecordError, write_failed
 
 _GZIP_MAGIC = b"\x1f\x8b"
+_EMPTY = "the file is empty; expected TFRecord records of WOMD Scenario protos"
+_GZIP_ERRORS = (OSError, EOFError, zlib.error)
+"""What reading a damaged GZIP stream raises: a bad header or CRC, a cut-off end, bad deflate data."""
 _MASK_DELTA = 0xA282EAD8
 _LENGTH = struct.Struct("<Q")
 _CRC = struct.Struct("<I")
@@ -62,13 +66,13 @@ def read_records(
     """
     path = str(path)
     if os.path.getsize(path) == 0:
-        raise RecordError(path, 0, "the file is empty; expected TFRecord records of WOMD Scenario protos")
+        raise RecordError(path, 0, _EMPTY)
     with _open(path) as f:
         index = 0
         while stop is None or index < stop:
             try:
                 header = f.read(12)
-            except (OSError, EOFError) as exc:  # a damaged GZIP stream
+            except _GZIP_ERRORS as exc:
                 raise RecordError(path, index, f"the GZIP stream is damaged ({exc})") from None
             if not header:
                 if index == 0:
@@ -81,14 +85,10 @@ def read_records(
                 continue
             try:
                 body = f.read(length + 4)
-            except (OSError, EOFError) as exc:
+            except _GZIP_ERRORS as exc:
                 raise RecordError(path, index, f"the GZIP stream is damaged ({exc})") from None
             if len(body) < length + 4:
-                raise RecordError(
-                    path,
-                    index,
-                    f"truncated record: {length} bytes announced, the file ends after {max(len(body) - 4, 0)}",
-                )
+                raise _truncated(path, index, length, len(body))
             data = body[:length]
             (data_crc,) = _CRC.unpack_from(body, length)
             if index >= start:
@@ -104,6 +104,12 @@ def read_records(
             index += 1
 
 
+def _truncated(path: str, index: int, length: int, read: int) -> RecordError:
+    """A record whose data and CRC (``length + 4`` bytes) the file ends before: ``read`` of them are there."""
+    after = max(read - 4, 0)
+    return RecordError(path, index, f"truncated record: {length} bytes announced, the file ends after {after}")
+
+
 def _check_header(path: str, index: int, header: bytes) -> int:
     if len(header) < 12:
         raise RecordError(path, index, "truncated record: the file ends inside a record header")
@@ -116,34 +122,41 @@ def _check_header(path: str, index: int, header: bytes) -> int:
     return length
 
 
-def count_records(path: str | os.PathLike) -> int:
-    """Number of records in a file, from their headers alone.
+def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None]:
+    """How many records of a file can be read, from their framing alone, and what stops the rest.
 
-    A last record cut short still counts, so that the task that reads it
-    reports the truncation at its index. Raises :class:`RecordError` for an
-    empty file, one that is not a TFRecord, or a damaged header.
+    Returns ``(count, error)``: ``error`` is ``None`` when the file ends after its
+    last record, and otherwise names the record where reading cannot go on (an
+    empty file, one that is not a TFRecord, a damaged length header, a record cut
+    short, a damaged GZIP stream). The ``count`` records before it can be read.
     """
     path = str(path)
     if os.path.getsize(path) == 0:
-        raise RecordError(path, 0, "the file is empty; expected TFRecord records of WOMD Scenario protos")
-    count = 0
-    with _open(path) as f:
-        while True:
-            header = f.read(12)
-            if not header:
-                break
-            if len(header) < 12:
-                return count + 1
-            length = _check_header(path, count, header)
-            count += 1
-            if isinstance(f, gzip.GzipFile):
-                if len(f.read(length + 4)) < length + 4:
+        return 0, RecordError(path, 0, _EMPTY)
+    count, size = 0, os.path.getsize(path)
+    f = _open(path)
+    try:
+        with f:
+            while True:
+                header = f.read(12)
+                if not header:
                     break
-            else:
-                f.seek(length + 4, io.SEEK_CUR)
+                length = _check_header(path, count, header)
+                if isinstance(f, gzip.GzipFile):
+                    body = len(f.read(length + 4))
+                else:
+                    body = min(length + 4, max(size - f.tell(), 0))
+                    f.seek(length + 4, io.SEEK_CUR)
+                if body < length + 4:
+                    raise _truncated(path, count, length, body)
+                count += 1
+    except RecordError as error:
+        return count, error
+    except _GZIP_ERRORS as exc:
+        return count, RecordError(path, count, f"the GZIP stream is damaged ({exc})")
     if count == 0:
-        raise RecordError(path, 0, "the file holds no records")
-    return count
+        return 0, RecordError(path, 0, "the file holds no records")
+    return count, None
 
 
 def frame(data: bytes) -> bytes:
@@ -160,8 +173,15 @@ def write_records(path: str | os.PathLike, records: Iterator[bytes] | list[bytes
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     opener = gzip.open if compress else open
-    with opener(tmp, "wb") as f:
-        for data in records:
-            f.write(frame(data))
-    os.replace(tmp, path)
+    try:
+        with opener(tmp, "wb") as f:
+            for data in records:
+                f.write(frame(data))
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise write_failed(path, exc) from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path.stat().st_size
