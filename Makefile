@@ -39,6 +39,6 @@ images: setup
 	$(BIN)/occsim render build/real-scenes --out docs/images/real-scene.png
 	$(BIN)/occsim render build/real-limited --out docs/images/real-sample-limited.png
 	$(BIN)/occsim render build/real-scenes --compare --out docs/images/real-observability.png
-	$(BIN)/occsim synth --out build/synth.tfrecord --scenarios 4 --seed 1
+	$(BIN)/occsim synth --out build/synth.tfrecord --scenarios 4 --seed 1 --overwrite
 	$(BIN)/occsim convert build/synth.tfrecord --out build/synth-scenes --overwrite
 	$(BIN)/occsim render build/synth-scenes --out docs/images/synth-scene.png

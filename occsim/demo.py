@@ -37,6 +37,24 @@ def _done(summary: DemoSummary, name: str) -> None:
     summary.seconds[name] = time.perf_counter() - summary.seconds[name]
 
 
+MARKER = ".occsim-demo"
+"""The file that marks a folder as the demo's own, which a later demo may clear."""
+
+
+def _claim(out: Path, overwrite: bool) -> None:
+    """Make ``out`` an empty demo folder: one the demo made before is cleared, any other folder must be empty."""
+    if out.exists() and not out.is_dir():
+        raise OccsimError(f"{out} is a file; --out takes a folder for the demo")
+    if out.exists() and any(out.iterdir()):
+        if not (out / MARKER).exists():
+            raise OccsimError(f"{out} holds files the demo did not make; give the demo an empty or new folder")
+        if not overwrite:
+            raise OccsimError(f"{out} holds an earlier demo; pass overwrite=True to replace it")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MARKER).write_text("made by occsim demo, which replaces this folder when it runs again\n")
+
+
 def run_demo(
     out: str | Path = "demo",
     scenarios: int = 300,
@@ -57,10 +75,7 @@ def run_demo(
     from occsim.table import build_table, sweep_set
 
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise OccsimError(f"{out} is not empty; pass --overwrite to replace the demo there")
-    if out.exists() and overwrite:
-        shutil.rmtree(out)
+    _claim(out, overwrite)
     summary = DemoSummary(out)
     total = 4
     name = "synth: generated WOMD-format traffic"

@@ -37,6 +37,8 @@ TABLE_FILE = "table.json"
 """The options a table folder was built with: a rerun with others is refused."""
 FINISHED = "finished"
 """Marks a run folder whose training ended."""
+OWN = {TABLE_FILE, "samples", "runs", "table.md", "metrics.json", "metrics.png"}
+"""What a table folder holds: all occsim writes there, and all it removes at ``--overwrite``."""
 TIMES = ("random:1",)
 """The sample times of each scenario and ego: one drawn in 10..50, as the paper's code draws them."""
 
@@ -219,10 +221,14 @@ def build_table(
 def _claim(out: Path, options: dict, overwrite: bool) -> None:
     """Make ``out`` a table folder for ``options``; an earlier table's finished stages stay if they match."""
     record = out / TABLE_FILE
+    if out.exists() and not out.is_dir():
+        raise OccsimError(f"{out} is a file; --out takes a folder for the table")
     if out.exists() and any(out.iterdir()):
-        if not record.exists():
+        foreign = sorted(p.name for p in out.iterdir() if p.name not in OWN)
+        if foreign or not record.exists():
             raise OccsimError(
-                f"{out} holds files that are not an occsim table; write the table to an empty or new folder"
+                f"{out} holds files that are not an occsim table's ({', '.join(foreign[:3]) or 'no ' + TABLE_FILE}); "
+                "occsim removes none of them: write the table to an empty or new folder"
             )
         if json.loads(record.read_text()) != options:
             if not overwrite:
@@ -230,7 +236,11 @@ def _claim(out: Path, options: dict, overwrite: bool) -> None:
                     f"{out} holds a table built with other scenes or options; rerun with the same ones to resume "
                     "it, or pass --overwrite to start again"
                 )
-            shutil.rmtree(out)
+            for entry in out.iterdir():
+                if entry.is_dir():
+                    shutil.rmtree(entry)
+                else:
+                    entry.unlink()
     out.mkdir(parents=True, exist_ok=True)
     record.write_text(json.dumps(options, indent=2) + "\n")
 

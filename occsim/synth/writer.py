@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 import time
 from dataclasses import dataclass
 from functools import cache
@@ -26,6 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from occsim.config import TIMING
+from occsim.errors import OccsimError
 from occsim.executor import Executor, report, run_tasks
 from occsim.synth.layouts import VARIANTS, Layout, layout
 from occsim.synth.traffic import SIGNAL_CAUTION, SIGNAL_GO, SIGNAL_STOP, Traffic, simulate
@@ -74,19 +76,23 @@ def synthesize(
     progress: bool = True,
     executor: str = "local",
     scheduler: str | None = None,
+    overwrite: bool = False,
 ) -> SynthSummary:
     """Write ``scenarios`` synthetic WOMD scenarios as Scenario-proto TFRecords.
 
     With ``shards == 1`` and ``out`` ending in ``.tfrecord``, that file is written; otherwise
     ``out`` is a folder (created if need be) that receives ``synth-{i:05d}-of-{shards:05d}.tfrecord``,
-    scenarios split evenly and in order among the shards. Existing files of those names are
-    replaced; each appears under its name only when complete. Shards are made by ``workers``
+    scenarios split evenly and in order among the shards. Each file appears under its name only
+    when complete. What is there already is replaced only with ``overwrite``, and only if synth
+    wrote it: a folder's older ``synth-*`` shards are removed, so that none is left to mix with
+    the new ones; a folder holding any other file is refused. Shards are made by ``workers``
     processes (or on Dask, with ``executor="dask"`` and an optional ``scheduler`` address), one task
     per shard; the bytes are the same whatever runs them.
 
     Raises:
         ValueError: a count below 1, more shards than scenarios, a negative seed, or a ``.tfrecord``
             file name given for several shards.
+        OccsimError: ``out`` is there already (without ``overwrite``), or holds files synth did not write.
     """
     for name, value in (("scenarios", scenarios), ("shards", shards), ("workers", workers)):
         if int(value) != value or value < 1:
@@ -95,15 +101,7 @@ def synthesize(
         raise ValueError(f"shards ({shards}) cannot exceed scenarios ({scenarios}): a shard would be empty")
     if int(seed) != seed or seed < 0:
         raise ValueError(f"seed must be a whole number of at least 0, got {seed!r}")
-    out = Path(out)
-    if shards == 1 and out.suffix == ".tfrecord":
-        out.parent.mkdir(parents=True, exist_ok=True)
-        files = [out]
-    elif out.suffix == ".tfrecord":
-        raise ValueError(f"{out} names one file but shards is {shards}; give a folder for several shards")
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        files = [out / f"synth-{i:05d}-of-{shards:05d}.tfrecord" for i in range(shards)]
+    files = _claim(Path(out), shards, overwrite)
     tasks = [(str(path), seed, i * scenarios // shards, (i + 1) * scenarios // shards) for i, path in enumerate(files)]
     start = time.perf_counter()
     results = run_tasks(
@@ -122,6 +120,38 @@ def synthesize(
         seconds=time.perf_counter() - start,
         files=tuple(files),
     )
+
+
+_SHARD_NAME = re.compile(r"\.?synth-\d{5}-of-\d{5}\.tfrecord(\.tmp)?")
+"""A folder shard synth writes, or its temporary name while it is written."""
+
+
+def _claim(out: Path, shards: int, overwrite: bool) -> list[Path]:
+    """The files to write at ``out``, once what is there has been checked (and, with ``overwrite``, cleared)."""
+    if shards == 1 and out.suffix == ".tfrecord":
+        if out.is_dir():
+            raise OccsimError(f"{out} is a folder; give a new .tfrecord file name, or the folder without one")
+        if out.exists() and not overwrite:
+            raise OccsimError(f"{out} exists; pass --overwrite to replace it")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        return [out]
+    if out.suffix == ".tfrecord":
+        raise ValueError(f"{out} names one file but shards is {shards}; give a folder for several shards")
+    if out.exists() and not out.is_dir():
+        raise OccsimError(f"{out} is a file; --out takes a .tfrecord name or a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    there = sorted(p.name for p in out.iterdir())
+    foreign = [name for name in there if not _SHARD_NAME.fullmatch(name)]
+    if foreign:
+        raise OccsimError(
+            f"{out} holds files that synth did not write ({', '.join(foreign[:3])}"
+            f"{', ...' if len(foreign) > 3 else ''}); write to an empty or new folder"
+        )
+    if there and not overwrite:
+        raise OccsimError(f"{out} already holds synth shards; pass --overwrite to replace them")
+    for name in there:
+        (out / name).unlink()
+    return [out / f"synth-{i:05d}-of-{shards:05d}.tfrecord" for i in range(shards)]
 
 
 def make_scenario(seed: int, index: int) -> scenario_pb2.Scenario:
