@@ -85,6 +85,11 @@ def _run(fn, *args, **kwargs):
         return fn(*args, **kwargs)
     except OccsimError as exc:
         _fail(str(exc))
+    except OSError as exc:  # the machine's refusal (permissions, a full disk), not occsim's bug
+        where = f"{exc.filename}: " if exc.filename else ""
+        _fail(f"{where}{exc.strerror or exc}")
+    except EOFError as exc:  # click would report it as a bare "Aborted."
+        _fail(f"an input ended before it should ({exc})")
     except KeyboardInterrupt:
         _fail("interrupted; finished shards are kept, and the same command with --resume continues", 130)
 
@@ -152,11 +157,18 @@ def convert(
     if notes:
         lines.append("  converted as they are: scenarios " + "; ".join(notes))
     if t.skipped:
-        lines.append(f"  skipped       {len(t.skipped)} records:")
+        rest = sum(bool(s.get("rest_of_file")) for s in t.skipped)
+        lines.append(
+            f"  skipped       {len(t.skipped) - rest} records"
+            + (f", and the rest of {rest} file(s) past the damage named" if rest else "")
+            + ":"
+        )
         lines += [f"    {s['path']}, record {s['record']}: {s['reason']}" for s in t.skipped[:20]]
         if len(t.skipped) > 20:
             lines.append(f"    ... and {len(t.skipped) - 20} more (listed in the manifest)")
     typer.echo("\n".join(lines))
+    if not t.scenarios:
+        _fail(f"no scenario was converted; {out}/manifest.json lists what was skipped and why")
 
 
 @app.command()
@@ -164,14 +176,17 @@ def info(
     dataset: Annotated[Path, typer.Argument(help="An occsim dataset folder (scenes or samples).")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
     ids: Annotated[bool, typer.Option("--ids", help="List the scenario ids, one per line.")] = False,
+    verify: Annotated[
+        bool, typer.Option("--verify", help="Check every shard's sha256 against the manifest (reads every byte).")
+    ] = False,
 ):
-    """Counts, schema version and provenance of a dataset."""
+    """Counts, schema version and provenance of a dataset, once its shards are checked against its manifest."""
     from occsim.info import dataset_info, format_info, scenario_ids
 
     if ids:
         typer.echo("\n".join(_run(scenario_ids, dataset)))
         return
-    facts = _run(dataset_info, dataset)
+    facts = _run(dataset_info, dataset, verify=verify)
     typer.echo(json.dumps(facts, indent=2) if as_json else format_info(facts))
 
 
@@ -188,7 +203,7 @@ def render(
     predictions: Annotated[
         Path | None, typer.Option(help="A .npz of predictions from `occsim eval --save-predictions` to draw.")
     ] = None,
-    range_m: Annotated[float, typer.Option("--range", help="Half the width of the view (m).")] = 60.0,
+    range_m: Annotated[float, typer.Option("--range", min=1.0, help="Half the width of the view (m).")] = 60.0,
     dpi: Annotated[int, typer.Option(min=10, help="Resolution of a PNG.")] = 150,
 ):
     """Draw a bird's-eye preview of a scene, a sample, its predictions, or a contact sheet."""
@@ -397,6 +412,9 @@ def synth(
     workers: Workers = None,
     executor: ExecutorKind = "local",
     scheduler: Scheduler = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace the file, or the synth shards already in the folder.")
+    ] = False,
 ):
     """Generate WOMD-format Scenario TFRecords of synthetic traffic, for demos, tests and benchmarks."""
     from occsim.executor import default_workers
@@ -412,6 +430,7 @@ def synth(
             workers=workers or default_workers(),
             executor=executor,
             scheduler=scheduler,
+            overwrite=overwrite,
         )
     except ValueError as exc:
         _fail(str(exc))
@@ -563,6 +582,8 @@ def occlude(
         overwrite=overwrite,
     )
     typer.echo(format_summary(summary, config))
+    if not summary.tally.samples:
+        _fail(f"no sample was made; the summary above says why (`occsim info {scenes}` shows what the scenes hold)")
 
 
 def _split(text: str) -> tuple[float, float]:

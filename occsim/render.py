@@ -440,12 +440,21 @@ def observability_panels(scene: Scene, seed: int = 0, range_m: float = GEOMETRY.
     return panels
 
 
+PREDICTION_KEYS = ("scenario_id", "ego_id", "t", "offsets", "anchors", "p_occ", "mode_probs", "trajectories")
+"""The arrays of a predictions file."""
+
+
 def load_predictions(path: str | Path) -> dict[tuple[str, int, int], Prediction]:
     """Predictions saved by ``occsim eval --save-predictions``, by (scenario_id, ego_id, t)."""
     try:
         data = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as exc:
         raise OccsimError(f"{path}: not a predictions file ({exc})") from None
+    missing = [n for n in PREDICTION_KEYS if n not in data.files]
+    if missing:
+        raise OccsimError(
+            f"{path}: not a predictions file of `occsim eval --save-predictions`: it lacks {', '.join(missing)}"
+        )
     # each look-up in an NpzFile decompresses the whole array again: read each once, then slice
     anchors, p_occ, mode_probs, trajectories = (data[n] for n in ("anchors", "p_occ", "mode_probs", "trajectories"))
     offsets = data["offsets"]
@@ -473,6 +482,12 @@ def render_dataset(
     kind = Manifest.read(dataset).kind
     if grid is not None and grid < 1:
         raise OccsimError(f"--grid must be at least 1 (got {grid})")
+    if range_m <= 0:
+        raise OccsimError(f"--range is half the width of the view, in metres: it must be positive (got {range_m:g})")
+    if scenario_id is not None and index is not None:
+        raise OccsimError("--id and --index both choose what to draw; pass one")
+    if predictions is not None and kind != "samples":
+        raise OccsimError(f"--predictions are drawn on samples; {dataset} is a {kind} dataset")
     if kind == "scenes":
         from occsim.datasets.scenes import read_scenes
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from occsim.datasets.manifest import MANIFEST, Manifest
+from occsim.datasets.manifest import MANIFEST, Manifest, differences
 from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION, read_samples
 from occsim.errors import OccsimError
 from occsim.model import backend, metrics
@@ -126,12 +126,24 @@ def train_on_samples(
     if variant not in VARIANTS:
         raise OccsimError(f"--variant must be one of {', '.join(VARIANTS)} (got {variant!r})")
     dataset = _samples(samples)
+    if len(dataset) == 0:
+        raise OccsimError(f"{samples} holds no samples: there is nothing to train on")
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OccsimError(f"{out} is a file; --out takes a folder for the run")
+    info = {"variant": variant, "samples": str(Path(samples).resolve()), "config": config}
+    if (out / RUN_INFO).exists():
+        if not resume:
+            raise OccsimError(f"{out} already holds a run; pass --resume to continue it, or train into a new folder")
+        changed = differences(json.loads((out / RUN_INFO).read_text()), info)
+        if changed:
+            raise OccsimError(
+                f"{out} was trained otherwise ({'; '.join(changed)}); resume it with the same samples, "
+                "--variant and --config, or train into a new folder"
+            )
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(Path(samples) / MANIFEST, out / SAMPLES_MANIFEST)
-    (out / RUN_INFO).write_text(
-        json.dumps({"variant": variant, "samples": str(Path(samples).resolve()), "config": config}, indent=2) + "\n"
-    )
+    (out / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
     if occupancy_pos_weight == "auto":
         train_options["occupancy_pos_weight"] = _occupancy_pos_weight(samples)
     elif occupancy_pos_weight is not None:

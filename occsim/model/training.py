@@ -23,6 +23,7 @@ from typing import Any
 import keras
 import numpy as np
 
+from occsim.datasets.manifest import differences
 from occsim.model.batching import make_dataset, pad_batch, prepare_example, tensor_specs
 from occsim.model.config import ModelConfig, TrainConfig
 from occsim.model.loss import LOSS_PARTS, scene_informer_loss
@@ -176,12 +177,16 @@ def _start_run(
                 f"another directory"
             )
         if resume:
-            saved = _read_config(out_dir)
-            if saved != (model_config, train_config):
+            saved_model, saved_train = _read_config(out_dir)
+            changed = differences(
+                {"model": saved_model.to_dict(), "train": saved_train.to_dict()},
+                {"model": model_config.to_dict(), "train": train_config.to_dict()},
+            )
+            if changed:
                 raise ValueError(
-                    f"{out_dir / CONFIG_FILE} differs from the configs given; "
-                    "a resumed run must use the same "
-                    "ones (read them with ModelConfig.from_dict / TrainConfig.from_dict)"
+                    f"{out_dir} was trained with other settings ({'; '.join(changed[:3])}"
+                    f"{'; ...' if len(changed) > 3 else ''}); resume it with the same options, or train into "
+                    "a new folder"
                 )
     out_dir.mkdir(parents=True, exist_ok=True)
     config = {"model": model_config.to_dict(), "train": train_config.to_dict()}
