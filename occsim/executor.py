@@ -38,8 +38,27 @@ def report(n: int) -> None:
 
 def _init_worker(q) -> None:
     global _report
+    _die_with_parent()
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     _report = q.put
+
+
+def _die_with_parent() -> None:
+    """End this worker when the process that started it dies, even by SIGKILL, instead of idling on.
+
+    Linux sends the signal asked for with ``PR_SET_PDEATHSIG``; a fork server's workers are
+    ended in turn, since the fork server ends with the run that started it. Elsewhere a
+    worker outlives a killed run until its pipe is closed.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    if os.getppid() == 1:  # the parent died before the request was made
+        os._exit(1)
 
 
 def default_workers() -> int:
