@@ -1,0 +1,442 @@
+"""Faults a real user hits, each run end to end from the command line as the user would.
+
+Every case checks the message, the exit code, and that nothing the user had was
+changed or lost. Cases that need the operating system's help (a small disk, two
+processes at once, a killed parent) use real processes and a real tmpfs.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from occsim.convert import convert
+from occsim.datasets.output import claim_output
+from occsim.errors import OccsimError
+from occsim.occlude import occlude
+from occsim.protocol import OccludeConfig
+from occsim.synth import synthesize
+from occsim.womd.tfrecord import frame, read_records
+from tests.factories import small_scenario
+
+OCCSIM = [sys.executable, "-m", "occsim.cli"]
+
+
+def cli(*args, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run([*OCCSIM, *map(str, args)], capture_output=True, text=True, **kwargs)
+
+
+def refused(run: subprocess.CompletedProcess, *words: str) -> None:
+    """A one-line error that says ``words``, a non-zero exit, and no traceback."""
+    assert run.returncode != 0, run.stdout + run.stderr
+    assert "Traceback" not in run.stderr, run.stderr
+    error = [line for line in run.stderr.splitlines() if line.startswith("error: ")]
+    assert len(error) == 1, run.stderr
+    for word in words:
+        assert word in error[0], run.stderr
+
+
+def snapshot(folder: Path) -> dict[str, str]:
+    """Every file below ``folder`` and its sha256."""
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def womd(tmp_path_factory) -> Path:
+    """Generated WOMD-format traffic in one TFRecord: 12 scenarios."""
+    path = tmp_path_factory.mktemp("womd") / "traffic.tfrecord"
+    synthesize(path, 12, seed=3, progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def scenes(womd, tmp_path_factory) -> Path:
+    """``womd`` converted, three shards of four scenarios."""
+    out = tmp_path_factory.mktemp("scenes") / "scenes"
+    convert([str(womd)], out, shard_size=4, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture
+def copied_scenes(scenes, tmp_path) -> Path:
+    """A copy of ``scenes`` to damage."""
+    return Path(shutil.copytree(scenes, tmp_path / "scenes"))
+
+
+# 1. --overwrite deletes only what occsim wrote
+
+
+@pytest.mark.parametrize("stage", ["convert", "occlude"])
+def test_overwrite_refuses_a_folder_of_the_users_own_shards(stage, womd, scenes, tmp_path):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "part-0.parquet").write_bytes(b"the user's own table")
+    (out / ".part-1.parquet.tmp").write_bytes(b"and a temporary file of theirs")
+    before = snapshot(out)
+    source = womd if stage == "convert" else scenes
+    for flags in ([], ["--overwrite"], ["--resume"]):
+        refused(cli(stage, source, "--out", out, *flags), "occsim did not write", "part-0.parquet")
+    assert snapshot(out) == before
+
+
+def test_overwrite_removes_the_shards_its_manifest_lists(womd, tmp_path):
+    out = tmp_path / "scenes"
+    assert cli("convert", womd, "--out", out, "--shard-size", "4").returncode == 0
+    assert cli("convert", womd, "--out", out, "--shard-size", "6", "--overwrite").returncode == 0
+    assert sorted(p.name for p in out.glob("*.parquet")) == ["scenes-00000-00000.parquet", "scenes-00000-00001.parquet"]
+
+
+# 2. synth replaces nothing unless told, and never leaves old shards among new ones
+
+
+def test_synth_refuses_to_replace_a_file_without_overwrite(tmp_path):
+    path = tmp_path / "traffic.tfrecord"
+    path.write_bytes(b"the user's recording")
+    refused(cli("synth", "--out", path, "--scenarios", 2), "exists", "--overwrite")
+    assert path.read_bytes() == b"the user's recording"
+    assert cli("synth", "--out", path, "--scenarios", 2, "--overwrite").returncode == 0
+    assert len(list(read_records(path))) == 2
+
+
+def test_synth_into_a_folder_leaves_no_older_shard_beside_the_new(tmp_path):
+    folder = tmp_path / "womd"
+    assert cli("synth", "--out", folder, "--scenarios", 6, "--shards", 3).returncode == 0
+    refused(cli("synth", "--out", folder, "--scenarios", 4, "--shards", 2), "already holds synth shards")
+    assert cli("synth", "--out", folder, "--scenarios", 4, "--shards", 2, "--overwrite").returncode == 0
+    assert sorted(p.name for p in folder.iterdir()) == [f"synth-0000{i}-of-00002.tfrecord" for i in range(2)]
+    summary = convert([str(folder)], tmp_path / "scenes", workers=1, progress=False)
+    assert summary.tally.scenarios == 4
+
+
+def test_synth_refuses_a_folder_with_the_users_files_even_with_overwrite(tmp_path):
+    folder = tmp_path / "womd"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine")
+    refused(cli("synth", "--out", folder, "--scenarios", 2, "--overwrite"), "synth did not write", "notes.txt")
+    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"]
+
+
+# 3. --on-error skip costs the damaged records only
+
+
+def records(count: int) -> list[bytes]:
+    return [small_scenario(i).SerializeToString() for i in range(count)]
+
+
+def test_skip_keeps_the_records_before_a_damaged_length_header(tmp_path):
+    good = records(4)
+    data = bytearray(b"".join(frame(r) for r in good))
+    third = sum(len(frame(r)) for r in good[:2])
+    data[third + 3] ^= 0xFF  # the third record's length: nothing past it can be found
+    path = tmp_path / "damaged.tfrecord"
+    path.write_bytes(bytes(data))
+    refused(cli("convert", path, "--out", tmp_path / "failed"), "damaged.tfrecord, record 2", "length header")
+    run = cli("convert", path, "--out", tmp_path / "out", "--on-error", "skip")
+    assert run.returncode == 0, run.stderr
+    assert "2 scenarios" in run.stdout and "the rest of 1 file(s)" in run.stdout and "record 2" in run.stdout
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    [entry] = manifest["inputs"]
+    assert (entry["records"], entry["used"], entry["skipped"], entry["unreadable_from"]) == (2, 2, 0, 2)
+
+
+def test_skip_keeps_the_records_before_damaged_gzip_and_counts_an_empty_file(tmp_path):
+    good = records(6)
+    whole = gzip.compress(b"".join(frame(r) for r in good), mtime=0)
+    path = tmp_path / "cut.tfrecord.gz"
+    path.write_bytes(whole[: len(whole) * 2 // 3])  # a download cut short
+    empty = tmp_path / "empty.tfrecord"
+    empty.write_bytes(b"")
+    refused(cli("convert", path, "--out", tmp_path / "failed"), "cut.tfrecord.gz, record", "GZIP")
+    summary = convert([str(path), str(empty)], tmp_path / "out", workers=1, on_error="skip", progress=False)
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    by_name = {Path(e["path"]).name: e for e in manifest["inputs"]}
+    kept = by_name["cut.tfrecord.gz"]["used"]
+    assert 0 < kept < 6 and summary.tally.scenarios == kept
+    assert by_name["empty.tfrecord"]["records"] == 0 and by_name["empty.tfrecord"]["unreadable_from"] == 0
+    assert [s["reason"].split(";")[0] for s in summary.tally.skipped][1].startswith("the file is empty")
+
+
+def test_a_convert_that_skipped_every_record_exits_non_zero(tmp_path):
+    path = tmp_path / "notes.tfrecord"
+    path.write_text("a CSV file, not a TFRecord\n" * 10)
+    run = cli("convert", path, "--out", tmp_path / "out", "--on-error", "skip")
+    refused(run, "no scenario was converted")
+    assert "not a TFRecord file" in run.stdout
+
+
+def test_a_truncated_gzip_input_names_the_file_instead_of_aborting(tmp_path):
+    whole = gzip.compress(b"".join(frame(r) for r in records(3)), mtime=0)
+    path = tmp_path / "cut.tfrecord"
+    path.write_bytes(whole[:-20])
+    run = cli("convert", path, "--out", tmp_path / "out")
+    refused(run, "cut.tfrecord, record", "GZIP")
+    assert "Aborted" not in run.stderr
+
+
+# 4. a damaged shard is never read as good
+
+
+def damage(path: Path, seed: int = 0) -> None:
+    """64 random bytes written into the middle of a file, its size kept."""
+    data = bytearray(path.read_bytes())
+    start = len(data) // 2
+    data[start : start + 64] = np.random.default_rng(seed).bytes(64)
+    path.write_bytes(bytes(data))
+
+
+def test_a_damaged_scenes_shard_is_refused_by_every_reader(copied_scenes, tmp_path):
+    shard = copied_scenes / "scenes-00000-00001.parquet"
+    damage(shard)
+    refused(cli("occlude", copied_scenes, "--out", tmp_path / "samples"), "scenes-00000-00001.parquet", "damaged")
+    assert not (tmp_path / "samples" / "manifest.json").exists()
+    assert not (tmp_path / "samples" / "samples-00001.parquet").exists()
+    refused(cli("info", copied_scenes, "--verify"), "scenes-00000-00001.parquet", "sha256")
+    refused(cli("render", copied_scenes, "--index", 5, "--out", tmp_path / "x.png"), "scenes-00000-00001.parquet")
+    from occsim.datasets.scenes import read_scenes
+
+    with pytest.raises(OccsimError, match="scenes-00000-00001.parquet"):
+        list(read_scenes(copied_scenes))
+
+
+def test_a_cut_short_or_swapped_shard_is_named_by_info_and_occlude(copied_scenes, tmp_path):
+    first, second = copied_scenes / "scenes-00000-00000.parquet", copied_scenes / "scenes-00000-00001.parquet"
+    shutil.copyfile(first, second)
+    refused(cli("info", copied_scenes), "scenes-00000-00001.parquet")
+    second.write_bytes(first.read_bytes()[:-100])
+    for run in (cli("info", copied_scenes), cli("occlude", copied_scenes, "--out", tmp_path / "s")):
+        refused(run, "scenes-00000-00001.parquet", "damaged")
+    from occsim.datasets.scenes import read_scenes
+
+    with pytest.raises(OccsimError, match="scenes-00000-00001.parquet"):
+        read_scenes(copied_scenes)
+
+
+def test_manifests_record_each_shards_sha256_and_info_verifies_them(scenes, tmp_path):
+    occlude(scenes, tmp_path / "samples", OccludeConfig(prob=0.5), workers=1, progress=False)
+    for folder in (scenes, tmp_path / "samples"):
+        manifest = json.loads((folder / "manifest.json").read_text())
+        for shard in manifest["shards"]:
+            assert shard["sha256"] == hashlib.sha256((folder / shard["file"]).read_bytes()).hexdigest()
+        run = cli("info", folder, "--verify")
+        assert run.returncode == 0 and "sha256 of every shard" in run.stdout
+
+
+def test_a_damaged_kept_shard_is_made_again_at_resume(copied_scenes, womd):
+    whole = {p.name: p.read_bytes() for p in copied_scenes.glob("*.parquet")}
+    (copied_scenes / "scenes-00000-00002.parquet").write_bytes(whole["scenes-00000-00002.parquet"][:-300])
+    run = cli("convert", womd, "--out", copied_scenes, "--shard-size", 4, "--resume")
+    assert run.returncode == 0 and "scenes-00000-00002.parquet" in run.stderr and "made again" in run.stderr
+    assert {p.name: p.read_bytes() for p in copied_scenes.glob("*.parquet")} == whole
+
+
+# 5. one run at a time in a folder
+
+
+HOLD = """
+import sys, time
+from pathlib import Path
+from occsim.datasets.output import claim_output
+with claim_output(Path(sys.argv[1]), {"config": {}}, [], resume=False, overwrite=False):
+    print("held", flush=True)
+    time.sleep(30)
+"""
+
+
+def test_a_second_run_into_a_busy_folder_fails_at_once_naming_the_holder(womd, tmp_path):
+    out = tmp_path / "busy"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        started = time.perf_counter()
+        for flags in ([], ["--resume"], ["--overwrite"]):
+            refused(cli("convert", womd, "--out", out, *flags), "being written by another run", f"process {holder.pid}")
+        assert time.perf_counter() - started < 60  # refused at once, not after waiting for the holder
+        assert (out / ".occsim-run.json").exists()  # the holder's run is left as it was
+    finally:
+        holder.kill()
+        holder.wait()
+    assert cli("convert", womd, "--out", out, "--overwrite").returncode == 0  # the lock ended with its process
+
+
+def test_claiming_a_folder_twice_in_one_process_is_refused(tmp_path):
+    with claim_output(tmp_path / "out", {}, [], resume=False, overwrite=False):
+        with pytest.raises(OccsimError, match="being written by another run"):
+            with claim_output(tmp_path / "out", {}, [], resume=True, overwrite=False):
+                pass
+
+
+# 6-7. one-line errors where tracebacks were
+
+
+def test_info_on_a_samples_dataset(scenes, tmp_path):
+    occlude(scenes, tmp_path / "samples", OccludeConfig(prob=1.0), workers=1, progress=False)
+    run = cli("info", tmp_path / "samples")
+    assert run.returncode == 0 and "samples" in run.stdout and "input" in run.stdout
+
+
+@pytest.mark.parametrize("stage", ["convert", "occlude", "synth"])
+def test_an_out_that_is_a_file_is_refused_and_kept(stage, womd, scenes, tmp_path):
+    path = tmp_path / "afile"
+    path.write_text("mine")
+    args = {"convert": [womd], "occlude": [scenes], "synth": []}[stage]
+    refused(cli(stage, *args, "--out", path), "is a file")
+    refused(cli(stage, *args, "--out", path / "inside"))
+    assert path.read_text() == "mine"
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 256 kB tmpfs, mounted for the test (which skips, saying why, where that is not allowed)."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {made.stderr.decode().strip() or 'mount failed'}")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=True)
+
+
+def test_a_full_disk_is_one_line_and_leaves_no_temporary_file(womd, scenes, small_disk):
+    for stage, source in (("convert", womd), ("occlude", scenes)):
+        out = small_disk / stage
+        refused(cli(stage, source, "--out", out), "the disk is full", "--resume")
+        assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+        assert not (out / "manifest.json").exists()
+        shutil.rmtree(out)
+    refused(cli("synth", "--out", small_disk / "big.tfrecord", "--scenarios", 4), "the disk is full")
+    assert list(small_disk.iterdir()) == []
+
+
+def test_read_samples_on_a_scenes_dataset_says_what_it_reads(scenes):
+    from occsim.datasets.samples import read_samples
+
+    with pytest.raises(OccsimError, match="read_samples reads a samples dataset"):
+        read_samples(scenes)
+
+
+def test_a_predictions_file_with_other_keys_is_refused(scenes, tmp_path):
+    occlude(scenes, tmp_path / "samples", OccludeConfig(prob=1.0), workers=1, progress=False)
+    np.savez(tmp_path / "other.npz", weights=np.zeros(3))
+    refused(
+        cli("render", tmp_path / "samples", "--predictions", tmp_path / "other.npz", "--out", tmp_path / "x.png"),
+        "other.npz",
+        "lacks",
+    )
+
+
+# 9. a refused resume says what differs
+
+
+def test_a_refused_resume_says_what_differs(womd, tmp_path):
+    out = tmp_path / "scenes"
+    assert cli("convert", womd, "--out", out, "--shard-size", 4).returncode == 0
+    run = cli("convert", womd, "--out", out, "--shard-size", 6, "--resume")
+    refused(run, "config.shard_size: 4 before, 6 now")
+    assert cli("convert", womd, "--out", out, "--shard-size", 4, "--resume").returncode == 0
+
+
+# 10. workers end with their parent
+
+
+def children(pid: int) -> list[int]:
+    found = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        found += [int(c) for c in (task / "children").read_text().split()]
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux's /proc to find the workers")
+def test_workers_end_when_their_parent_is_killed(tmp_path):
+    synthesize(tmp_path / "womd", 400, shards=2, seed=1, workers=2, progress=False)
+    args = ["convert", tmp_path / "womd", "--out", tmp_path / "scenes", "-w", 2, "--shard-size", 20]
+    run = subprocess.Popen(
+        [*OCCSIM, *map(str, args)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        workers: list[int] = []
+        while len(workers) < 2 and time.monotonic() < deadline and run.poll() is None:
+            time.sleep(0.1)
+            workers = children(run.pid)
+        if len(workers) < 2:
+            pytest.skip("the run ended before its workers could be seen")
+        os.kill(run.pid, signal.SIGKILL)
+        run.wait()
+        deadline = time.monotonic() + 10
+        while any(alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [w for w in workers if alive(w)]
+    finally:
+        if run.poll() is None:
+            run.kill()
+
+
+# 11. runs that make nothing exit non-zero
+
+
+def test_occlude_and_train_that_make_nothing_exit_non_zero(scenes, tmp_path):
+    empty = tmp_path / "empty"
+    run = cli("occlude", scenes, "--out", empty, "--split", "0:0.000001")
+    refused(run, "no sample was made")
+    train = cli("train", empty, "--out", tmp_path / "run", "--config", "tiny")
+    refused(train, "holds no samples")
+    assert not (tmp_path / "run").exists()
+
+
+# 12. options that drew something else, or were ignored
+
+
+def test_render_refuses_what_it_would_draw_wrongly_or_ignore(scenes, tmp_path):
+    image = tmp_path / "x.png"
+    assert cli("render", scenes, "--range", -5, "--out", image).returncode != 0
+    refused(cli("render", scenes, "--predictions", tmp_path / "none.npz", "--out", image), "samples")
+    refused(cli("render", scenes, "--id", "abc", "--index", 1, "--out", image), "pass one")
+    assert not image.exists()
+
+
+def test_demo_and_table_never_clear_a_folder_they_did_not_make(scenes, tmp_path):
+    from occsim.demo import run_demo
+    from occsim.table import build_table
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    with pytest.raises(OccsimError, match="did not make"):
+        run_demo(mine, scenarios=10, progress=False)
+    with pytest.raises(OccsimError, match="thesis.tex"):
+        build_table(scenes, mine, config="tiny", steps=1, overwrite=True, progress=False)
+    assert sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
+
+
+def test_a_refused_training_resume_says_what_differs(scenes, tmp_path):
+    occlude(scenes, tmp_path / "samples", OccludeConfig(prob=0.0), workers=1, progress=False)
+    base = ["train", tmp_path / "samples", "--out", tmp_path / "run", "--config", "tiny", "--steps", 1]
+    assert cli(*base, "--batch-size", 2).returncode == 0
+    refused(cli(*base, "--batch-size", 2), "already holds a run", "--resume")
+    refused(cli(*base, "--batch-size", 4, "--resume"), "train.batch_size: 2 before, 4 now")
+    refused(cli(*base[:-4], "--config", "default", "--steps", 1, "--resume"), "config: 'tiny' before, 'default' now")
