@@ -15,8 +15,9 @@ import os
 import queue
 import sys
 import threading
-from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,7 +41,7 @@ def _init_worker(q) -> None:
     global _report
     _die_with_parent()
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    _report = q.put
+    _report = None if q is None else q.put
 
 
 def _die_with_parent() -> None:
@@ -136,7 +137,7 @@ def _run_here(fn, tasks, bar) -> list[Any]:
         _report = None
 
 
-def _start_method(fn) -> mp.context.BaseContext:
+def start_method(fn) -> mp.context.BaseContext:
     """Fork this process's workers from itself where that is safe, or else from a fork server.
 
     A forked worker starts in milliseconds with everything this process has
@@ -155,8 +156,34 @@ def _start_method(fn) -> mp.context.BaseContext:
     return ctx
 
 
+def worker_pool(fn, workers: int, progress_queue=None) -> ProcessPoolExecutor:
+    """Worker processes for ``fn``'s tasks, which end with this process and count their progress into
+    ``progress_queue`` (made by the pool's context: :func:`start_method`), if one is given."""
+    ctx = start_method(fn)
+    return ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(progress_queue,))
+
+
+def ordered_map(pool: ProcessPoolExecutor, fn, tasks: Iterable[Any], ahead: int) -> Iterator[Any]:
+    """``fn(task)`` of each task, in task order, with at most ``ahead`` tasks submitted and unread.
+
+    The bound keeps memory flat when the caller reads more slowly than the workers make; a
+    caller that stops reading early cancels what was submitted.
+    """
+    pending: deque[Future] = deque()
+    try:
+        for task in tasks:
+            pending.append(pool.submit(fn, task))
+            if len(pending) >= ahead:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        for future in pending:
+            future.cancel()
+
+
 def _run_on_processes(fn, tasks, workers: int, new_bar) -> list[Any]:
-    ctx = _start_method(fn)
+    ctx = start_method(fn)
     q = ctx.Queue()
     results: list[Any] = [None] * len(tasks)
     with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(q,)) as pool:

@@ -20,7 +20,7 @@ import pytest
 from occsim.convert import convert
 from occsim.datasets.scenes import read_scenes
 from occsim.errors import OccsimError, RecordError
-from occsim.executor import _start_method
+from occsim.executor import start_method
 from occsim.womd.scenario import decode_scenario
 from tests.factories import framed, protos, small_scenario, tf_example_record, write_scenarios
 from tests.womd_reference import from_scene, reference
@@ -109,15 +109,15 @@ def test_two_runs_and_two_worker_counts_give_identical_rows(inputs, tmp_path):
 
 def test_workers_from_a_fork_server_while_another_thread_runs(inputs, tmp_path):
     # a fresh interpreter runs no other thread (this one may: an earlier test's Dask client)
-    code = "from occsim.convert import convert; from occsim.executor import _start_method; "
-    code += "print(_start_method(convert).get_start_method())"
+    code = "from occsim.convert import convert; from occsim.executor import start_method; "
+    code += "print(start_method(convert).get_start_method())"
     fresh = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert fresh.stdout.strip() == "fork"
     release = threading.Event()
     busy = threading.Thread(target=release.wait)
     busy.start()
     try:
-        assert _start_method(convert).get_start_method() == "forkserver"
+        assert start_method(convert).get_start_method() == "forkserver"
         convert([str(inputs)], tmp_path / "served", shard_size=2, workers=2, progress=False)
     finally:
         release.set()
