@@ -19,7 +19,7 @@ varying axis padded to the largest in the batch with zeros (False for masks), an
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 import numpy as np
@@ -311,9 +311,79 @@ def make_dataset(
         dataset = dataset.repeat(int(repeat))
     if skip:
         dataset = dataset.skip(skip)
+    return _batched(dataset, batch_size)
+
+
+def _batched(dataset, batch_size: int):
+    """Padded batches of ``dataset``'s examples, read ahead of the training step."""
+    import tensorflow as tf
+
     # A fixed read-ahead, and no autotuning: deleting an iterator waits for tf.data's autotuning
     # thread to wake up from its sleep, which stalled a training run's end by up to 20 s. Two
     # batches are enough to hide the input pipeline behind a training step.
     options = tf.data.Options()
     options.autotune.enabled = False
     return dataset.padded_batch(batch_size).prefetch(2).with_options(options)
+
+
+def shuffled(items: Iterable[Any], buffer: int, rng: np.random.Generator) -> Iterator[Any]:
+    """``items`` through a shuffle buffer of ``buffer``, as tf.data's shuffle, but seeded by ``rng`` alone."""
+    held: list[Any] = []
+    for item in items:
+        if len(held) < buffer:
+            held.append(item)
+            continue
+        i = int(rng.integers(buffer))
+        yield held[i]
+        held[i] = item
+    rng.shuffle(held)
+    yield from held
+
+
+def make_epoch_dataset(
+    epoch_examples: Callable[[int], Iterable[dict[str, Any]]],
+    batch_size: int,
+    shuffle_buffer: int = 256,
+    seed: int = 0,
+    epochs: int | None = None,
+    model_config: ModelConfig | None = None,
+    skip: int = 0,
+    sizes: list[int] | None = None,
+    on_epoch_end: Callable[[int, int], None] | None = None,
+):
+    """A ``tf.data.Dataset`` of padded training batches whose every epoch is new data: ``epoch_examples(e)``.
+
+    Epoch ``e``'s examples are shuffled through a buffer seeded by (seed, e), so the stream of
+    examples depends on the seed alone. ``epochs``: how many (None: endless). ``skip`` drops that
+    many examples from the stream's start, for a resumed run: ``sizes``, the example counts of
+    the epochs an earlier run finished, let it start at the right epoch instead of drawing the
+    earlier ones again. ``on_epoch_end(e, count)`` is called as each epoch's examples are used up.
+    """
+    import tensorflow as tf
+
+    config = model_config or ModelConfig()
+    start = 0
+    for size in sizes or []:
+        if skip < size:
+            break
+        skip -= size
+        start += 1
+
+    def generate():
+        left = skip
+        epoch = start
+        while epochs is None or epoch < epochs:
+            count = 0
+            rng = np.random.default_rng([seed, epoch])
+            for example in shuffled(epoch_examples(epoch), shuffle_buffer, rng):
+                count += 1
+                if left:
+                    left -= 1
+                    continue
+                yield prepare_example(example, config)
+            if on_epoch_end is not None:
+                on_epoch_end(epoch, count)
+            epoch += 1
+
+    dataset = tf.data.Dataset.from_generator(generate, output_signature=tensor_specs(config))
+    return _batched(dataset, batch_size)

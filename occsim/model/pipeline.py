@@ -27,7 +27,9 @@ from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION, read_samples
 from occsim.errors import OccsimError
 from occsim.model import backend, metrics
 from occsim.model.config import VARIANTS as LEARNED
+from occsim.model.draws import SceneDraws
 from occsim.model.prior import OccupancyPrior
+from occsim.protocol import OccludeConfig
 from occsim.sample import Sample
 from occsim.types import ObjectType
 
@@ -115,23 +117,41 @@ def train_on_samples(
     resume: bool = False,
     progress: bool = True,
     occupancy_pos_weight: float | str | None = None,
+    draw: OccludeConfig | None = None,
+    draw_workers: int | None = None,
     **train_options,
 ) -> TrainSummary:
-    """Train a variant on a samples dataset, streaming it, into the run folder ``out``.
+    """Train a variant into the run folder ``out`` on a samples dataset, streaming it, or on a scenes
+    dataset, drawing its samples afresh every epoch.
 
-    ``occupancy_pos_weight`` is a number, ``"auto"`` (from the dataset's label counts), or None
-    for :class:`~occsim.model.config.TrainConfig`'s default, the paper's; the run's config records
-    the number used.
+    ``samples`` is a samples dataset (``occsim occlude``), or a scenes dataset (``occsim
+    convert``) whose samples are made while training, with the options of ``draw`` (default:
+    occlude's) by ``draw_workers`` processes (:class:`~occsim.model.draws.SceneDraws`).
+    ``occupancy_pos_weight`` is a number, ``"auto"`` (from the dataset's label counts, for a
+    samples dataset), or None for :class:`~occsim.model.config.TrainConfig`'s default, the
+    paper's; the run's config records the number used.
     """
     if variant not in VARIANTS:
         raise OccsimError(f"--variant must be one of {', '.join(VARIANTS)} (got {variant!r})")
-    dataset = _samples(samples)
-    if len(dataset) == 0:
-        raise OccsimError(f"{samples} holds no samples: there is nothing to train on")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise OccsimError(f"{out} is a file; --out takes a folder for the run")
-    info = {"variant": variant, "samples": str(Path(samples).resolve()), "config": config}
+    if Manifest.read(samples).kind == "scenes":
+        if variant == "prior" or occupancy_pos_weight == "auto":
+            raise OccsimError(
+                f"{samples} is a scenes dataset: the prior and --occupancy-pos-weight auto need a samples "
+                "dataset's fixed labels (occsim occlude)"
+            )
+        draws = SceneDraws(samples, draw or OccludeConfig(), train_options.get("seed", 0), draw_workers)
+        examples, info = draws, {"draws": draws.describe()}
+    else:
+        if draw is not None:
+            raise OccsimError(f"{samples} is a samples dataset, drawn already: the draw options need a scenes dataset")
+        dataset = _samples(samples)
+        if len(dataset) == 0:
+            raise OccsimError(f"{samples} holds no samples: there is nothing to train on")
+        examples, info = (lambda: (s.to_example() for s in dataset)), {}
+    info = {"variant": variant, "samples": str(Path(samples).resolve()), "config": config, **info}
     if (out / RUN_INFO).exists():
         if not resume:
             raise OccsimError(f"{out} already holds a run; pass --resume to continue it, or train into a new folder")
@@ -165,7 +185,7 @@ def train_on_samples(
         raise OccsimError(str(exc)) from None
     try:
         result = train(
-            lambda: (s.to_example() for s in dataset),
+            examples,
             out,
             model_config_of(config, variant),
             train_config,
@@ -173,6 +193,7 @@ def train_on_samples(
             epochs=epochs,
             resume=resume,
             progress=progress,
+            new_each_epoch=isinstance(examples, SceneDraws),
         )
     except FileExistsError as exc:
         raise OccsimError(f"{exc}; pass --resume to continue it") from None

@@ -24,7 +24,7 @@ import keras
 import numpy as np
 
 from occsim.datasets.manifest import differences
-from occsim.model.batching import make_dataset, pad_batch, prepare_example, tensor_specs
+from occsim.model.batching import make_dataset, make_epoch_dataset, pad_batch, prepare_example, tensor_specs
 from occsim.model.config import ModelConfig, TrainConfig
 from occsim.model.loss import LOSS_PARTS, scene_informer_loss
 from occsim.model.network import INPUT_KEYS, SceneInformer, build_model
@@ -32,6 +32,8 @@ from occsim.model.network import INPUT_KEYS, SceneInformer, build_model
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
 LOG_DIR = "logs"
+EPOCHS_FILE = "epochs.json"
+"""The examples each epoch drawn so far gave, in a run that draws its samples as it trains."""
 
 
 @keras.saving.register_keras_serializable(package="occsim")
@@ -312,11 +314,16 @@ def train(
     epochs: int | None = None,
     resume: bool = False,
     progress: bool = True,
+    new_each_epoch: bool = False,
 ) -> TrainResult:
     """Train a Scene Informer on the examples of ``example_factory()`` and write a run directory.
 
     ``example_factory()`` returns a fresh iterable of examples (the format of
-    ``occsim.model.batching``) each time it is called, once per pass over the data. Training
+    ``occsim.model.batching``) each time it is called, once per pass over the data. With
+    ``new_each_epoch``, ``example_factory(epoch)`` gives each epoch's own examples instead (drawn
+    afresh: :class:`occsim.model.draws.SceneDraws`), and the run folder records how many each
+    epoch gave, so that a resumed run starts at its epoch rather than drawing the earlier ones
+    again. Training
     stops after ``steps`` optimizer steps in total (resumed ones included) or ``epochs`` passes,
     whichever comes first; with neither, after one pass. A trailing partial gradient
     accumulation at the end of the data is not applied.
@@ -348,15 +355,28 @@ def train(
     logged: dict[str, float] = {}
 
     accumulation = train_config.grad_accumulation
-    dataset = make_dataset(
-        example_factory,
-        train_config.batch_size,
-        shuffle_buffer=train_config.shuffle_buffer,
-        seed=train_config.seed,
-        repeat=True if epochs is None else epochs,
-        model_config=model_config,
-        skip=step * accumulation * train_config.batch_size,
-    )
+    skip = step * accumulation * train_config.batch_size
+    if new_each_epoch:
+        dataset = make_epoch_dataset(
+            example_factory,
+            train_config.batch_size,
+            shuffle_buffer=train_config.shuffle_buffer,
+            seed=train_config.seed,
+            epochs=epochs,
+            model_config=model_config,
+            skip=skip,
+            **_epoch_sizes(out_dir, resume),
+        )
+    else:
+        dataset = make_dataset(
+            example_factory,
+            train_config.batch_size,
+            shuffle_buffer=train_config.shuffle_buffer,
+            seed=train_config.seed,
+            repeat=True if epochs is None else epochs,
+            model_config=model_config,
+            skip=skip,
+        )
 
     micro_step = make_train_step(model, optimizer, train_config, dataset.element_spec)
     writer = tf.summary.create_file_writer(str(out_dir / LOG_DIR))
@@ -400,6 +420,21 @@ def train(
     return TrainResult(
         model, step, samples, last_step_done[0] - first_time, last_step_done[1] - first_samples, logged
     )
+
+
+def _epoch_sizes(out_dir: Path, resume: bool) -> dict:
+    """The example counts of the epochs a run has drawn (``sizes``), and how a new one is recorded."""
+    path = out_dir / EPOCHS_FILE
+    sizes = json.loads(path.read_text()) if resume and path.exists() else []
+
+    def record(epoch: int, count: int) -> None:
+        if epoch == len(sizes):
+            sizes.append(count)
+            tmp = path.with_name(f".{path.name}.tmp")
+            tmp.write_text(json.dumps(sizes) + "\n")
+            tmp.replace(path)
+
+    return {"sizes": list(sizes), "on_epoch_end": record}
 
 
 def _chunks(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
