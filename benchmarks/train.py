@@ -19,8 +19,14 @@ and optimises the graph, is timed on its own. Then ``occsim.model.training.train
 (input pipeline, logging, checkpoint; its first step untimed), and prediction throughput is
 printed beside.
 
+Last, samples made on the fly (``occsim train SCENES``: :class:`occsim.model.draws.SceneDraws`,
+the paper's training draw, every ego at one random time) are timed over one epoch of the same
+scenes with 1 and 2 worker processes, worker start included, and set beside the default model's
+training step: the cores that would keep a GPU fed at ``--gpu-rate`` samples/s follow from the
+rate per worker.
+
     python benchmarks/train.py [--configs tiny default] [--scenarios 60] [--batch-size 8]
-                               [--steps 10] [--rounds 3] [--train-steps 100]
+                               [--steps 10] [--rounds 3] [--train-steps 100] [--gpu-rate 200]
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 import argparse
 import json
+import math
 import resource
 import shutil
 import subprocess
@@ -151,6 +158,22 @@ def measure(name: str, samples: Path, args: argparse.Namespace) -> dict:
     }
 
 
+def draw_rates(scenes: Path, workers: tuple[int, ...]) -> dict[int, float]:
+    """Samples per second that ``SceneDraws`` makes over one epoch of ``scenes``, by worker count."""
+    from occsim.model.draws import SceneDraws
+    from occsim.protocol import Ego, OccludeConfig, parse_times
+
+    times, random_times = parse_times(["random:1"])
+    config = OccludeConfig(ego=Ego.all, times=times, random_times=random_times)
+    rates = {}
+    for count in workers:
+        draws = SceneDraws(scenes, config, seed=0, workers=count)
+        start = time.perf_counter()
+        made = sum(1 for _ in draws(1))
+        rates[count] = made / (time.perf_counter() - start)
+    return rates
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--configs", nargs="+", default=["tiny", "default"])
@@ -159,6 +182,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10, help="optimizer steps per turn")
     parser.add_argument("--rounds", type=int, default=3, help="turns of each step; the fastest counts")
     parser.add_argument("--train-steps", type=int, default=100, help="optimizer steps of train(), the first untimed")
+    parser.add_argument("--gpu-rate", type=float, default=200.0, help="samples/s a GPU trains at, to feed")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     args = parser.parse_args()
     samples = make_samples(args.scenarios)
@@ -179,6 +203,7 @@ def main() -> None:
         f"{'train()/s':>10} {'predict/s':>10} {'peak RSS':>10}"
     )
     print(f"{'':<8} {'':>11} {'plain occsim':>14} {'plain  occsim':>16} {'':>9} {'plain occsim':>11}")
+    step_rates = {}
     for name in args.configs:
         command = [sys.executable, __file__, "--one", name, *sys.argv[1:]]
         row = json.loads(subprocess.run(command, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
@@ -189,6 +214,17 @@ def main() -> None:
             f"{spread['plain']:>5.2f} {spread['occsim']:>5.2f} {row['train_samples_per_s']:>10.2f} "
             f"{row['predict_samples_per_s']:>10.2f} {row['peak_rss_mib']:>7.0f} MiB"
         )
+        step_rates[name] = rate["occsim"]
+    rates = draw_rates(samples.parent / "scenes", (1, 2))
+    print(
+        f"samples made on the fly: {rates[1]:.1f}/s with 1 worker, {rates[2]:.1f}/s with 2 "
+        f"({rates[2] / rates[1]:.2f}x)"
+        + (f"; the default model's step trains {step_rates['default']:.1f}/s here" if "default" in step_rates else "")
+    )
+    print(
+        f"cores to keep a GPU training at {args.gpu_rate:.0f} samples/s fed: {math.ceil(args.gpu_rate / rates[1])} "
+        f"(at {rates[1]:.1f} samples/s per worker process)"
+    )
 
 
 if __name__ == "__main__":

@@ -8,8 +8,12 @@ at once.
 
 from __future__ import annotations
 
+import copy
+import functools
+import inspect
 import json
 import sys
+import typing
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
@@ -100,6 +104,146 @@ def _size(n: int) -> str:
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
         n /= 1000
     return str(n)
+
+
+DRAW_PANEL = "Observability and sampling"
+"""Where ``--help`` lists the options of :func:`_draw_options`."""
+
+
+def _draw_options(
+    prob: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="Probability that each occluder's shadow is active (0..1). With the default --interest single "
+            "this is one level of the paper's Table I sweep; 0 is its training variant (occ. inf.).",
+        ),
+    ] = None,
+    obs: Annotated[Obs | None, typer.Option(help="full (prob 0), partial (needs --prob) or limited (prob 1).")] = None,
+    mode: Annotated[
+        str | None, typer.Option(help=f"{OCCINF}: the paper's training variant, one occlusion at full observability.")
+    ] = None,
+    interest: Annotated[
+        Interest,
+        typer.Option(
+            help="Occlusion of interest: single (the paper's: one occluder near the ego, always active), "
+            "union (all active shadows) or none (no occlusion anchors)."
+        ),
+    ] = _OCCLUDE.interest,
+    visibility: Annotated[
+        str, typer.Option(help="When an agent is hidden: center, all-corners, any-corner or fraction:F.")
+    ] = _OCCLUDE.visibility,
+    ego: Annotated[
+        Ego, typer.Option(help="sdc, predict (every track in tracks_to_predict) or all (both, as the paper's code).")
+    ] = _OCCLUDE.ego,
+    times: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--times",
+            help=f"Sample time step t (repeat for several; {TIMING.first_t}..{TIMING.last_t}), all (every one), "
+            f"or random:K (K per scenario and ego, seeded). Default: the current step, {TIMING.current_index}.",
+            show_default=False,
+        ),
+    ] = None,
+    split: Annotated[
+        str,
+        typer.Option(help="LO:HI, the scenarios kept, by a hash of their id: 0:0.8 and 0.8:1 split train from val."),
+    ] = "0:1",
+    range_m: Annotated[
+        float, typer.Option("--range", help="What a sample keeps around the ego (m).")
+    ] = _OCCLUDE.range_m,
+    seed: Annotated[int, typer.Option(help="Seed of every draw.")] = _OCCLUDE.seed,
+    anchors: Annotated[Sampler, typer.Option(help="Occlusion anchor sampler.")] = _OCCLUDE.anchors,
+    spacing: Annotated[
+        float, typer.Option(help="Grid step, or poisson minimum distance (m); coarsened evenly past --cap.")
+    ] = _OCCLUDE.spacing_m,
+    count: Annotated[int, typer.Option(help="How many uniform anchors.")] = _OCCLUDE.count,
+    cap: Annotated[int, typer.Option(help="At most this many occlusion anchors per sample.")] = _OCCLUDE.cap,
+    query: Annotated[
+        Query, typer.Option(help="all, or corridor: only occlusions along the ego's future path.")
+    ] = _OCCLUDE.query,
+    corridor_width: Annotated[
+        float, typer.Option(help="Width of the --query corridor (m).")
+    ] = _OCCLUDE.corridor_width_m,
+    label: Annotated[
+        Label,
+        typer.Option(
+            help="matched (each hidden agent owns one anchor, by an optimal matching) or footprint "
+            "(every anchor in its box)."
+        ),
+    ] = _OCCLUDE.label,
+    observed: Annotated[
+        Observed,
+        typer.Option(
+            help="Observed-agent anchors: at-t (agents observed at t, at their position then) or last-seen "
+            "(agents seen at any history step, at their last seen position: coasting tracks)."
+        ),
+    ] = _OCCLUDE.observed,
+) -> OccludeConfig:
+    """occlude's observability and sampling options, which ``train`` takes too, as an :class:`OccludeConfig`."""
+    p = _run(resolve_prob, prob, obs, mode)
+    if mode == OCCINF and interest != Interest.single:
+        _fail(f"--mode {OCCINF} is the single occlusion of interest; it takes no --interest {interest.value}")
+    chosen_times, random_times = _run(parse_times, times)
+    return _run(
+        OccludeConfig,
+        prob=p,
+        interest=interest,
+        visibility=visibility,
+        ego=ego,
+        times=chosen_times,
+        random_times=random_times,
+        split=_run(_split, split),
+        range_m=range_m,
+        seed=seed,
+        anchors=anchors,
+        spacing_m=spacing,
+        count=count,
+        cap=cap,
+        query=query,
+        corridor_width_m=corridor_width,
+        label=label,
+        observed=observed,
+    )
+
+
+def _in_panel(option: inspect.Parameter) -> inspect.Parameter:
+    """A keyword-only copy of ``option``, listed by ``--help`` under :data:`DRAW_PANEL`."""
+    kind, info = typing.get_args(option.annotation)
+    info = copy.copy(info)
+    info.rich_help_panel = DRAW_PANEL
+    return option.replace(kind=inspect.Parameter.KEYWORD_ONLY, annotation=Annotated[kind, info])
+
+
+def with_draw_options(command):
+    """Give ``command`` the options of :func:`_draw_options`, defined once, and call it with their
+    :class:`OccludeConfig` as ``draw``. A command with a ``seed`` of its own seeds the draws with it."""
+    own = inspect.signature(command, eval_str=True)
+    options = inspect.signature(_draw_options, eval_str=True).parameters.values()
+    shared = [_in_panel(o) for o in options if o.name not in own.parameters]
+    names = [o.name for o in shared]
+
+    @functools.wraps(command)
+    def run(*args, **kwargs):
+        given = {name: kwargs.pop(name) for name in names}
+        if "seed" in own.parameters:
+            given["seed"] = kwargs["seed"]
+        return command(*args, draw=_draw_options(**given), **kwargs)
+
+    mine = [p for p in own.parameters.values() if p.name != "draw"]
+    run.__signature__ = own.replace(parameters=[*mine, *shared])
+    return run
+
+
+def _split(text: str) -> tuple[float, float]:
+    from occsim.errors import OccsimError
+
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise OccsimError(f"--split takes LO:HI, two numbers in 0..1 (got {text!r})") from None
+    return lo, hi
 
 
 @app.command()
@@ -225,9 +369,15 @@ def render(
 
 
 @app.command()
+@with_draw_options
 def train(
     samples: Annotated[
-        Path | None, typer.Argument(help="A samples dataset (occsim occlude); not needed with --dry-run.")
+        Path | None,
+        typer.Argument(
+            help="A samples dataset (occsim occlude), or a scenes dataset (occsim convert) whose samples are "
+            "drawn afresh every epoch with the observability and sampling options; not needed with --dry-run.",
+            show_default=False,
+        ),
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder: configs, checkpoints, logs.")] = None,
     config: Annotated[
@@ -261,8 +411,21 @@ def train(
     dry_run: Annotated[
         bool, typer.Option("--dry-run", help="Print the configuration and the parameter count; train nothing.")
     ] = False,
+    draw_workers: Annotated[
+        int | None,
+        typer.Option(
+            min=0,
+            help="Processes making samples from a scenes dataset (default: all cores but one; 0: in this process).",
+            rich_help_panel=DRAW_PANEL,
+        ),
+    ] = None,
+    draw: OccludeConfig | None = None,
 ):
-    """Train the Scene Informer (or a baseline) on a samples dataset, streaming it."""
+    """Train the Scene Informer (or a baseline) on a samples dataset, or on a scenes dataset drawn afresh each epoch.
+
+    From a scenes dataset every epoch draws each scenario again, as the paper's code does.
+    Each draw is seeded by (--seed, epoch, scenario, ego, t); epoch 0 is occlude's with the same options.
+    """
     from occsim.model.pipeline import describe_config, train_on_samples
 
     if dry_run:
@@ -288,6 +451,8 @@ def train(
         mixed_precision=mixed_precision,
         checkpoint_every=checkpoint_every,
         seed=seed,
+        draw=None if draw == OccludeConfig(seed=seed) else draw,
+        draw_workers=draw_workers,
     )
     if summary.variant == "prior":
         typer.echo(f"wrote {out}: the occupancy prior, fitted on {summary.samples} samples")
@@ -461,83 +626,16 @@ def demo(
 
 
 @app.command()
+@with_draw_options
 def occlude(
     scenes: Annotated[Path, typer.Argument(help="A scenes dataset (occsim convert).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the samples dataset to write.")],
-    prob: Annotated[
-        float | None,
-        typer.Option(
-            min=0.0,
-            max=1.0,
-            help="Probability that each occluder's shadow is active (0..1). With the default --interest single "
-            "this is one level of the paper's Table I sweep; 0 is its training variant (occ. inf.).",
-        ),
-    ] = None,
-    obs: Annotated[Obs | None, typer.Option(help="full (prob 0), partial (needs --prob) or limited (prob 1).")] = None,
-    mode: Annotated[
-        str | None, typer.Option(help=f"{OCCINF}: the paper's training variant, one occlusion at full observability.")
-    ] = None,
-    interest: Annotated[
-        Interest,
-        typer.Option(
-            help="Occlusion of interest: single (the paper's: one occluder near the ego, always active), "
-            "union (all active shadows) or none (no occlusion anchors)."
-        ),
-    ] = _OCCLUDE.interest,
-    visibility: Annotated[
-        str, typer.Option(help="When an agent is hidden: center, all-corners, any-corner or fraction:F.")
-    ] = _OCCLUDE.visibility,
-    ego: Annotated[
-        Ego, typer.Option(help="sdc, predict (every track in tracks_to_predict) or all (both, as the paper's code).")
-    ] = _OCCLUDE.ego,
-    times: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--times",
-            help=f"Sample time step t (repeat for several; {TIMING.first_t}..{TIMING.last_t}), all (every one), "
-            f"or random:K (K per scenario and ego, seeded). Default: the current step, {TIMING.current_index}.",
-            show_default=False,
-        ),
-    ] = None,
-    split: Annotated[
-        str,
-        typer.Option(help="LO:HI, the scenarios kept, by a hash of their id: 0:0.8 and 0.8:1 split train from val."),
-    ] = "0:1",
-    range_m: Annotated[
-        float, typer.Option("--range", help="What a sample keeps around the ego (m).")
-    ] = _OCCLUDE.range_m,
-    seed: Annotated[int, typer.Option(help="Seed of every draw.")] = _OCCLUDE.seed,
-    anchors: Annotated[Sampler, typer.Option(help="Occlusion anchor sampler.")] = _OCCLUDE.anchors,
-    spacing: Annotated[
-        float, typer.Option(help="Grid step, or poisson minimum distance (m); coarsened evenly past --cap.")
-    ] = _OCCLUDE.spacing_m,
-    count: Annotated[int, typer.Option(help="How many uniform anchors.")] = _OCCLUDE.count,
-    cap: Annotated[int, typer.Option(help="At most this many occlusion anchors per sample.")] = _OCCLUDE.cap,
-    query: Annotated[
-        Query, typer.Option(help="all, or corridor: only occlusions along the ego's future path.")
-    ] = _OCCLUDE.query,
-    corridor_width: Annotated[
-        float, typer.Option(help="Width of the --query corridor (m).")
-    ] = _OCCLUDE.corridor_width_m,
-    label: Annotated[
-        Label,
-        typer.Option(
-            help="matched (each hidden agent owns one anchor, by an optimal matching) or footprint "
-            "(every anchor in its box)."
-        ),
-    ] = _OCCLUDE.label,
-    observed: Annotated[
-        Observed,
-        typer.Option(
-            help="Observed-agent anchors: at-t (agents observed at t, at their position then) or last-seen "
-            "(agents seen at any history step, at their last seen position: coasting tracks)."
-        ),
-    ] = _OCCLUDE.observed,
     workers: Workers = None,
     executor: ExecutorKind = "local",
     scheduler: Scheduler = None,
     resume: Resume = False,
     overwrite: Overwrite = False,
+    draw: OccludeConfig | None = None,
 ):
     """Compute occlusions from the ego, apply an observability setting, and write training samples.
 
@@ -546,54 +644,20 @@ def occlude(
     from occsim.occlude import format_summary
     from occsim.occlude import occlude as run
 
-    p = _run(resolve_prob, prob, obs, mode)
-    if mode == OCCINF and interest != Interest.single:
-        _fail(f"--mode {OCCINF} is the single occlusion of interest; it takes no --interest {interest.value}")
-    chosen_times, random_times = _run(parse_times, times)
-    config = _run(
-        OccludeConfig,
-        prob=p,
-        interest=interest,
-        visibility=visibility,
-        ego=ego,
-        times=chosen_times,
-        random_times=random_times,
-        split=_run(_split, split),
-        range_m=range_m,
-        seed=seed,
-        anchors=anchors,
-        spacing_m=spacing,
-        count=count,
-        cap=cap,
-        query=query,
-        corridor_width_m=corridor_width,
-        label=label,
-        observed=observed,
-    )
     summary = _run(
         run,
         scenes,
         out,
-        config,
+        draw,
         workers=workers,
         executor=executor,
         scheduler=scheduler,
         resume=resume,
         overwrite=overwrite,
     )
-    typer.echo(format_summary(summary, config))
+    typer.echo(format_summary(summary, draw))
     if not summary.tally.samples:
         _fail(f"no sample was made; the summary above says why (`occsim info {scenes}` shows what the scenes hold)")
-
-
-def _split(text: str) -> tuple[float, float]:
-    from occsim.errors import OccsimError
-
-    try:
-        lo, hi = (float(x) for x in text.split(":"))
-    except ValueError:
-        raise OccsimError(f"--split takes LO:HI, two numbers in 0..1 (got {text!r})") from None
-    return lo, hi
 
 
 def main() -> None:
