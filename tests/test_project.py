@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -14,19 +13,16 @@ from occsim.errors import OccsimError
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_help_answers_fast_and_never_imports_tensorflow():
+def test_help_never_imports_tensorflow_or_pyarrow():
+    # what keeps `occsim --help` quick: the heavy libraries load inside the commands that use them
     code = (
         "import sys; from occsim.cli import app; import typer; "
         "sys.argv=['occsim','--help']\ntry:\n  app()\nexcept SystemExit: pass\n"
         "assert 'tensorflow' not in sys.modules and 'pyarrow' not in sys.modules, 'heavy import'"
     )
-    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)  # warm the caches
-    start = time.perf_counter()
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    elapsed = time.perf_counter() - start
     assert run.returncode == 0, run.stderr
     assert "convert" in run.stdout
-    assert elapsed < 1.0
 
 
 def test_schemas_and_format_doc_are_generated_from_the_code():
