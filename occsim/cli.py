@@ -620,7 +620,9 @@ def demo(
 
     summary = _run(run_demo, out, scenarios=scenarios, steps=steps, workers=workers)
     typer.echo("\n" + summary.table.read_text())
-    typer.echo("time per stage: " + ", ".join(f"{k.split(':')[0]} {v:.0f} s" for k, v in summary.seconds.items()))
+    stages = ", ".join(f"{k.split(':')[0]} {v:.0f} s" for k, v in summary.seconds.items())
+    parts = ", ".join(f"{k} {v:.0f} s" for k, v in summary.table_seconds.items())
+    typer.echo(f"time per stage: {stages} (the table's: {parts})")
     typer.echo("images:  " + "\n         ".join(str(p) for p in summary.images))
     typer.echo(f"metrics: {summary.table} (table), {summary.metrics} (JSON)")
 

@@ -26,6 +26,8 @@ class DemoSummary:
     table: Path | None = None
     metrics: Path | None = None
     seconds: dict[str, float] = field(default_factory=dict)
+    table_seconds: dict[str, float] = field(default_factory=dict)
+    """Where the table's time went: making the samples sets, training the rows, scoring them."""
 
 
 def _stage(summary: DemoSummary, name: str, number: int, total: int):
@@ -108,6 +110,8 @@ def run_demo(
     summary.table, summary.metrics = table.table, table.metrics
     summary.images.append(table.plot)
     _done(summary, name)
+    for part in ("samples", "train", "eval"):
+        summary.table_seconds[part] = sum(v for k, v in table.seconds.items() if k.split()[0] == part)
 
     name = "render: previews"
     _stage(summary, name, 4, total)

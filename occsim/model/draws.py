@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from occsim.datasets.manifest import MANIFEST, file_digest
+from occsim.datasets.manifest import MANIFEST, Manifest, file_digest
 from occsim.datasets.output import parquet_file, reading, shard_files, verify_shard
 from occsim.datasets.scenes import SCENES_SCHEMA_VERSION, table_to_scenes
 from occsim.executor import default_workers, ordered_map, worker_pool
@@ -72,8 +72,6 @@ class SceneDraws:
     """
 
     def __init__(self, scenes: str | Path, config: OccludeConfig, seed: int = 0, workers: int | None = None):
-        from occsim.datasets.manifest import Manifest
-
         self.scenes = Path(scenes)
         Manifest.require(self.scenes, "scenes", SCENES_SCHEMA_VERSION, "train")
         self.config = config
