@@ -20,8 +20,8 @@ and optimises the graph, is timed on its own. Then ``occsim.model.training.train
 printed beside.
 
 Last, samples made on the fly (``occsim train SCENES``: :class:`occsim.model.draws.SceneDraws`,
-the paper's training draw, every ego at one random time) are timed over one epoch of the same
-scenes with 1 and 2 worker processes, worker start included, and set beside the default model's
+the paper's training draw, every ego at one random time) are timed over four epochs of the same
+scenes with 1 and 2 worker processes, their start included, and set beside the default model's
 training step: the cores that would keep a GPU fed at ``--gpu-rate`` samples/s follow from the
 rate per worker.
 
@@ -53,6 +53,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 WORK = Path(os.environ.get("OCCSIM_BENCH_DIR", "/tmp/occsim-bench"))
 TURN_BATCHES = 6
 """Distinct batches a turn cycles through."""
+DRAW_EPOCHS = 4
+"""Epochs of samples made on the fly that are timed, the workers' start included once."""
 
 
 def make_samples(scenarios: int) -> Path:
@@ -169,8 +171,9 @@ def draw_rates(scenes: Path, workers: tuple[int, ...]) -> dict[int, float]:
     for count in workers:
         draws = SceneDraws(scenes, config, seed=0, workers=count)
         start = time.perf_counter()
-        made = sum(1 for _ in draws(1))
+        made = sum(1 for epoch in range(1, 1 + DRAW_EPOCHS) for _ in draws(epoch))
         rates[count] = made / (time.perf_counter() - start)
+        draws.close()
     return rates
 
 

@@ -15,6 +15,7 @@ same whatever the number of workers.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -78,6 +79,7 @@ class SceneDraws:
         self.seed = seed
         self.workers = spare_cores() if workers is None else workers
         self.groups = [(str(f), g) for f in shard_files(self.scenes) for g in range(parquet_file(f).num_row_groups)]
+        self._pool = None
 
     def digest(self) -> str:
         """The sha256 of the scenes dataset's manifest, which names every shard's digest in turn."""
@@ -94,9 +96,14 @@ class SceneDraws:
             for task in tasks:
                 yield from _examples_of(task)
             return
-        pool = worker_pool(_examples_of, self.workers)
-        try:
-            for examples in ordered_map(pool, _examples_of, tasks, AHEAD_PER_WORKER * self.workers):
-                yield from examples
-        finally:
-            pool.shutdown(wait=False, cancel_futures=True)
+        if self._pool is None:  # started once, for every epoch
+            self._pool = worker_pool(_examples_of, self.workers)
+        yield from itertools.chain.from_iterable(
+            ordered_map(self._pool, _examples_of, tasks, AHEAD_PER_WORKER * self.workers)
+        )
+
+    def close(self) -> None:
+        """Stop the worker processes (they stop too when this process ends, however it ends)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None

@@ -199,6 +199,9 @@ def train_on_samples(
         raise OccsimError(f"{exc}; pass --resume to continue it") from None
     except ValueError as exc:
         raise OccsimError(str(exc)) from None
+    finally:
+        if isinstance(examples, SceneDraws):
+            examples.close()
     return TrainSummary(str(out), variant, result.steps, result.samples, result.samples_per_second, result.loss)
 
 
