@@ -151,6 +151,9 @@ def convert(
         notes.append(f"{t.single_point_polylines} single-point polylines")
     if notes:
         lines.append("  converted as they are: scenarios " + "; ".join(notes))
+    carrying = [f"{v} with {k.replace('_', ' ')}" for k, v in t.scenarios_with.items() if v]
+    if carrying:
+        lines.append("  kept undecoded, byte for byte: scenarios " + ", ".join(carrying))
     if t.skipped:
         lines.append(f"  skipped       {len(t.skipped)} records:")
         lines += [f"    {s['path']}, record {s['record']}: {s['reason']}" for s in t.skipped[:20]]

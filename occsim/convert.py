@@ -12,7 +12,7 @@ import glob
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +29,7 @@ from occsim.datasets.scenes import (
 )
 from occsim.errors import OccsimError, RecordError
 from occsim.executor import Executor, report, run_tasks
-from occsim.scene import Scene
+from occsim.scene import Scene, Undecoded
 from occsim.types import MapKind, ObjectType
 from occsim.womd.scenario import compile_decoder, decode_scenario, describe_bad_record
 from occsim.womd.tfrecord import count_records, read_records
@@ -54,6 +54,8 @@ class Tally:
     track_gaps: int = 0
     single_point_polylines: int = 0
     sdc_invalid_at_current: int = 0
+    scenarios_with: dict = field(default_factory=lambda: {f.name: 0 for f in fields(Undecoded)})
+    """Scenarios carrying each kind of field occsim keeps without decoding: lidar, camera tokens, unknown fields."""
     bytes_in: int = 0
     skipped: list = field(default_factory=list)
 
@@ -79,6 +81,8 @@ class Tally:
         current = scene.current_time_index
         sdc_ok = 0 <= scene.sdc_index < len(t) and 0 <= current < t.valid.shape[1] and t.valid[scene.sdc_index, current]
         self.sdc_invalid_at_current += not sdc_ok
+        for kind in self.scenarios_with:
+            self.scenarios_with[kind] += bool(getattr(scene.undecoded, kind))
 
     def merge(self, other: Tally) -> None:
         add_counts(self, other)

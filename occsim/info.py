@@ -25,7 +25,11 @@ def _tally_codes(files: list[Path], column: str, names: dict[int, str]) -> tuple
 
 
 def dataset_info(path: str | Path) -> dict:
-    """Facts about a dataset: its kind, schema version, counts (from the data) and provenance."""
+    """Facts about a dataset: its kind, schema version, counts (from the data) and provenance.
+
+    A scenes dataset's ``scenarios_with`` (lidar, camera tokens, unknown fields), ``skipped`` and ``bytes_in``
+    come from its manifest.
+    """
     path = Path(path)
     if not path.is_dir():
         raise OccsimError(f"{path}: no such dataset folder")
@@ -47,6 +51,8 @@ def dataset_info(path: str | Path) -> dict:
         facts["map_features"], by_kind = _tally_codes(files, "map_kind", {k.value: k.name.lower() for k in MapKind})
         by_kind.pop("none")
         facts["map_features_by_kind"] = by_kind
+        # counted by convert as it decoded them: counting them here would read every byte of the lidar
+        facts["scenarios_with"] = manifest.counts.get("scenarios_with")
         facts["skipped"] = len(manifest.counts.get("skipped", []))
         facts["bytes_in"] = manifest.counts.get("bytes_in")
     elif manifest.kind == "samples":

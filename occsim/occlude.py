@@ -22,7 +22,14 @@ from occsim.config import GEOMETRY, STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
 from occsim.datasets.output import ShardWriter, finish, prepare_output, shard_files
 from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
-from occsim.datasets.scenes import HEIGHT_COLUMNS, LINK_COLUMNS, SCENES_SCHEMA, SCENES_SCHEMA_VERSION, iter_shard
+from occsim.datasets.scenes import (
+    HEIGHT_COLUMNS,
+    LINK_COLUMNS,
+    SCENES_SCHEMA,
+    SCENES_SCHEMA_VERSION,
+    UNDECODED_COLUMNS,
+    iter_shard,
+)
 from occsim.errors import OccsimError
 from occsim.executor import Executor, report, run_tasks
 from occsim.observability import egos_of, make_samples, times_of
@@ -30,8 +37,9 @@ from occsim.protocol import Interest, OccludeConfig
 from occsim.sample import Sample
 from occsim.scene import Scene
 
-GEOMETRY_COLUMNS = [name for name in SCENES_SCHEMA.names if name not in LINK_COLUMNS and name not in HEIGHT_COLUMNS]
-"""What occlude reads of a scene: no lane links, no signals, no heights (its geometry is in plan view)."""
+GEOMETRY_COLUMNS = [n for n in SCENES_SCHEMA.names if n not in [*LINK_COLUMNS, *UNDECODED_COLUMNS, *HEIGHT_COLUMNS]]
+"""What occlude reads of a scene: no lane links, no signals, no heights (its geometry is in plan view), and
+nothing that only giving the Scenario back needs."""
 
 
 @dataclass

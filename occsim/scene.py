@@ -7,11 +7,12 @@ the world frame of the scenario, in metres; angles in radians; speeds in m/s.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from occsim.types import MapKind, ObjectType
+from occsim.womd.protos import official
 
 
 @dataclass
@@ -168,6 +169,77 @@ class Signals:
 
 
 @dataclass
+class Undecoded:
+    """The Scenario's fields that occsim keeps without decoding them, byte for byte as the record held them.
+
+    Attributes:
+        lidar: serialized ``CompressedFrameLaserData`` messages (field 12, ``compressed_frame_laser_data``),
+            in record order; WOMD's lidar release has one per step up to the current time.
+        camera_tokens: serialized ``FrameCameraTokens`` messages (field 13, ``frame_camera_tokens``), in
+            record order.
+        unknown_fields: the fields whose numbers ``scenario.proto`` does not define, in the wire format (each its
+            key, then its value), in record order.
+    """
+
+    lidar: list[bytes] = field(default_factory=list)
+    camera_tokens: list[bytes] = field(default_factory=list)
+    unknown_fields: bytes = b""
+
+    def lidar_frames(self) -> list:
+        """The lidar frames as official ``CompressedFrameLaserData`` messages, parsed now."""
+        parse = official("compressed_lidar_pb2").CompressedFrameLaserData.FromString
+        return [parse(frame) for frame in self.lidar]
+
+    def camera_frames(self) -> list:
+        """The camera tokens as official ``FrameCameraTokens`` messages, parsed now."""
+        parse = official("camera_tokens_pb2").FrameCameraTokens.FromString
+        return [parse(frame) for frame in self.camera_tokens]
+
+    def unknown_field_set(self) -> list[tuple[int, int, object]]:
+        """``(field number, wire type, value)`` of each unknown field, as the official parser reads them."""
+        from google.protobuf.unknown_fields import UnknownFieldSet
+
+        scenario = official("scenario_pb2").Scenario.FromString(self.unknown_fields)
+        return [(f.field_number, f.wire_type, f.data) for f in UnknownFieldSet(scenario)]
+
+
+@dataclass
+class Presence:
+    """Which optional fields each message of the record set.
+
+    WOMD's protos are proto2, where a field set to its default value (a ``velocity_x`` of 0) is not the
+    same as one left unset; WOMD's records leave many unset (an invalid state often holds only
+    ``center_z`` and ``valid``). Each mask has bit i set when the message held the field its note names
+    as bit i; ``occsim.womd.kernel`` fills them.
+
+    Attributes:
+        scenario: bit 0 ``current_time_index``, bit 1 ``sdc_track_index``.
+        tracks: (A,) uint8: bit 0 ``id``, bit 1 ``object_type``.
+        states: (A, T) uint16: bits 0-9 the ``ObjectState`` fields ``center_x`` .. ``valid`` (numbers 2-11).
+        predict: (Q,) uint8: bit 0 ``track_index``, bit 1 ``difficulty``.
+        map: (F,) uint8: bit 0 the feature's ``id``; bit n (1-3) its member message's field n: a lane's
+            ``speed_limit_mph``, ``type`` and ``interpolating``, a road line's or edge's ``type``.
+        points: (P,) uint8, aligned with ``map.points.values``: bits 0-2 ``x``, ``y``, ``z``.
+        boundaries: (n,) uint8, aligned with ``map.boundaries``: bits 0-3 the ``BoundarySegment`` fields.
+        neighbors: (n,) uint8, aligned with ``map.neighbors``: bits 0-4 the ``LaneNeighbor`` fields 1-5.
+        neighbor_boundaries: (m,) uint8, aligned with ``map.neighbors.boundaries.values``.
+        signals: (S,) uint8, aligned with ``signals.state``: bits 0-2 ``lane``, ``state``, ``stop_point``;
+            bits 3-5 the stop point's ``x``, ``y``, ``z``.
+    """
+
+    scenario: int
+    tracks: np.ndarray
+    states: np.ndarray
+    predict: np.ndarray
+    map: np.ndarray
+    points: np.ndarray
+    boundaries: np.ndarray
+    neighbors: np.ndarray
+    neighbor_boundaries: np.ndarray
+    signals: np.ndarray
+
+
+@dataclass
 class Scene:
     """One WOMD scenario.
 
@@ -180,6 +252,10 @@ class Scene:
         predict_difficulty: (Q,) int8 :class:`~occsim.types.Difficulty` codes.
         objects_of_interest: (I,) int64 track ids.
         tracks, map, signals: see their classes.
+        undecoded: the Scenario's fields occsim keeps without decoding (lidar, camera tokens, unknown);
+            ``None`` when read without them.
+        presence: which optional fields the record set; ``None`` when not known (a scene made in memory,
+            or read without it), and then every field counts as set.
     """
 
     scenario_id: str
@@ -192,6 +268,8 @@ class Scene:
     tracks: Tracks
     map: MapFeatures
     signals: Signals
+    undecoded: Undecoded | None = field(default_factory=Undecoded)
+    presence: Presence | None = None
 
     def validate(self) -> None:
         """Check shapes and dtypes in one place; raise ``ValueError`` on the first mismatch."""
@@ -217,3 +295,24 @@ class Scene:
             raise ValueError(f"{self.scenario_id}: signal arrays do not line up")
         if not (-1 <= self.sdc_index < max(num_tracks, 1)):
             raise ValueError(f"{self.scenario_id}: sdc_index {self.sdc_index} is out of range")
+        if self.presence is not None:
+            for name, shape in self.presence_shapes().items():
+                got = np.shape(getattr(self.presence, name))
+                if got != shape:
+                    raise ValueError(f"{self.scenario_id}: presence.{name} has shape {got}, expected {shape}")
+
+    def presence_shapes(self) -> dict[str, tuple[int, ...]]:
+        """The shape of each of :class:`Presence`'s masks for this scene, in :class:`Presence`'s field order."""
+        m = self.map
+        return {
+            "scenario": (),
+            "tracks": (len(self.tracks),),
+            "states": self.tracks.valid.shape,
+            "predict": self.predict_index.shape,
+            "map": (len(m),),
+            "points": (len(m.points.values),),
+            "boundaries": m.boundaries.feature.shape,
+            "neighbors": m.neighbors.feature.shape,
+            "neighbor_boundaries": (len(m.neighbors.boundaries.values),),
+            "signals": self.signals.state.shape,
+        }

@@ -7,12 +7,35 @@ from pathlib import Path
 import numpy as np
 
 from occsim.womd.tfrecord import frame, write_records
+from occsim.womd.wire import LEN, VARINT
 
 
 def protos():
     import pytest
 
     return pytest.importorskip("waymo_open_dataset.protos.scenario_pb2")
+
+
+def varint(n: int, width: int = 0) -> bytes:
+    """``n``, taken as unsigned 64-bit, as a varint; padded with continuation bytes to ``width`` bytes."""
+    n &= (1 << 64) - 1
+    out = bytearray()
+    while True:
+        out.append(n & 0x7F | 0x80)
+        n >>= 7
+        if not n and len(out) >= width:
+            break
+    out[-1] &= 0x7F
+    return bytes(out)
+
+
+def key(number: int, wire: int, width: int = 0) -> bytes:
+    return varint(number << 3 | wire, width)
+
+
+def field(number: int, wire: int, payload: bytes = b"") -> bytes:
+    """A field: for LEN, its length then ``payload``; for the others, ``payload`` is the value's bytes."""
+    return key(number, wire) + (varint(len(payload)) + payload if wire == LEN else payload)
 
 
 def small_scenario(i: int, steps: int = 91, tracks: int = 4, features: int = 3, seed: int = 0):
@@ -55,6 +78,44 @@ def small_scenario(i: int, steps: int = 91, tracks: int = 4, features: int = 3, 
     return s
 
 
+def lidar_frame(step: int, range_image: bytes):
+    """A ``CompressedFrameLaserData`` laid out as WOMD's lidar release lays it out: five lasers with two
+    returns each (``range_image`` standing for their compressed range images), the top laser's pose image,
+    each laser's calibration, and the SDC's pose at ``step``."""
+    import pytest
+
+    lidar_pb2 = pytest.importorskip("waymo_open_dataset.protos.compressed_lidar_pb2")
+    frame = lidar_pb2.CompressedFrameLaserData()
+    for name in range(1, 6):  # TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR
+        laser = frame.lasers.add(name=name)
+        laser.ri_return1.range_image_delta_compressed = range_image
+        laser.ri_return2.range_image_delta_compressed = range_image[::-1]
+        calibration = frame.laser_calibrations.add(name=name, beam_inclination_min=-0.31, beam_inclination_max=0.04)
+        calibration.extrinsic.transform.extend(np.eye(4).ravel() * (1 + name / 10))
+        if name == 1:
+            laser.ri_return1.range_image_pose_delta_compressed = range_image[: len(range_image) // 2]
+            calibration.beam_inclinations.extend(np.linspace(-0.31, 0.04, 64))
+    frame.pose.transform.extend(np.eye(4).ravel() + step * 0.1)
+    return frame
+
+
+NEWER_FIELDS = field(15, VARINT, varint(7)) + field(200, LEN, b"a field from a newer WOMD")
+"""Two fields ``scenario.proto`` does not define, as a newer WOMD release might add them."""
+
+
+def with_sensor_fields(scenario, frames: int = 11, range_image: bytes = b"\x78\x9c" + bytes(range(40))):
+    """``scenario`` with ``frames`` lidar frames (field 12), camera tokens for as many steps (field 13), and two
+    fields ``scenario.proto`` does not define, all made with the official classes."""
+    for step in range(frames):
+        scenario.compressed_frame_laser_data.append(lidar_frame(step, range_image))
+        tokens = scenario.frame_camera_tokens.add()
+        for camera in range(1, 9):
+            codes = [(step * 131 + camera * 7 + i) % 8192 for i in range(16)]
+            tokens.camera_tokens.add(camera_name=camera, tokens=codes)
+    scenario.MergeFromString(NEWER_FIELDS)
+    return scenario
+
+
 def write_scenarios(path: Path, scenarios, compress: bool = False) -> Path:
     write_records(path, [s.SerializeToString() for s in scenarios], compress=compress)
     return path
@@ -62,14 +123,10 @@ def write_scenarios(path: Path, scenarios, compress: bool = False) -> Path:
 
 def tf_example_record() -> bytes:
     """A serialized tf.train.Example with one float feature, built byte by byte."""
-
-    def field(number: int, payload: bytes) -> bytes:
-        return bytes([number << 3 | 2, len(payload)]) + payload
-
-    float_list = field(1, b"\x00\x00\x80\x3f")  # packed [1.0]
-    feature = field(2, float_list)  # Feature.float_list
-    entry = field(1, b"state/x") + field(2, feature)
-    return field(1, field(1, entry))  # Example.features.feature[...]
+    float_list = field(1, LEN, b"\x00\x00\x80\x3f")  # packed [1.0]
+    feature = field(2, LEN, float_list)  # Feature.float_list
+    entry = field(1, LEN, b"state/x") + field(2, LEN, feature)
+    return field(1, LEN, field(1, LEN, entry))  # Example.features.feature[...]
 
 
 def framed(records: list[bytes]) -> bytes:

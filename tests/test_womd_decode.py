@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 
+from occsim.scene import Undecoded
 from occsim.types import MapKind
 from occsim.womd.scenario import decode_scenario
-from occsim.womd.wire import WireError
+from occsim.womd.wire import LEN, VARINT, WireError
+from tests.factories import NEWER_FIELDS, field, small_scenario, varint, with_sensor_fields
 from tests.womd_reference import STATE_FIELDS, from_scene, reference, scenarios
 
 scenario_pb2 = pytest.importorskip("waymo_open_dataset.protos.scenario_pb2")
@@ -256,3 +258,37 @@ def test_a_larger_scenario_than_any_before_still_decodes_whole(real_record, monk
     assert from_scene(decode_scenario(small.SerializeToString())) == reference(small)
     # the real scene holds far more of every record than the room the small one left
     assert from_scene(decode_scenario(real_record)) == reference(scenario_pb2.Scenario.FromString(real_record))
+
+
+def test_lidar_camera_tokens_and_unknown_fields_are_kept_byte_for_byte_in_record_order():
+    proto = with_sensor_fields(small_scenario(0, steps=11, tracks=2))
+    early = field(14, LEN, b"before the tracks")
+    data = early + proto.SerializeToString()
+    scene = decode_scenario(data)
+    assert scene.undecoded.lidar == [f.SerializeToString() for f in proto.compressed_frame_laser_data]
+    assert scene.undecoded.camera_tokens == [f.SerializeToString() for f in proto.frame_camera_tokens]
+    assert scene.undecoded.unknown_fields == early + NEWER_FIELDS
+    assert scene.undecoded.lidar_frames() == list(proto.compressed_frame_laser_data)
+    assert scene.undecoded.camera_frames() == list(proto.frame_camera_tokens)
+    assert [n for n, _, _ in scene.undecoded.unknown_field_set()] == [14, 15, 200]
+    assert from_scene(scene) == reference(scenario_pb2.Scenario.FromString(data))
+
+
+def test_every_field_number_scenario_proto_leaves_undefined_is_kept_and_no_other():
+    defined = {f.number for f in scenario_pb2.Scenario.DESCRIPTOR.fields}
+    base = small_scenario(1, steps=2, tracks=1, features=1).SerializeToString()
+    for number in range(1, 40):
+        if number in defined:
+            continue
+        scene = decode_scenario(base + field(number, VARINT, varint(number)))
+        assert scene.undecoded.unknown_field_set() == [(number, VARINT, number)], number
+    assert decode_scenario(base).undecoded == Undecoded()
+
+
+def test_the_real_scene_keeps_which_fields_each_state_left_unset(real_record):
+    presence = decode_scenario(real_record).presence
+    center_z_and_valid = 1 << 2 | 1 << 9  # ObjectState fields 4 and 11
+    assert (presence.states == center_z_and_valid).sum() == 2877
+    assert (presence.states == 0x3FF).sum() == 7553 - 2877
+    lanes = decode_scenario(real_record).map.kind == MapKind.LANE
+    assert (presence.map[lanes] == 0b0111).all()  # id, speed limit and type; interpolating left unset

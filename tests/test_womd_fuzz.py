@@ -33,10 +33,10 @@ from occsim.convert import convert
 from occsim.datasets.scenes import check_positions
 from occsim.errors import RecordError
 from occsim.womd import kernel
-from occsim.womd.scenario import decode_scenario, describe_bad_record
+from occsim.womd.scenario import UnknownFieldError, decode_scenario, describe_bad_record
 from occsim.womd.tfrecord import read_records, write_records
 from occsim.womd.wire import FIXED32, FIXED64, LEN, VARINT, WireError, next_field
-from tests.factories import small_scenario
+from tests.factories import field, key, small_scenario, varint
 from tests.womd_reference import first_difference, from_scene, reference, scenarios
 
 scenario_pb2 = pytest.importorskip("waymo_open_dataset.protos.scenario_pb2")
@@ -52,28 +52,6 @@ FUZZ = settings(
 AT_BYTE = re.compile(r"\(at byte (\d+)\)")
 UNKNOWN = 15
 """A field number no message of the Scenario uses."""
-
-
-def varint(n: int, width: int = 0) -> bytes:
-    """``n``, taken as unsigned 64-bit, as a varint; padded with continuation bytes to ``width`` bytes."""
-    n &= (1 << 64) - 1
-    out = bytearray()
-    while True:
-        out.append(n & 0x7F | 0x80)
-        n >>= 7
-        if not n and len(out) >= width:
-            break
-    out[-1] &= 0x7F
-    return bytes(out)
-
-
-def key(number: int, wire: int, width: int = 0) -> bytes:
-    return varint(number << 3 | wire, width)
-
-
-def field(number: int, wire: int, payload: bytes = b"") -> bytes:
-    """A field: for LEN, its length then ``payload``; for the others, ``payload`` is the value's bytes."""
-    return key(number, wire) + (varint(len(payload)) + payload if wire == LEN else payload)
 
 
 REFUSED = {
@@ -154,6 +132,28 @@ LOCATIONS = {
 }
 """Where a crafted field goes: the messages around it, from the record inward (each one's first bytes, then the
 field number of the next), and the first bytes of the message that holds it."""
+DECODED = {
+    "a track": "Track",
+    "an object state": "ObjectState",
+    "a map feature": "MapFeature",
+    "a lane": "LaneCenter",
+    "a lane's polyline point": "MapPoint",
+    "a lane's boundary segment": "BoundarySegment",
+    "a lane neighbor": "LaneNeighbor",
+    "a lane neighbor's boundary": "BoundarySegment",
+    "a road line": "RoadLine",
+    "a road edge": "RoadEdge",
+    "a stop sign": "StopSign",
+    "a stop sign's position": "MapPoint",
+    "a crosswalk's polygon point": "MapPoint",
+    "a dynamic map state": "DynamicMapState",
+    "a signal lane state": "TrafficSignalLaneState",
+    "a signal's stop point": "MapPoint",
+    "a required prediction": "RequiredPrediction",
+}
+"""The locations inside a message occsim decodes, and that message's name; at the others (the scenario itself,
+and inside its lidar and camera fields) occsim keeps unknown fields as they are."""
+KEPT = [location for location in LOCATIONS if location not in DECODED]
 TRAILER = field(UNKNOWN, LEN, bytes(64))
 """Bytes after a nested message, so that a field that runs past its message still ends inside the record."""
 
@@ -203,13 +203,25 @@ def test_a_packed_field_of_part_of_an_element_is_refused_naming_its_byte(case):
     assert AT_BYTE.search(str(refusal.value))[0] == f"(at byte {at})"
 
 
-@pytest.mark.parametrize("location", LOCATIONS)
+@pytest.mark.parametrize("location", KEPT)
 @pytest.mark.parametrize("case", SOUND)
-def test_an_odd_field_protobuf_reads_is_read_alike(case, location):
+def test_an_odd_field_protobuf_reads_is_read_alike_and_kept(case, location):
     data, _ = crafted(location, SOUND[case])
     assert (
         first_difference(from_scene(decode_scenario(data)), reference(scenario_pb2.Scenario.FromString(data))) is None
     )
+
+
+@pytest.mark.parametrize("location", DECODED)
+@pytest.mark.parametrize("case", SOUND)
+def test_an_unknown_field_inside_a_decoded_message_is_refused_naming_message_field_and_byte(case, location):
+    data, at = crafted(location, SOUND[case])
+    scenario_pb2.Scenario.FromString(data)  # protobuf would keep it aside, in a place occsim could not put it back
+    number = next_field(SOUND[case], 0, len(SOUND[case]))[0] >> 3
+    reason = rf"does not define: field {number} of a {DECODED[location]} \("
+    with pytest.raises(UnknownFieldError, match=reason) as refusal:
+        decode_scenario(data)
+    assert AT_BYTE.search(str(refusal.value))[0] == f"(at byte {at})"
 
 
 def _feature_of(*members: tuple[int, bytes]) -> bytes:
@@ -301,6 +313,8 @@ STRICTER = {
     "a group in an unknown field": ("a track", key(UNKNOWN, 3) + key(UNKNOWN, 4), "groups"),
     "center_x as a fixed32": ("an object state", field(2, FIXED32, bytes(4)), "wire type"),
     "a polyline point as a varint": ("a lane", field(8, VARINT, b"\x01"), "wire type"),
+    "lidar data as a varint": ("the scenario", field(12, VARINT, b"\x01"), "wire type"),
+    "camera tokens as a fixed64": ("the scenario", field(13, FIXED64, bytes(8)), "wire type"),
 }
 """What protobuf reads, leaving the field aside as unknown, but occsim refuses: WOMD's writers never produce it,
 and a value left aside silently would be a wrong one."""

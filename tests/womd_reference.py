@@ -13,7 +13,11 @@ import numpy as np
 from hypothesis import strategies as st
 
 from occsim.types import MapKind
-from tests.factories import protos
+from occsim.womd.wire import FIXED32, FIXED64, LEN, VARINT
+from tests.factories import field, protos, varint
+
+UNDEFINED = (3, 9, 14, 15, 99, 2**29 - 1)
+"""Field numbers ``scenario.proto`` does not define."""
 
 STATE_FIELDS = (
     "center_x", "center_y", "center_z", "length", "width", "height", "heading", "velocity_x", "velocity_y", "valid",
@@ -29,6 +33,75 @@ KINDS = {
     "speed_bump": MapKind.SPEED_BUMP,
     "driveway": MapKind.DRIVEWAY,
 }
+
+
+def _bits(message, names) -> int:
+    """Bit i set when ``message`` has its field ``names[i]``."""
+    return sum(1 << i for i, name in enumerate(names) if message.HasField(name))
+
+
+MEMBER_SCALARS = {"lane": ("speed_limit_mph", "type", "interpolating"), "road_line": ("type",), "road_edge": ("type",)}
+"""The optional scalars of each map feature member, in field order (numbers 1-3)."""
+BOUNDARY_FIELDS = ("lane_start_index", "lane_end_index", "boundary_feature_id", "boundary_type")
+NEIGHBOR_FIELDS = ("feature_id", "self_start_index", "self_end_index", "neighbor_start_index", "neighbor_end_index")
+
+
+def _feature_points(feature) -> list:
+    which = feature.WhichOneof("feature_data")
+    if which is None:
+        return []
+    msg = getattr(feature, which)
+    if which == "stop_sign":
+        return [msg.position] if msg.HasField("position") else []
+    return list(msg.polygon if which in ("crosswalk", "speed_bump", "driveway") else msg.polyline)
+
+
+def reference_presence(proto) -> dict:
+    """Which optional fields each message of a Scenario set, read with ``HasField``."""
+    features = []
+    for f in proto.map_features:
+        which = f.WhichOneof("feature_data")
+        mask = int(f.HasField("id"))
+        if which in MEMBER_SCALARS:
+            mask |= _bits(getattr(f, which), MEMBER_SCALARS[which]) << 1
+        lane = f.lane if which == "lane" else None
+        features.append(
+            {
+                "set": mask,
+                "points": [_bits(p, "xyz") for p in _feature_points(f)],
+                "boundaries": []
+                if lane is None
+                else [_bits(b, BOUNDARY_FIELDS) for b in [*lane.left_boundaries, *lane.right_boundaries]],
+                "neighbors": []
+                if lane is None
+                else [
+                    (_bits(n, NEIGHBOR_FIELDS), [_bits(b, BOUNDARY_FIELDS) for b in n.boundaries])
+                    for n in [*lane.left_neighbors, *lane.right_neighbors]
+                ],
+            }
+        )
+    return {
+        "scenario": _bits(proto, ("current_time_index", "sdc_track_index")),
+        "tracks": [_bits(t, ("id", "object_type")) for t in proto.tracks],
+        "states": [[_bits(s, STATE_FIELDS) for s in t.states] for t in proto.tracks],
+        "predict": [_bits(p, ("track_index", "difficulty")) for p in proto.tracks_to_predict],
+        "features": features,
+        "signals": [
+            [_bits(s, ("lane", "state", "stop_point")) | _bits(s.stop_point, "xyz") << 3 for s in d.lane_states]
+            for d in proto.dynamic_map_states
+        ],
+    }
+
+
+def reference_undecoded(proto) -> dict:
+    """The Scenario fields occsim keeps undecoded, as the official parser reads them."""
+    from google.protobuf.unknown_fields import UnknownFieldSet
+
+    return {
+        "lidar": list(proto.compressed_frame_laser_data),
+        "camera_tokens": list(proto.frame_camera_tokens),
+        "unknown": [(f.field_number, f.wire_type, f.data) for f in UnknownFieldSet(proto)],
+    }
 
 
 def reference(proto) -> dict:
@@ -110,7 +183,44 @@ def reference(proto) -> dict:
         [(s.lane, s.state, s.stop_point.x, s.stop_point.y, s.stop_point.z) for s in d.lane_states]
         for d in proto.dynamic_map_states
     ]
+    out["presence"] = reference_presence(proto)
+    out["undecoded"] = reference_undecoded(proto)
     return out
+
+
+def _left_first(side: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The protos hold a lane's left and right links in two lists; the scene holds them in record order."""
+    return rows[np.argsort(side[rows], kind="stable")]
+
+
+def presence_of(scene) -> dict | None:
+    """The scene's presence masks, in :func:`reference_presence`'s layout (``None`` when it has none)."""
+    p, m, g = scene.presence, scene.map, scene.signals
+    if p is None:
+        return None
+    features = []
+    for i in range(len(m)):
+        sel_b = _left_first(m.boundaries.side, np.flatnonzero(m.boundaries.feature == i))
+        sel_n = _left_first(m.neighbors.side, np.flatnonzero(m.neighbors.feature == i))
+        nb = m.neighbors.boundaries.offsets
+        features.append(
+            {
+                "set": int(p.map[i]),
+                "points": p.points[m.points.offsets[i] : m.points.offsets[i + 1]].tolist(),
+                "boundaries": p.boundaries[sel_b].tolist(),
+                "neighbors": [
+                    (int(p.neighbors[j]), p.neighbor_boundaries[nb[j] : nb[j + 1]].tolist()) for j in sel_n
+                ],
+            }
+        )
+    return {
+        "scenario": p.scenario,
+        "tracks": p.tracks.tolist(),
+        "states": p.states.tolist(),
+        "predict": p.predict.tolist(),
+        "features": features,
+        "signals": [p.signals[g.lane.offsets[s] : g.lane.offsets[s + 1]].tolist() for s in range(len(g.lane))],
+    }
 
 
 def from_scene(scene) -> dict:
@@ -131,11 +241,8 @@ def from_scene(scene) -> dict:
         out[name] = getattr(t, names.get(name, name)).tolist()
     feats = []
     for i in range(len(m)):
-        # the protos hold a lane's left and right links in two lists; the scene holds them in record order
-        sel_b = np.flatnonzero(m.boundaries.feature == i)
-        sel_b = sel_b[np.argsort(m.boundaries.side[sel_b], kind="stable")]
-        sel_n = np.flatnonzero(m.neighbors.feature == i)
-        sel_n = sel_n[np.argsort(m.neighbors.side[sel_n], kind="stable")]
+        sel_b = _left_first(m.boundaries.side, np.flatnonzero(m.boundaries.feature == i))
+        sel_n = _left_first(m.neighbors.side, np.flatnonzero(m.neighbors.feature == i))
         feats.append(
             {
                 "id": int(m.id[i]),
@@ -182,6 +289,9 @@ def from_scene(scene) -> dict:
         ]
         for s in range(len(g.lane))
     ]
+    out["presence"] = presence_of(scene)
+    u = scene.undecoded
+    out["undecoded"] = {"lidar": u.lidar_frames(), "camera_tokens": u.camera_frames(), "unknown": u.unknown_field_set()}
     return out
 
 
@@ -210,6 +320,36 @@ def first_difference(got, want, path: str = "scene") -> str | None:
 
 points = st.lists(st.tuples(*[st.floats(-1e4, 1e4, allow_nan=False)] * 3), max_size=6)
 ints = st.integers(-(2**31), 2**31 - 1)
+unknown_fields = st.one_of(
+    st.builds(lambda n, v: field(n, VARINT, varint(v)), st.sampled_from(UNDEFINED), st.integers(0, 2**64 - 1)),
+    st.builds(lambda n, v: field(n, FIXED64, v), st.sampled_from(UNDEFINED), st.binary(min_size=8, max_size=8)),
+    st.builds(lambda n, v: field(n, FIXED32, v), st.sampled_from(UNDEFINED), st.binary(min_size=4, max_size=4)),
+    st.builds(lambda n, v: field(n, LEN, v), st.sampled_from(UNDEFINED), st.binary(max_size=8)),
+)
+"""A field of a number ``scenario.proto`` does not define, of each wire type but groups."""
+
+
+def _undecoded_fields(draw, s) -> None:
+    """Lidar frames, camera tokens and unknown fields, each drawn at random, made with the official classes."""
+    for _ in range(draw(st.integers(0, 2))):
+        frame = s.compressed_frame_laser_data.add()
+        for _ in range(draw(st.integers(0, 2))):
+            laser = frame.lasers.add(name=draw(st.integers(0, 5)))
+            if draw(st.booleans()):
+                laser.ri_return1.range_image_delta_compressed = draw(st.binary(max_size=12))
+        if draw(st.booleans()):
+            calibration = frame.laser_calibrations.add(name=draw(st.integers(0, 5)))
+            calibration.beam_inclinations.extend(draw(st.lists(st.floats(-1, 1), max_size=3)))
+        if draw(st.booleans()):
+            frame.pose.transform.extend(draw(st.lists(st.floats(-10, 10), max_size=16)))
+    for _ in range(draw(st.integers(0, 2))):
+        tokens = s.frame_camera_tokens.add()
+        for _ in range(draw(st.integers(0, 2))):
+            tokens.camera_tokens.add(
+                camera_name=draw(st.integers(0, 8)), tokens=draw(st.lists(st.integers(0, 2**32 - 1), max_size=4))
+            )
+    for _ in range(draw(st.integers(0, 2))):
+        s.MergeFromString(draw(unknown_fields))
 
 
 @st.composite
@@ -297,4 +437,6 @@ def scenarios(draw):
             ls = d.lane_states.add(lane=draw(st.integers(0, 10**6)), state=draw(st.integers(0, 8)))
             if draw(st.booleans()):
                 ls.stop_point.x, ls.stop_point.y = draw(st.floats(-1e4, 1e4)), 1.5
+    if draw(st.booleans()):
+        _undecoded_fields(draw, s)
     return s

@@ -5,7 +5,10 @@ keeps them to within 0.5 mm; Parquet's byte-stream-split encoding and zstd then
 shrink them well below the TFRecords' size. The per-step track states and the
 map points are stored flat, one list per scenario (track by track, feature by
 feature), which is cheaper to write and to read than a list per track or per
-feature. Everything else is stored as WOMD holds it. :data:`SCENES_SCHEMA` is the one definition of
+feature. Everything else is stored as WOMD holds it, down to which optional
+fields each message set, and the fields occsim does not decode (lidar, camera
+tokens, fields of a newer WOMD) are kept byte for byte, so that
+``occsim.womd.encode`` can give the Scenario back. :data:`SCENES_SCHEMA` is the one definition of
 the layout: ``schemas/`` and ``docs/format.md`` are generated from it.
 """
 
@@ -14,6 +17,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -23,9 +27,9 @@ import pyarrow.parquet as pq
 from occsim.config import STORAGE
 from occsim.datasets.arrow import flat, flat_numpy, items, list_array, nested_list_array, numpy_of, starts_of
 from occsim.errors import OccsimError
-from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Ragged, Scene, Signals, Tracks
+from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Presence, Ragged, Scene, Signals, Tracks, Undecoded
 
-SCENES_SCHEMA_VERSION = 2
+SCENES_SCHEMA_VERSION = 3
 
 
 def _field(name: str, type_: pa.DataType, doc: str) -> pa.Field:
@@ -133,6 +137,34 @@ SCENES_SCHEMA = pa.schema(
             )
             for axis in "xyz"
         ],
+        _field(
+            "fields_set",
+            pa.list_(pa.uint16()),
+            "Which optional fields each message set (WOMD's protos are proto2, where a field set to its default "
+            "differs from one left unset): one bitmask per message, of the scenario (1), its tracks (A), states "
+            "(A*T), tracks_to_predict (Q), map features (F), map points (P), lane boundaries, lane neighbours, "
+            "their boundaries and signal lane states, in that order, with the bits occsim.scene.Presence names. "
+            "Empty when not known: every field counts as set.",
+        ),
+        _field(
+            "lidar",
+            pa.list_(pa.large_binary()),
+            "Serialized CompressedFrameLaserData messages (Scenario field 12, compressed_frame_laser_data), "
+            "byte for byte as the record held them, in record order; empty in WOMD's motion files. Large binary: "
+            "a row group of lidar can pass 2 GB.",
+        ),
+        _field(
+            "camera_tokens",
+            pa.list_(pa.binary()),
+            "Serialized FrameCameraTokens messages (Scenario field 13, frame_camera_tokens), byte for byte, in "
+            "record order; empty in WOMD's motion files.",
+        ),
+        _field(
+            "unknown_fields",
+            pa.binary(),
+            "The record's fields whose numbers scenario.proto does not define, in the protobuf wire format "
+            "(each its key, then its value), in record order; empty when there are none.",
+        ),
     ],
     metadata={"occsim.kind": "scenes", "occsim.schema_version": str(SCENES_SCHEMA_VERSION)},
 )
@@ -142,7 +174,7 @@ MM_COLUMNS = [f.name for f in SCENES_SCHEMA if f.name.endswith("_mm")]
 
 _STATE_COLUMNS = [f"{axis}_mm" for axis in "xyz"] + [*_STATE_FLOATS, "valid"]
 _POINT_COLUMNS = [f"map_{axis}_mm" for axis in "xyz"]
-_FLAT_LISTS = [f.name for f in SCENES_SCHEMA if pa.types.is_list(f.type) and not pa.types.is_nested(f.type.value_type)]
+_FLAT_LISTS = [f.name for f in SCENES_SCHEMA if pa.types.is_list(f.type) and pa.types.is_primitive(f.type.value_type)]
 """Columns of one list per scene of plain values."""
 
 _SCENE_DTYPES = {
@@ -161,6 +193,10 @@ _SCENE_DTYPES = {
 
 LINK_COLUMNS = ["lane_boundaries", "lane_neighbors"] + [f.name for f in SCENES_SCHEMA if f.name.startswith("signal_")]
 """Lane links and signal states: the columns a reader may leave out (see :class:`ScenesDataset`)."""
+
+UNDECODED_COLUMNS = ["fields_set", "lidar", "camera_tokens", "unknown_fields"]
+"""What only giving the Scenario back needs: columns a reader may leave out with the links. Its scenes then have
+no presence and no undecoded fields (both ``None``)."""
 
 HEIGHT_COLUMNS = {"z_mm": "x_mm", "height": "x_mm", "map_z_mm": "map_x_mm"}
 """Heights, which work in plan view may leave out: the scenes then hold NaN there (as the column named)."""
@@ -318,7 +354,50 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
         columns[f"signal_stop_{axis}_mm"] = nested_list_array(
             _to_mm(signal_points[:, i]), signal_lengths, signal_steps, pa.int32()
         )
+    masks = [_presence_values(s.presence) for s in scenes]
+    columns["fields_set"] = per_scene(cat(masks, np.uint16), np.array([len(m) for m in masks]), pa.uint16())
+    undecoded = [_undecoded_of(s) for s in scenes]
+    for name, type_ in (("lidar", pa.large_binary()), ("camera_tokens", pa.binary())):
+        rows = [getattr(u, name) for u in undecoded]
+        columns[name] = list_array(pa.array([m for row in rows for m in row], type_), np.array([len(r) for r in rows]))
+    columns["unknown_fields"] = pa.array([u.unknown_fields for u in undecoded], pa.binary())
     return pa.Table.from_pydict(columns, schema=SCENES_SCHEMA)
+
+
+def _presence_values(presence: Presence | None) -> np.ndarray:
+    """A scene's presence masks, flat in the order of :class:`Presence`'s fields (``fields_set``); none when not
+    known."""
+    if presence is None:
+        return np.zeros(0, np.uint16)
+    return np.concatenate([np.asarray(getattr(presence, f.name), np.uint16).ravel() for f in fields(Presence)])
+
+
+def _presence_from(masks: np.ndarray, scene: Scene) -> Presence:
+    """The :class:`Presence` of ``scene`` from its flat masks (``fields_set``).
+
+    Raises:
+        OccsimError: the masks are not one per message of the scene.
+    """
+    shapes = scene.presence_shapes()
+    counts = [int(np.prod(shape)) for shape in shapes.values()]
+    if len(masks) != sum(counts):
+        raise OccsimError(
+            f"scenario {scene.scenario_id}: column fields_set holds {len(masks)} masks, but the scenario has "
+            f"{sum(counts)} messages"
+        )
+    parts = np.split(masks, np.cumsum(counts)[:-1])
+    values = {name: part.reshape(shape) for (name, shape), part in zip(shapes.items(), parts)}
+    scenario, states = int(values.pop("scenario")), values.pop("states")
+    return Presence(scenario=scenario, states=states, **{name: v.astype(np.uint8) for name, v in values.items()})
+
+
+def _undecoded_of(scene: Scene) -> Undecoded:
+    if scene.undecoded is None:
+        raise ValueError(
+            f"scenario {scene.scenario_id} was read without its undecoded fields (links=False); writing it would "
+            "drop them: read it with them"
+        )
+    return scene.undecoded
 
 
 def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
@@ -385,6 +464,14 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
     neighbors = _StructRows(col["lane_neighbors"])
     current = col["current_time_index"].to_numpy()
     sdc = col["sdc_index"].to_numpy()
+    kept = all(name in col for name in UNDECODED_COLUMNS)
+    if kept:
+        lidar, lidar_of = items(col["lidar"])
+        camera, camera_of = items(col["camera_tokens"])
+        unknown = col["unknown_fields"].to_pylist()
+
+    def binaries(values, starts, r):
+        return values.slice(starts[r], starts[r + 1] - starts[r]).to_pylist()
 
     def ragged(values, offsets, first, last):
         return Ragged(values[offsets[first] : offsets[last]], offsets[first : last + 1] - offsets[first])
@@ -423,20 +510,24 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
             state=sig_state[signal_items],
             stop_point=sig_points[signal_items],
         )
-        scenes.append(
-            Scene(
-                scenario_id=ids[r],
-                timestamps=per_row("timestamps", r),
-                current_time_index=int(current[r]),
-                sdc_index=int(sdc[r]),
-                predict_index=per_row("predict_index", r),
-                predict_difficulty=per_row("predict_difficulty", r),
-                objects_of_interest=per_row("objects_of_interest", r),
-                tracks=tracks,
-                map=map_features,
-                signals=signals,
-            )
+        scene = Scene(
+            scenario_id=ids[r],
+            timestamps=per_row("timestamps", r),
+            current_time_index=int(current[r]),
+            sdc_index=int(sdc[r]),
+            predict_index=per_row("predict_index", r),
+            predict_difficulty=per_row("predict_difficulty", r),
+            objects_of_interest=per_row("objects_of_interest", r),
+            tracks=tracks,
+            map=map_features,
+            signals=signals,
+            undecoded=Undecoded(binaries(lidar, lidar_of, r), binaries(camera, camera_of, r), unknown[r])
+            if kept
+            else None,
         )
+        if kept and len(masks := per_row("fields_set", r)):
+            scene.presence = _presence_from(masks, scene)
+        scenes.append(scene)
     return scenes
 
 
@@ -481,7 +572,8 @@ class ScenesDataset:
     Iteration streams row group by row group, so memory stays flat however
     large the dataset is. ``dataset["637f20cafde22ff8"]`` reads only the row
     group that holds that scenario. With ``links=False`` the lane links and
-    signal states (:data:`LINK_COLUMNS`) are not read, and the scenes have none:
+    signal states (:data:`LINK_COLUMNS`) are not read, and the scenes have none,
+    nor what only giving the Scenario back needs (:data:`UNDECODED_COLUMNS`):
     faster, for work on geometry alone.
     """
 
@@ -492,7 +584,7 @@ class ScenesDataset:
         self.path = Path(path)
         Manifest.require(self.path, "scenes", SCENES_SCHEMA_VERSION, "read_scenes")
         self.files = shard_files(self.path)
-        self.columns = None if links else [n for n in SCENES_SCHEMA.names if n not in LINK_COLUMNS]
+        self.columns = None if links else [n for n in SCENES_SCHEMA.names if n not in LINK_COLUMNS + UNDECODED_COLUMNS]
         self._index: dict[str, tuple[int, int, int]] | None = None
 
     def __iter__(self) -> Iterator[Scene]:

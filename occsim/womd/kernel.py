@@ -9,13 +9,21 @@ walk again with room for it (``occsim.womd.scenario`` sizes the arrays by the
 largest scenario seen so far, so that is rare). ``occsim.womd.scenario`` turns
 the arrays into a :class:`~occsim.scene.Scene`.
 
+Nothing is dropped: besides every value, the walk notes which of each
+message's optional fields the record set (WOMD's protos are proto2, where a
+field set to its default differs from one left unset), and where the Scenario
+fields it does not decode lie: ``compressed_frame_laser_data`` (12),
+``frame_camera_tokens`` (13) and any field number ``scenario.proto`` does not
+define, whose bytes the caller keeps as they are.
+
 It reads the wire format as protobuf's own parser does: the bytes it refuses
 are refused here (with the position of the field at fault), a singular
 message that comes twice is merged, a later member of a oneof replaces an
 earlier one, and int32 fields keep the low 32 bits of their varint. It is
-stricter in three ways, none of which WOMD's writers produce: a known field of
-the wrong wire type, a group, and an enum code its proto does not define are
-refused rather than kept aside as unknown fields.
+stricter in four ways, none of which WOMD's writers produce: a known field of
+the wrong wire type, a group, an enum code its proto does not define, and a
+field number a message below the Scenario does not define are refused rather
+than kept aside as unknown fields (occsim could not put them back where they were).
 
 Field numbers are those of ``scenario.proto`` and ``map.proto``;
 ``tests/test_womd_decode.py`` checks them against the official descriptors and
@@ -24,6 +32,8 @@ checks the walk against the official parser on damaged and crafted records.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -35,20 +45,26 @@ from occsim.womd.wire import FIXED32, FIXED64, LEN, VARINT
 # so that a oneof member that a later one replaces can be taken back in one loop
 N_TRACK, N_STATE, N_FEATURE, N_DYNAMIC, N_LANE_STATE = 0, 1, 2, 3, 4
 N_POINT, N_BOUNDARY, N_NEIGHBOR, N_NEIGHBOR_BOUNDARY, N_ENTRY, N_EXIT, N_STOP_LANE = 5, 6, 7, 8, 9, 10, 11
-N_PREDICT, N_INTEREST, N_TIMESTAMP = 12, 13, 14
-COUNTS = 15
+N_PREDICT, N_INTEREST, N_TIMESTAMP, N_KEPT = 12, 13, 14, 15
+COUNTS = 16
 FEATURE_RECORDS = N_STOP_LANE + 1 - N_POINT
 
-# what the scalars array holds. S_PEAK .. S_PEAK + FEATURE_RECORDS - 1: the most of each map feature record
-# there were before a oneof member was taken back. A walk needs room for that many: a record past the room
-# is counted but not read, so one that is taken back after would go unchecked.
-S_ID_START, S_ID_END, S_CURRENT, S_SDC, S_ERROR, S_ERROR_AT, S_PEAK = 0, 1, 2, 3, 4, 5, 6
+# what the scalars array holds. S_SET: which of the Scenario's optional scalars the record set (SET_*).
+# S_ERROR_MESSAGE, S_ERROR_FIELD: for E_UNKNOWN_FIELD, the message (M_*) and the field number at fault.
+# S_PEAK .. S_PEAK + FEATURE_RECORDS - 1: the most of each map feature record there were before a oneof member
+# was taken back. A walk needs room for that many: a record past the room is counted but not read, so one
+# that is taken back after would go unchecked.
+S_ID_START, S_ID_END, S_CURRENT, S_SDC, S_ERROR, S_ERROR_AT, S_SET, S_ERROR_MESSAGE, S_ERROR_FIELD = range(9)
+S_PEAK = 9
 SCALARS = S_PEAK + FEATURE_RECORDS
+SET_CURRENT, SET_SDC = 1, 2
+"""S_SET's bits: current_time_index, sdc_track_index (scenario_id is always set: a record without one is refused)."""
 
 # why a walk stopped; S_ERROR_AT is where the field at fault starts
 E_NONE, E_TRUNCATED, E_WIRE_TYPE, E_VARINT, E_GROUP, E_END_GROUP = 0, 1, 2, 3, 4, 5
 E_UNDEFINED_WIRE, E_FIELD_NUMBER, E_LONG_KEY, E_LONG_LENGTH, E_PACKED = 6, 7, 8, 9, 10
 E_OBJECT_TYPE, E_DIFFICULTY, E_LANE_TYPE, E_ROAD_LINE_TYPE, E_ROAD_EDGE_TYPE, E_SIGNAL_STATE = 11, 12, 13, 14, 15, 16
+E_UNKNOWN_FIELD = 17
 ERRORS = {
     E_TRUNCATED: "a field runs past the end of its message",
     E_WIRE_TYPE: "a field has a wire type its proto does not allow",
@@ -66,7 +82,31 @@ ERRORS = {
     E_ROAD_LINE_TYPE: "an unknown road line type code (not a RoadLine.RoadLineType)",
     E_ROAD_EDGE_TYPE: "an unknown road edge type code (not a RoadEdge.RoadEdgeType)",
     E_SIGNAL_STATE: "an unknown signal state code (not a TrafficSignalLaneState.State)",
+    E_UNKNOWN_FIELD: "a field its message does not define",
 }
+MESSAGES = (
+    "Scenario",
+    "Track",
+    "ObjectState",
+    "RequiredPrediction",
+    "MapFeature",
+    "LaneCenter",
+    "RoadLine",
+    "RoadEdge",
+    "StopSign",
+    "Crosswalk",
+    "SpeedBump",
+    "Driveway",
+    "MapPoint",
+    "BoundarySegment",
+    "LaneNeighbor",
+    "DynamicMapState",
+    "TrafficSignalLaneState",
+)
+"""The messages the walk decodes, by code (M_*): an unknown field is reported with its message's name."""
+M_TRACK, M_STATE, M_PREDICT, M_FEATURE, M_LANE = 1, 2, 3, 4, 5
+M_POINT, M_BOUNDARY, M_NEIGHBOR, M_DYNAMIC, M_LANE_STATE = 12, 13, 14, 15, 16
+"""A map feature's member of kind k (``occsim.types.MapKind``) is message M_LANE + k - 1."""
 _MAX_KEY = 0xFFFFFFFF
 """The largest key protobuf reads: field number 2^29 - 1, wire type 7. A key and a length take at most 5 bytes."""
 
@@ -82,7 +122,7 @@ MAX_OBJECT_TYPE, MAX_DIFFICULTY, MAX_LANE_TYPE, MAX_ROAD_LINE_TYPE, MAX_ROAD_EDG
 SCENARIO_TIMESTAMPS, SCENARIO_TRACKS, SCENARIO_INTEREST, SCENARIO_ID, SCENARIO_SDC = 1, 2, 4, 5, 6
 SCENARIO_DYNAMIC, SCENARIO_MAP, SCENARIO_CURRENT, SCENARIO_PREDICT = 7, 8, 10, 11
 SCENARIO_LIDAR, SCENARIO_CAMERA_TOKENS = 12, 13
-"""compressed_frame_laser_data and frame_camera_tokens: not read, but checked as protobuf parses them."""
+"""compressed_frame_laser_data and frame_camera_tokens: not decoded, but checked as protobuf parses them, and kept."""
 TRACK_ID, TRACK_TYPE, TRACK_STATES = 1, 2, 3
 STATE_CENTER_X, STATE_HEADING_LAST, STATE_LENGTH, STATE_VALID = 2, 10, 5, 11
 """ObjectState: center x, y, z are fields 2-4 (doubles); length .. velocity_y are 5-10 (floats)."""
@@ -146,7 +186,7 @@ FEATURE_KINDS = {
 _KIND_OF = np.zeros(16, np.int64)
 for _number, _kind in FEATURE_KINDS.items():
     _KIND_OF[_number] = _kind
-_POINTS_OF = np.array([-1, LANE_POLYLINE, LINE_POLYLINE, LINE_POLYLINE, STOP_POSITION, POLYGON, POLYGON, POLYGON])
+POINTS_OF = np.array([-1, LANE_POLYLINE, LINE_POLYLINE, LINE_POLYLINE, STOP_POSITION, POLYGON, POLYGON, POLYGON])
 """Each kind's field of MapPoints (its polyline, polygon or position), by kind code."""
 
 
@@ -266,36 +306,116 @@ _POINT_BYTES = 27
 each with its double."""
 
 
+class Arrays(NamedTuple):
+    """What a walk fills: one row per record of each kind, N_* of them.
+
+    An ``*_owner`` array gives each row its parent's row (a state's track, a point's feature). A ``set``
+    column or array says which of the message's optional fields the record set: bit i for the message's
+    field numbered ``first + i``, as each field's note says.
+    """
+
+    timestamps: np.ndarray
+    """(N_TIMESTAMP,) float64 seconds."""
+    tracks: np.ndarray
+    """(N_TRACK, 3) int64: id, object type, set (bit 0 id, bit 1 object_type)."""
+    xyz: np.ndarray
+    """(N_STATE, 3) float64: an ObjectState's center x, y, z."""
+    f32: np.ndarray
+    """(N_STATE, 6) float32: length, width, height, heading, velocity x, velocity y."""
+    valid: np.ndarray
+    """(N_STATE,) uint8."""
+    state_set: np.ndarray
+    """(N_STATE,) uint16: bit i for ObjectState field STATE_CENTER_X + i (center_x .. valid)."""
+    state_owner: np.ndarray
+    predict: np.ndarray
+    """(N_PREDICT, 3) int64: track index, difficulty, set (bits 0-1 for fields 1-2)."""
+    interest: np.ndarray
+    interest_owner: np.ndarray
+    feat_i: np.ndarray
+    """(N_FEATURE, 5) int64: id, kind (MapKind), subtype, interpolating, set: bit 0 the id, bit n (1-3) the
+    member's field n (a lane's speed limit, type, interpolating; a road line's or edge's type)."""
+    feat_f: np.ndarray
+    """(N_FEATURE,) float64: a lane's speed limit."""
+    points: np.ndarray
+    """(N_POINT, 3) float64: x, y, z."""
+    point_set: np.ndarray
+    """(N_POINT,) uint8: bits 0-2 for x, y, z."""
+    point_owner: np.ndarray
+    lists: tuple
+    """int64 entry lanes, exit lanes and stop sign lanes."""
+    list_owner: tuple
+    bounds: np.ndarray
+    """(N_BOUNDARY, 5) int64: BoundarySegment fields 1-4, set (bits 0-3)."""
+    bound_owner: np.ndarray
+    """(N_BOUNDARY,) int64: the lane's feature row * 2 + side (0 left, 1 right)."""
+    neighbors: np.ndarray
+    """(N_NEIGHBOR, 6) int64: LaneNeighbor fields 1-5, set (bits 0-4)."""
+    neighbor_owner: np.ndarray
+    """(N_NEIGHBOR,) int64: the lane's feature row * 2 + side."""
+    nb_bounds: np.ndarray
+    """(N_NEIGHBOR_BOUNDARY, 5) int64: as ``bounds``."""
+    nb_owner: np.ndarray
+    lane_states: np.ndarray
+    """(N_LANE_STATE, 3) int64: lane, state, set: bits 0-2 for fields 1-3, bits LANE_STATE_POINT_SET + 0-2 for
+    the stop point's x, y, z."""
+    lane_xyz: np.ndarray
+    lane_owner: np.ndarray
+    kept: np.ndarray
+    """(N_KEPT, 3) int64: each Scenario field kept undecoded, in record order: its number, and where its bytes
+    lie, [start, end): for 12 and 13 the message, for a field scenario.proto does not define the whole field,
+    key included."""
+
+
+LANE_STATE_POINT_SET = 3
+"""Where a signal lane state's stop point's x, y, z bits start in its set column."""
+
+
+@njit(cache=True, inline="always")
+def _unknown(sc, message, number, pos):
+    """Record a field number that ``message`` (M_*) does not define, at ``pos``; returns False."""
+    if sc[S_ERROR] == E_NONE:
+        sc[S_ERROR_MESSAGE] = message
+        sc[S_ERROR_FIELD] = number
+    return _fail(sc, E_UNKNOWN_FIELD, pos)
+
+
 @njit(cache=True)
 def _point(data, a, b, sc, out, row):
-    """A MapPoint merged into ``out[row]`` (x, y, z), however its fields are laid out.
+    """A MapPoint merged into ``out[row]`` (x, y, z), however its fields are laid out: ``(ok, set)``.
 
     The fields it holds overwrite, the others keep their value: protobuf merges a
     singular message that comes twice (a stop sign's position, a signal's stop
-    point), so the caller zeroes the row once.
+    point), so the caller zeroes the row once, and ORs the ``set`` bits (x, y, z) of each.
     """
     ok = True  # a wrong wire type is recorded and the walk goes on: the hot loop stays free of exits
+    held = 0
     pos = a
     while pos < b:
         start = pos
         number, wire, c, d, pos = _field(data, pos, b)
         if number < 0:
-            return _fail(sc, wire, pos)
+            return _fail(sc, wire, pos), held
         if POINT_X <= number < POINT_X + 3:
             if wire == FIXED64:
                 out[row, number - POINT_X] = _f64(data, c)
+                held |= 1 << (number - POINT_X)
             else:
                 ok = _fail(sc, E_WIRE_TYPE, start)
-    return ok
+        else:
+            ok = _unknown(sc, M_POINT, number, start)
+    return ok, held
 
 
 @njit(cache=True, inline="always")
-def _ints(data, a, b, sc, out, row, specs, unknown):
-    """Varint fields 1..len(specs) of a small message into ``out[row]``, each read as its spec says.
+def _ints(data, a, b, sc, out, row, specs, unknown, message):
+    """Varint fields 1..n = len(specs) of a small message into ``out[row, :n]``, each read as its spec says,
+    and which of them it set into ``out[row, n]`` (bits 0 .. n - 1).
 
-    ``unknown`` is the error for a code its enum field (these messages have one at most) does not define.
+    ``unknown`` is the error for a code its enum field (these messages have one at most) does not define;
+    ``message`` (M_*) names the message when a field number is not one of its.
     """
-    for i in range(len(specs)):
+    n = len(specs)
+    for i in range(n + 1):
         out[row, i] = 0
     ok = True
     pos = a
@@ -304,7 +424,7 @@ def _ints(data, a, b, sc, out, row, specs, unknown):
         number, wire, c, d, pos = _field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos)
-        if 1 <= number <= len(specs):
+        if 1 <= number <= n:
             value, known = _integer(c, specs[number - 1])
             if wire != VARINT:
                 ok = _fail(sc, E_WIRE_TYPE, start)
@@ -312,6 +432,9 @@ def _ints(data, a, b, sc, out, row, specs, unknown):
                 ok = _fail(sc, unknown, start)
             else:
                 out[row, number - 1] = value
+                out[row, n] |= 1 << (number - 1)
+        else:
+            ok = _unknown(sc, message, number, start)
     return ok
 
 
@@ -373,18 +496,20 @@ def _unread(data, a, b, sc, row):
 
 
 @njit(cache=True)
-def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
+def _track(data, a, b, sc, fill, cnt, out):
     """A Track: id (1), object type (2), and its states (3).
 
     An ObjectState holds center x, y, z (2-4), sizes, heading and velocity (5-10)
     and valid (11). Its fields are read here, not in a call: a call that takes
     arrays costs more than the state's ten fields.
     """
+    tracks, xyz, f32, valid, state_set, owner = out.tracks, out.xyz, out.f32, out.valid, out.state_set, out.state_owner
     row = cnt[N_TRACK]
     here = fill and row < len(tracks)
     if here:
         tracks[row, 0] = 0
         tracks[row, 1] = 0
+        tracks[row, 2] = 0
     ok = True
     pos = a
     while pos < b:
@@ -406,6 +531,7 @@ def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
                 f32[at, i] = 0.0
             valid[at] = 0
             owner[at] = row
+            held = 0
             p = c
             while p < d:
                 q = p
@@ -420,6 +546,12 @@ def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
                     valid[at] = 1 if e != 0 else 0
                 elif STATE_CENTER_X <= k <= STATE_VALID:
                     ok = _fail(sc, E_WIRE_TYPE, q)
+                    continue
+                else:
+                    ok = _unknown(sc, M_STATE, k, q)
+                    continue
+                held |= 1 << (k - STATE_CENTER_X)
+            state_set[at] = held
         elif number == TRACK_ID or number == TRACK_TYPE:
             value, known = _integer(c, I32 if number == TRACK_ID else MAX_OBJECT_TYPE)
             if wire != VARINT:
@@ -427,18 +559,25 @@ def _track(data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, owner):
             elif not known:
                 ok = _fail(sc, E_OBJECT_TYPE, start)
             elif here:
-                tracks[row, 0 if number == TRACK_ID else 1] = value
+                tracks[row, number - TRACK_ID] = value
+                tracks[row, 2] |= 1 << (number - TRACK_ID)
+        else:
+            ok = _unknown(sc, M_TRACK, number, start)
     cnt[N_TRACK] += 1
     return ok
 
 
 @njit(cache=True)
 def _neighbor(data, a, b, sc, fill, cnt, neighbors, neighbor_owner, owner, nb_bounds, nb_owner):
-    """A LaneNeighbor: feature id and point ranges (1-5), and its boundary segments (6)."""
+    """A LaneNeighbor: feature id and point ranges (1-5), and its boundary segments (6).
+
+    It takes the arrays it fills, not all of :class:`Arrays`: it runs for every neighbour of every lane,
+    and each array a call takes costs a little.
+    """
     row = cnt[N_NEIGHBOR]
     here = fill and row < len(neighbor_owner)
     if here:
-        for k in range(5):
+        for k in range(6):
             neighbors[row, k] = 0
         neighbor_owner[row] = owner
     pos = a
@@ -452,52 +591,36 @@ def _neighbor(data, a, b, sc, fill, cnt, neighbors, neighbor_owner, owner, nb_bo
                 return False
             if here:
                 neighbors[row, number - 1] = _integer(c, _NEIGHBOR_INTS[number - 1])[0]
+                neighbors[row, 5] |= 1 << (number - 1)
         elif number == NEIGHBOR_BOUNDARIES:
             if _wrong(sc, wire, LEN, start):
                 return False
-            if fill and cnt[N_NEIGHBOR_BOUNDARY] < len(nb_owner):
-                if not _ints(data, c, d, sc, nb_bounds, cnt[N_NEIGHBOR_BOUNDARY], _BOUNDARY_INTS, E_ROAD_LINE_TYPE):
+            at = cnt[N_NEIGHBOR_BOUNDARY]
+            if fill and at < len(nb_owner):
+                if not _ints(data, c, d, sc, nb_bounds, at, _BOUNDARY_INTS, E_ROAD_LINE_TYPE, M_BOUNDARY):
                     return False
-                nb_owner[cnt[N_NEIGHBOR_BOUNDARY]] = row
+                nb_owner[at] = row
             cnt[N_NEIGHBOR_BOUNDARY] += 1
+        else:
+            return _unknown(sc, M_NEIGHBOR, number, start)
     cnt[N_NEIGHBOR] += 1
     return True
 
 
 @njit(cache=True)
-def _feature(
-    data,
-    a,
-    b,
-    sc,
-    fill,
-    cnt,
-    feat_i,
-    feat_f,
-    points,
-    point_owner,
-    lists,
-    list_owner,
-    bounds,
-    bound_owner,
-    neighbors,
-    neighbor_owner,
-    nb_bounds,
-    nb_owner,
-):
+def _feature(data, a, b, sc, fill, cnt, out):
     """A MapFeature: its id, which kind it is, and everything the kind holds.
 
     A field of the wrong wire type is recorded (``_fail``), clears ``ok`` and is
     skipped rather than read; the walk goes on (its framing is sound), which
     keeps the loops free of early exits, and fast.
     """
+    feat_i, feat_f, points, point_set, point_owner = out.feat_i, out.feat_f, out.points, out.point_set, out.point_owner
     row = cnt[N_FEATURE]
     here = fill and row < len(feat_f)
     if here:
-        feat_i[row, 0] = 0  # id
-        feat_i[row, 1] = 0  # kind
-        feat_i[row, 2] = 0  # subtype
-        feat_i[row, 3] = 0  # interpolating
+        for i in range(5):
+            feat_i[row, i] = 0  # id, kind, subtype, interpolating, set
         feat_f[row] = 0.0  # speed limit
     # the feature's own records so far, to take back when a later oneof member replaces the one they came from
     marks = (
@@ -523,9 +646,11 @@ def _feature(
                 ok = _fail(sc, E_WIRE_TYPE, start)
             elif here:
                 feat_i[row, 0] = c
+                feat_i[row, 4] |= 1
             continue
         kind = _KIND_OF[number] if number < len(_KIND_OF) else 0
         if kind == 0:
+            ok = _unknown(sc, M_FEATURE, number, start)
             continue
         if wire != LEN:
             ok = _fail(sc, E_WIRE_TYPE, start)
@@ -539,11 +664,13 @@ def _feature(
                 if here:
                     feat_i[row, 2] = 0
                     feat_i[row, 3] = 0
+                    feat_i[row, 4] &= 1  # the id's bit stays: it is no member's
                     feat_f[row] = 0.0
             current = kind
             if here:
                 feat_i[row, 1] = kind
-        points_field = _POINTS_OF[kind]
+        member = M_LANE + kind - 1
+        points_field = POINTS_OF[kind]
         inner = c
         while inner < d:
             q = inner
@@ -560,9 +687,12 @@ def _feature(
                         cnt[N_POINT] += 1
                         if fill and position_at < len(point_owner):
                             points[position_at, :] = 0.0
+                            point_set[position_at] = 0
                             point_owner[position_at] = row
                     if fill and position_at < len(point_owner):
-                        ok &= _point(data, e, f, sc, points, position_at)
+                        sound, held = _point(data, e, f, sc, points, position_at)
+                        ok &= sound
+                        point_set[position_at] |= held
                     continue
                 # The hot loop: tens of thousands of points. It is written out here, not called,
                 # because each call that takes arrays costs more than reading the point.
@@ -572,9 +702,12 @@ def _feature(
                         points[at, 0] = _f64(data, e + 1)
                         points[at, 1] = _f64(data, e + 10)
                         points[at, 2] = _f64(data, e + 19)
+                        point_set[at] = 7
                     else:
                         points[at, :] = 0.0
-                        ok &= _point(data, e, f, sc, points, at)
+                        sound, held = _point(data, e, f, sc, points, at)
+                        ok &= sound
+                        point_set[at] = held
                     point_owner[at] = row
                 cnt[N_POINT] = at + 1
                 continue
@@ -584,6 +717,7 @@ def _feature(
                         ok = _fail(sc, E_WIRE_TYPE, q)
                     elif here:
                         feat_f[row] = _f64(data, e)
+                        feat_i[row, 4] |= 1 << LANE_SPEED
                 elif k == LANE_TYPE or k == LANE_INTERPOLATING:
                     code, known = _integer(e, MAX_LANE_TYPE)
                     if w != VARINT:
@@ -591,10 +725,12 @@ def _feature(
                     elif k == LANE_INTERPOLATING:
                         if here:
                             feat_i[row, 3] = 1 if e != 0 else 0
+                            feat_i[row, 4] |= 1 << LANE_INTERPOLATING
                     elif not known:
                         ok = _fail(sc, E_LANE_TYPE, q)
                     elif here:
                         feat_i[row, 2] = code
+                        feat_i[row, 4] |= 1 << LANE_TYPE
                 elif k == LANE_ENTRY or k == LANE_EXIT:
                     slot = N_ENTRY if k == LANE_ENTRY else N_EXIT
                     ok &= _repeated_ints(
@@ -607,8 +743,8 @@ def _feature(
                         fill,
                         cnt,
                         slot,
-                        lists[slot - N_ENTRY],
-                        list_owner[slot - N_ENTRY],
+                        out.lists[slot - N_ENTRY],
+                        out.list_owner[slot - N_ENTRY],
                         row,
                         I64,
                     )
@@ -616,18 +752,31 @@ def _feature(
                     if w == LEN:
                         side = 0 if k == LANE_LEFT_NEIGHBORS else 1
                         ok &= _neighbor(
-                            data, e, f, sc, fill, cnt, neighbors, neighbor_owner, row * 2 + side, nb_bounds, nb_owner
+                            data,
+                            e,
+                            f,
+                            sc,
+                            fill,
+                            cnt,
+                            out.neighbors,
+                            out.neighbor_owner,
+                            row * 2 + side,
+                            out.nb_bounds,
+                            out.nb_owner,
                         )
                     else:
                         ok = _fail(sc, E_WIRE_TYPE, q)
                 elif k == LANE_LEFT_BOUNDARIES or k == LANE_RIGHT_BOUNDARIES:
                     if w == LEN:
-                        if fill and cnt[N_BOUNDARY] < len(bound_owner):
-                            ok &= _ints(data, e, f, sc, bounds, cnt[N_BOUNDARY], _BOUNDARY_INTS, E_ROAD_LINE_TYPE)
-                            bound_owner[cnt[N_BOUNDARY]] = row * 2 + (0 if k == LANE_LEFT_BOUNDARIES else 1)
+                        at = cnt[N_BOUNDARY]
+                        if fill and at < len(out.bound_owner):
+                            ok &= _ints(data, e, f, sc, out.bounds, at, _BOUNDARY_INTS, E_ROAD_LINE_TYPE, M_BOUNDARY)
+                            out.bound_owner[at] = row * 2 + (0 if k == LANE_LEFT_BOUNDARIES else 1)
                         cnt[N_BOUNDARY] += 1
                     else:
                         ok = _fail(sc, E_WIRE_TYPE, q)
+                else:
+                    ok = _unknown(sc, member, k, q)
             elif kind == 2 or kind == 3:  # RoadLine, RoadEdge
                 if k == LINE_TYPE:
                     code, known = _integer(e, MAX_ROAD_LINE_TYPE if kind == 2 else MAX_ROAD_EDGE_TYPE)
@@ -637,47 +786,73 @@ def _feature(
                         ok = _fail(sc, E_ROAD_LINE_TYPE if kind == 2 else E_ROAD_EDGE_TYPE, q)
                     elif here:
                         feat_i[row, 2] = code
-            elif kind == 4:  # StopSign
-                if k == STOP_LANE:
-                    ok &= _repeated_ints(
-                        data, w, e, f, q, sc, fill, cnt, N_STOP_LANE, lists[2], list_owner[2], row, I64
-                    )
+                        feat_i[row, 4] |= 1 << LINE_TYPE
+                else:
+                    ok = _unknown(sc, member, k, q)
+            elif kind == 4 and k == STOP_LANE:
+                lanes = N_STOP_LANE - N_ENTRY
+                ok &= _repeated_ints(
+                    data, w, e, f, q, sc, fill, cnt, N_STOP_LANE, out.lists[lanes], out.list_owner[lanes], row, I64
+                )
+            else:  # a field no member of this kind defines: crosswalks, speed bumps and driveways hold only a polygon
+                ok = _unknown(sc, member, k, q)
     cnt[N_FEATURE] += 1
     return ok
 
 
 @njit(cache=True)
-def walk(
-    data,
-    fill,
-    cnt,
-    sc,
-    timestamps,
-    tracks,
-    xyz,
-    f32,
-    valid,
-    state_owner,
-    predict,
-    interest,
-    interest_owner,
-    feat_i,
-    feat_f,
-    points,
-    point_owner,
-    lists,
-    list_owner,
-    bounds,
-    bound_owner,
-    neighbors,
-    neighbor_owner,
-    nb_bounds,
-    nb_owner,
-    lane_states,
-    lane_xyz,
-    lane_owner,
-):
-    """Walk one serialized Scenario: count what it holds, and fill the arrays where they have room.
+def _dynamic(data, a, b, sc, fill, cnt, out):
+    """A DynamicMapState (one step's signals): its TrafficSignalLaneStates, each a lane (1), a state (2) and a
+    stop point (3)."""
+    lane_states, lane_xyz, lane_owner = out.lane_states, out.lane_xyz, out.lane_owner
+    step = cnt[N_DYNAMIC]
+    inner = a
+    while inner < b:
+        q = inner
+        k, w, e, f, inner = _field(data, inner, b)
+        if k < 0:
+            return _fail(sc, w, inner)
+        if k != DYNAMIC_LANE_STATES:
+            return _unknown(sc, M_DYNAMIC, k, q)
+        if _wrong(sc, w, LEN, q):
+            return False
+        if fill and cnt[N_LANE_STATE] < len(lane_owner):
+            row = cnt[N_LANE_STATE]
+            for i in range(3):
+                lane_states[row, i] = 0
+                lane_xyz[row, i] = 0.0
+            lane_owner[row] = step
+            p = e
+            while p < f:
+                r = p
+                kk, ww, g, h, p = _field(data, p, f)
+                if kk < 0:
+                    return _fail(sc, ww, p)
+                if kk == LANE_STATE_LANE or kk == LANE_STATE_STATE:
+                    if _wrong(sc, ww, VARINT, r):
+                        return False
+                    value, known = _integer(g, I64 if kk == LANE_STATE_LANE else MAX_SIGNAL_STATE)
+                    if not known:
+                        return _fail(sc, E_SIGNAL_STATE, r)
+                    lane_states[row, kk - LANE_STATE_LANE] = value
+                elif kk == LANE_STATE_STOP_POINT:
+                    if _wrong(sc, ww, LEN, r):
+                        return False
+                    sound, held = _point(data, g, h, sc, lane_xyz, row)
+                    if not sound:
+                        return False
+                    lane_states[row, 2] |= held << LANE_STATE_POINT_SET
+                else:
+                    return _unknown(sc, M_LANE_STATE, kk, r)
+                lane_states[row, 2] |= 1 << (kk - LANE_STATE_LANE)
+        cnt[N_LANE_STATE] += 1
+    cnt[N_DYNAMIC] += 1
+    return True
+
+
+@njit(cache=True)
+def walk(data, fill, cnt, sc, out):
+    """Walk one serialized Scenario: count what it holds, and fill ``out`` (:class:`Arrays`) where it has room.
 
     With ``fill`` false nothing is written: a pure count.
 
@@ -691,73 +866,16 @@ def walk(
         if number < 0:
             return _fail(sc, wire, pos)
         if number == SCENARIO_TRACKS:
-            if _wrong(sc, wire, LEN, start) or not _track(
-                data, a, b, sc, fill, cnt, tracks, xyz, f32, valid, state_owner
-            ):
+            if _wrong(sc, wire, LEN, start) or not _track(data, a, b, sc, fill, cnt, out):
                 return False
         elif number == SCENARIO_MAP:
-            if _wrong(sc, wire, LEN, start) or not _feature(
-                data,
-                a,
-                b,
-                sc,
-                fill,
-                cnt,
-                feat_i,
-                feat_f,
-                points,
-                point_owner,
-                lists,
-                list_owner,
-                bounds,
-                bound_owner,
-                neighbors,
-                neighbor_owner,
-                nb_bounds,
-                nb_owner,
-            ):
+            if _wrong(sc, wire, LEN, start) or not _feature(data, a, b, sc, fill, cnt, out):
                 return False
         elif number == SCENARIO_DYNAMIC:
-            if _wrong(sc, wire, LEN, start):
+            if _wrong(sc, wire, LEN, start) or not _dynamic(data, a, b, sc, fill, cnt, out):
                 return False
-            step = cnt[N_DYNAMIC]
-            inner = a
-            while inner < b:
-                q = inner
-                k, w, e, f, inner = _field(data, inner, b)
-                if k < 0:
-                    return _fail(sc, w, inner)
-                if k != DYNAMIC_LANE_STATES:
-                    continue
-                if _wrong(sc, w, LEN, q):
-                    return False
-                if fill and cnt[N_LANE_STATE] < len(lane_owner):
-                    row = cnt[N_LANE_STATE]
-                    lane_states[row, 0] = 0
-                    lane_states[row, 1] = 0
-                    lane_xyz[row, 0] = 0.0
-                    lane_xyz[row, 1] = 0.0
-                    lane_xyz[row, 2] = 0.0
-                    lane_owner[row] = step
-                    p = e
-                    while p < f:
-                        r = p
-                        kk, ww, g, h, p = _field(data, p, f)
-                        if kk < 0:
-                            return _fail(sc, ww, p)
-                        if kk == LANE_STATE_LANE or kk == LANE_STATE_STATE:
-                            if _wrong(sc, ww, VARINT, r):
-                                return False
-                            value, known = _integer(g, I64 if kk == LANE_STATE_LANE else MAX_SIGNAL_STATE)
-                            if not known:
-                                return _fail(sc, E_SIGNAL_STATE, r)
-                            lane_states[row, 0 if kk == LANE_STATE_LANE else 1] = value
-                        elif kk == LANE_STATE_STOP_POINT:
-                            if _wrong(sc, ww, LEN, r) or not _point(data, g, h, sc, lane_xyz, row):
-                                return False
-                cnt[N_LANE_STATE] += 1
-            cnt[N_DYNAMIC] += 1
         elif number == SCENARIO_TIMESTAMPS:  # unpacked or packed doubles
+            timestamps = out.timestamps
             if wire == FIXED64:
                 if fill and cnt[N_TIMESTAMP] < len(timestamps):
                     timestamps[cnt[N_TIMESTAMP]] = _f64(data, a)
@@ -779,22 +897,38 @@ def walk(
         elif number == SCENARIO_CURRENT or number == SCENARIO_SDC:
             if _wrong(sc, wire, VARINT, start):
                 return False
-            sc[S_CURRENT if number == SCENARIO_CURRENT else S_SDC] = _integer(a, I32)[0]
+            current = number == SCENARIO_CURRENT
+            sc[S_CURRENT if current else S_SDC] = _integer(a, I32)[0]
+            sc[S_SET] |= SET_CURRENT if current else SET_SDC
         elif number == SCENARIO_PREDICT:
             if _wrong(sc, wire, LEN, start):
                 return False
+            at = cnt[N_PREDICT]
             if (
                 fill
-                and cnt[N_PREDICT] < len(predict)
-                and not _ints(data, a, b, sc, predict, cnt[N_PREDICT], _PREDICT_INTS, E_DIFFICULTY)
+                and at < len(out.predict)
+                and not _ints(data, a, b, sc, out.predict, at, _PREDICT_INTS, E_DIFFICULTY, M_PREDICT)
             ):
                 return False
             cnt[N_PREDICT] += 1
-        elif number == SCENARIO_LIDAR or number == SCENARIO_CAMERA_TOKENS:
-            row = _LIDAR_ROW if number == SCENARIO_LIDAR else _CAMERA_TOKENS_ROW
-            if wire == LEN and not _unread(data, a, b, sc, row):
-                return False
         elif number == SCENARIO_INTEREST:
-            if not _repeated_ints(data, wire, a, b, start, sc, fill, cnt, N_INTEREST, interest, interest_owner, 0, I32):
+            if not _repeated_ints(
+                data, wire, a, b, start, sc, fill, cnt, N_INTEREST, out.interest, out.interest_owner, 0, I32
+            ):
                 return False
+        else:
+            # kept as it is: fields 12 and 13 once checked as protobuf parses them, and any other whole
+            if number == SCENARIO_LIDAR or number == SCENARIO_CAMERA_TOKENS:
+                row = _LIDAR_ROW if number == SCENARIO_LIDAR else _CAMERA_TOKENS_ROW
+                if _wrong(sc, wire, LEN, start) or not _unread(data, a, b, sc, row):
+                    return False
+                first = a
+            else:
+                first = start
+            at = cnt[N_KEPT]
+            if fill and at < len(out.kept):
+                out.kept[at, 0] = number
+                out.kept[at, 1] = first
+                out.kept[at, 2] = pos
+            cnt[N_KEPT] += 1
     return True

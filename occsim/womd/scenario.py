@@ -11,56 +11,76 @@ import sys
 
 import numpy as np
 
-from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Ragged, Scene, Signals, Tracks
+from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Presence, Ragged, Scene, Signals, Tracks, Undecoded
 from occsim.womd import kernel as k
 from occsim.womd.wire import LEN, WireError, next_field
 
 _STATE_FLOATS = ("length", "width", "height", "heading", "velocity_x", "velocity_y")
 
 
-def _arrays(n: np.ndarray) -> dict[str, np.ndarray]:
+def _arrays(n: np.ndarray) -> k.Arrays:
     """The kernel's output arrays, with room for ``n`` records of each kind."""
-    return {
-        "timestamps": np.empty(n[k.N_TIMESTAMP], np.float64),
-        "tracks": np.empty((n[k.N_TRACK], 2), np.int64),
-        "xyz": np.empty((n[k.N_STATE], 3), np.float64),
-        "f32": np.empty((n[k.N_STATE], 6), np.float32),
-        "valid": np.empty(n[k.N_STATE], np.uint8),
-        "state_owner": np.empty(n[k.N_STATE], np.int64),
-        "predict": np.empty((n[k.N_PREDICT], 2), np.int64),
-        "interest": np.empty(n[k.N_INTEREST], np.int64),
-        "interest_owner": np.empty(n[k.N_INTEREST], np.int64),
-        "feat_i": np.empty((n[k.N_FEATURE], 4), np.int64),
-        "feat_f": np.empty(n[k.N_FEATURE], np.float64),
-        "points": np.empty((n[k.N_POINT], 3), np.float64),
-        "point_owner": np.empty(n[k.N_POINT], np.int64),
-        "lists": tuple(np.empty(n[s], np.int64) for s in (k.N_ENTRY, k.N_EXIT, k.N_STOP_LANE)),
-        "list_owner": tuple(np.empty(n[s], np.int64) for s in (k.N_ENTRY, k.N_EXIT, k.N_STOP_LANE)),
-        "bounds": np.empty((n[k.N_BOUNDARY], 4), np.int64),
-        "bound_owner": np.empty(n[k.N_BOUNDARY], np.int64),
-        "neighbors": np.empty((n[k.N_NEIGHBOR], 5), np.int64),
-        "neighbor_owner": np.empty(n[k.N_NEIGHBOR], np.int64),
-        "nb_bounds": np.empty((n[k.N_NEIGHBOR_BOUNDARY], 4), np.int64),
-        "nb_owner": np.empty(n[k.N_NEIGHBOR_BOUNDARY], np.int64),
-        "lane_states": np.empty((n[k.N_LANE_STATE], 2), np.int64),
-        "lane_xyz": np.empty((n[k.N_LANE_STATE], 3), np.float64),
-        "lane_owner": np.empty(n[k.N_LANE_STATE], np.int64),
-    }
+    lists = (k.N_ENTRY, k.N_EXIT, k.N_STOP_LANE)
+    return k.Arrays(
+        timestamps=np.empty(n[k.N_TIMESTAMP], np.float64),
+        tracks=np.empty((n[k.N_TRACK], 3), np.int64),
+        xyz=np.empty((n[k.N_STATE], 3), np.float64),
+        f32=np.empty((n[k.N_STATE], 6), np.float32),
+        valid=np.empty(n[k.N_STATE], np.uint8),
+        state_set=np.empty(n[k.N_STATE], np.uint16),
+        state_owner=np.empty(n[k.N_STATE], np.int64),
+        predict=np.empty((n[k.N_PREDICT], 3), np.int64),
+        interest=np.empty(n[k.N_INTEREST], np.int64),
+        interest_owner=np.empty(n[k.N_INTEREST], np.int64),
+        feat_i=np.empty((n[k.N_FEATURE], 5), np.int64),
+        feat_f=np.empty(n[k.N_FEATURE], np.float64),
+        points=np.empty((n[k.N_POINT], 3), np.float64),
+        point_set=np.empty(n[k.N_POINT], np.uint8),
+        point_owner=np.empty(n[k.N_POINT], np.int64),
+        lists=tuple(np.empty(n[s], np.int64) for s in lists),
+        list_owner=tuple(np.empty(n[s], np.int64) for s in lists),
+        bounds=np.empty((n[k.N_BOUNDARY], 5), np.int64),
+        bound_owner=np.empty(n[k.N_BOUNDARY], np.int64),
+        neighbors=np.empty((n[k.N_NEIGHBOR], 6), np.int64),
+        neighbor_owner=np.empty(n[k.N_NEIGHBOR], np.int64),
+        nb_bounds=np.empty((n[k.N_NEIGHBOR_BOUNDARY], 5), np.int64),
+        nb_owner=np.empty(n[k.N_NEIGHBOR_BOUNDARY], np.int64),
+        lane_states=np.empty((n[k.N_LANE_STATE], 3), np.int64),
+        lane_xyz=np.empty((n[k.N_LANE_STATE], 3), np.float64),
+        lane_owner=np.empty(n[k.N_LANE_STATE], np.int64),
+        kept=np.empty((n[k.N_KEPT], 3), np.int64),
+    )
 
 
 _capacity = np.zeros(k.COUNTS, np.int64)
 """Room for each kind of record: the most any scenario decoded in this process has held."""
 
 
-def _walk(data: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+class UnknownFieldError(WireError):
+    """A field number that a message below the Scenario does not define: occsim could not put it back."""
+
+
+def _refusal(sc: np.ndarray) -> WireError:
+    """Why a walk stopped, as the error to raise."""
+    code, at = int(sc[k.S_ERROR]), int(sc[k.S_ERROR_AT])
+    if code == k.E_UNKNOWN_FIELD:
+        return UnknownFieldError(
+            f"{k.ERRORS[code]}: field {int(sc[k.S_ERROR_FIELD])} of a {k.MESSAGES[int(sc[k.S_ERROR_MESSAGE])]} "
+            "(from a newer WOMD release?); occsim keeps the unknown fields of the Scenario itself, but not those "
+            f"inside its messages, which it could not put back where they were (at byte {at})"
+        )
+    return WireError(f"{k.ERRORS[code]} (at byte {at})")
+
+
+def _walk(data: np.ndarray) -> tuple[np.ndarray, np.ndarray, k.Arrays]:
     """Run the kernel: ``(counts, scalars, arrays)``, each array cut to its count."""
     global _capacity
     while True:
         cnt = np.zeros(k.COUNTS, np.int64)
         sc = np.zeros(k.SCALARS, np.int64)
         out = _arrays(_capacity)
-        if not k.walk(data, True, cnt, sc, *out.values()):
-            raise WireError(f"{k.ERRORS[int(sc[k.S_ERROR])]} (at byte {int(sc[k.S_ERROR_AT])})")
+        if not k.walk(data, True, cnt, sc, out):
+            raise _refusal(sc)
         need = cnt.copy()
         features = slice(k.N_POINT, k.N_POINT + k.FEATURE_RECORDS)
         need[features] = np.maximum(cnt[features], sc[k.S_PEAK : k.S_PEAK + k.FEATURE_RECORDS])
@@ -68,13 +88,20 @@ def _walk(data: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
             break
         # a larger scenario than any before: make room (with some to spare) and walk again
         _capacity = np.maximum(_capacity, need + need // 4)
-    cut = _arrays(cnt)
-    for name, array in out.items():
-        if isinstance(array, tuple):
-            out[name] = tuple(a[: len(c)] for a, c in zip(array, cut[name]))
-        else:
-            out[name] = array[: len(cut[name])]
-    return cnt, sc, out
+    sizes = _arrays(cnt)
+
+    def cut(array, small):
+        return tuple(map(cut, array, small)) if isinstance(array, tuple) else array[: len(small)]
+
+    return cnt, sc, k.Arrays(*map(cut, out, sizes))
+
+
+def _undecoded(buf: bytes, kept: np.ndarray) -> Undecoded:
+    """The bytes of the fields the walk kept (its ``kept`` rows), as the record held them."""
+    lidar, camera, unknown = [], [], []
+    for number, start, end in kept.tolist():
+        {k.SCENARIO_LIDAR: lidar, k.SCENARIO_CAMERA_TOKENS: camera}.get(number, unknown).append(buf[start:end])
+    return Undecoded(lidar=lidar, camera_tokens=camera, unknown_fields=b"".join(unknown))
 
 
 COMPILE_NOTICE = "compiling the WOMD decoder, once per environment, about a minute"
@@ -113,7 +140,8 @@ def decode_scenario(buf: bytes) -> Scene:
     """Decode one serialized WOMD ``Scenario``.
 
     Raises:
-        WireError: the bytes are not a Scenario (or are damaged), with a reason.
+        WireError: the bytes are not a Scenario (or are damaged), with a reason; an
+            :class:`UnknownFieldError` for a field number a message below the Scenario does not define.
     """
     counts, sc, a = _walk(np.frombuffer(buf, np.uint8))
     if sc[k.S_ID_END] <= sc[k.S_ID_START]:
@@ -122,34 +150,34 @@ def decode_scenario(buf: bytes) -> Scene:
         scenario_id = buf[sc[k.S_ID_START] : sc[k.S_ID_END]].decode("utf-8")
     except UnicodeDecodeError:
         raise WireError(f"scenario_id is not UTF-8 text (at byte {int(sc[k.S_ID_START])})") from None
-    num_tracks, num_steps = len(a["tracks"]), len(a["timestamps"])
-    per_track = np.bincount(a["state_owner"], minlength=num_tracks)
+    num_tracks, num_steps = len(a.tracks), len(a.timestamps)
+    per_track = np.bincount(a.state_owner, minlength=num_tracks)
     if num_tracks and not (per_track == num_steps).all():
         bad = int(np.argmax(per_track != num_steps))
         raise WireError(
-            f"track {bad} (id {a['tracks'][bad, 0]}) has {per_track[bad]} states but the scenario has {num_steps} steps"
+            f"track {bad} (id {a.tracks[bad, 0]}) has {per_track[bad]} states but the scenario has {num_steps} steps"
         )
     shape = (num_tracks, num_steps)
     tracks = Tracks(
-        id=a["tracks"][:, 0].copy(),
-        type=a["tracks"][:, 1].astype(np.int8),
-        x=a["xyz"][:, 0].reshape(shape),
-        y=a["xyz"][:, 1].reshape(shape),
-        z=a["xyz"][:, 2].reshape(shape),
-        **{name: a["f32"][:, i].reshape(shape) for i, name in enumerate(_STATE_FLOATS)},
-        valid=a["valid"].astype(bool).reshape(shape),
+        id=a.tracks[:, 0].copy(),
+        type=a.tracks[:, 1].astype(np.int8),
+        x=a.xyz[:, 0].reshape(shape),
+        y=a.xyz[:, 1].reshape(shape),
+        z=a.xyz[:, 2].reshape(shape),
+        **{name: a.f32[:, i].reshape(shape) for i, name in enumerate(_STATE_FLOATS)},
+        valid=a.valid.astype(bool).reshape(shape),
     )
-    num_features = len(a["feat_i"])
-    entry, exit_, stop = (_ragged(v, o, num_features) for v, o in zip(a["lists"], a["list_owner"]))
-    bounds, owner = a["bounds"], a["bound_owner"]
-    nbr, nbr_owner = a["neighbors"], a["neighbor_owner"]
+    num_features = len(a.feat_i)
+    entry, exit_, stop = (_ragged(v, o, num_features) for v, o in zip(a.lists, a.list_owner))
+    bounds, owner = a.bounds, a.bound_owner
+    nbr, nbr_owner = a.neighbors, a.neighbor_owner
     map_features = MapFeatures(
-        id=a["feat_i"][:, 0].copy(),
-        kind=a["feat_i"][:, 1].astype(np.int8),
-        subtype=a["feat_i"][:, 2].astype(np.int8),
-        points=_ragged(a["points"], a["point_owner"], num_features),
-        speed_limit_mph=a["feat_f"],
-        interpolating=a["feat_i"][:, 3].astype(bool),
+        id=a.feat_i[:, 0].copy(),
+        kind=a.feat_i[:, 1].astype(np.int8),
+        subtype=a.feat_i[:, 2].astype(np.int8),
+        points=_ragged(a.points, a.point_owner, num_features),
+        speed_limit_mph=a.feat_f,
+        interpolating=a.feat_i[:, 3].astype(bool),
         entry_lanes=entry,
         exit_lanes=exit_,
         stop_sign_lanes=stop,
@@ -169,26 +197,40 @@ def decode_scenario(buf: bytes) -> Scene:
             self_end_index=nbr[:, 2].astype(np.int32),
             neighbor_start_index=nbr[:, 3].astype(np.int32),
             neighbor_end_index=nbr[:, 4].astype(np.int32),
-            boundaries=_ragged(a["nb_bounds"], a["nb_owner"], len(nbr)),
+            boundaries=_ragged(a.nb_bounds[:, :4], a.nb_owner, len(nbr)),
         ),
     )
-    states = a["lane_states"]
+    states = a.lane_states
     signals = Signals(
-        lane=_ragged(states[:, 0].copy(), a["lane_owner"], int(counts[k.N_DYNAMIC])),
+        lane=_ragged(states[:, 0].copy(), a.lane_owner, int(counts[k.N_DYNAMIC])),
         state=states[:, 1].astype(np.int8),
-        stop_point=a["lane_xyz"],
+        stop_point=a.lane_xyz,
+    )
+    presence = Presence(
+        scenario=int(sc[k.S_SET]),
+        tracks=a.tracks[:, 2].astype(np.uint8),
+        states=a.state_set.reshape(shape),
+        predict=a.predict[:, 2].astype(np.uint8),
+        map=a.feat_i[:, 4].astype(np.uint8),
+        points=a.point_set,
+        boundaries=bounds[:, 4].astype(np.uint8),
+        neighbors=nbr[:, 5].astype(np.uint8),
+        neighbor_boundaries=a.nb_bounds[:, 4].astype(np.uint8),
+        signals=states[:, 2].astype(np.uint8),
     )
     return Scene(
         scenario_id=scenario_id,
-        timestamps=a["timestamps"],
+        timestamps=a.timestamps,
         current_time_index=int(sc[k.S_CURRENT]),
         sdc_index=int(sc[k.S_SDC]),
-        predict_index=a["predict"][:, 0].astype(np.int32),
-        predict_difficulty=a["predict"][:, 1].astype(np.int8),
-        objects_of_interest=a["interest"],
+        predict_index=a.predict[:, 0].astype(np.int32),
+        predict_difficulty=a.predict[:, 1].astype(np.int8),
+        objects_of_interest=a.interest,
         tracks=tracks,
         map=map_features,
         signals=signals,
+        undecoded=_undecoded(buf, a.kept),
+        presence=presence,
     )
 
 
