@@ -12,6 +12,7 @@ _LAZY = {
     "read_scenes": "occsim.datasets.scenes",
     "Scene": "occsim.scene",
     "convert": "occsim.convert",
+    "export": "occsim.export",
     "read_samples": "occsim.datasets.samples",
     "Sample": "occsim.sample",
     "occlude": "occsim.occlude",

@@ -179,6 +179,25 @@ def info(
 
 
 @app.command()
+def export(
+    scenes: Annotated[
+        Path,
+        typer.Argument(help="A scenes dataset (occsim convert), or a Parquet file in its schema (a DuckDB query's)."),
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="TFRecord file of WOMD Scenario protos to write.")],
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the file already at --out.")] = False,
+):
+    """Write scenes back as WOMD Scenario TFRecords, one record per scene, for any WOMD tool.
+
+    Fields come back as convert read them (lidar and camera tokens byte for byte), positions to the millimetre.
+    """
+    from occsim.export import export as run
+
+    summary = _run(run, scenes, out, overwrite=overwrite)
+    typer.echo(f"wrote {out}: {summary.scenarios} scenarios, {_size(summary.bytes)} in {summary.seconds:.1f} s")
+
+
+@app.command()
 def render(
     dataset: Annotated[Path, typer.Argument(help="A scenes or samples dataset.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Image to write: .png or .svg.")],

@@ -12,6 +12,7 @@ import math
 import numpy as np
 from hypothesis import strategies as st
 
+from occsim.config import STORAGE
 from occsim.types import MapKind
 from occsim.womd.wire import FIXED32, FIXED64, LEN, VARINT
 from tests.factories import field, protos, varint
@@ -293,6 +294,33 @@ def from_scene(scene) -> dict:
     u = scene.undecoded
     out["undecoded"] = {"lidar": u.lidar_frames(), "camera_tokens": u.camera_frames(), "unknown": u.unknown_field_set()}
     return out
+
+
+def _millimetres(message, names) -> None:
+    """Round ``message``'s set fields ``names`` as convert stores them: whole int32 millimetres, back in metres."""
+    scale = STORAGE.position_scale
+    for name in names:
+        if message.HasField(name):
+            setattr(message, name, float(np.int32(np.rint(getattr(message, name) * scale))) / scale)
+
+
+def as_stored(proto):
+    """A copy of a Scenario as a scenes dataset gives it back: each world position (an ObjectState's centre, a
+    MapPoint of the map or of a signal's stop point) rounded to the whole millimetre convert stores, nothing else
+    changed. A position of -0.4 mm comes back as 0.0, not -0.0: the millimetres are integers."""
+    stored = type(proto)()
+    stored.CopyFrom(proto)
+    for track in stored.tracks:
+        for state in track.states:
+            _millimetres(state, ("center_x", "center_y", "center_z"))
+    for feature in stored.map_features:
+        for point in _feature_points(feature):
+            _millimetres(point, "xyz")
+    for dynamic in stored.dynamic_map_states:
+        for lane_state in dynamic.lane_states:
+            if lane_state.HasField("stop_point"):
+                _millimetres(lane_state.stop_point, "xyz")
+    return stored
 
 
 def first_difference(got, want, path: str = "scene") -> str | None:

@@ -155,13 +155,17 @@ def frame(data: bytes) -> bytes:
 def write_records(path: str | os.PathLike, records: Iterator[bytes] | list[bytes], compress: bool = False) -> int:
     """Write records to ``path`` (GZIP when ``compress``); return the bytes written.
 
-    The file appears under its name only when complete.
+    The file appears under its name only when complete; when ``records`` raises, nothing is left behind.
     """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     opener = gzip.open if compress else open
-    with opener(tmp, "wb") as f:
-        for data in records:
-            f.write(frame(data))
+    try:
+        with opener(tmp, "wb") as f:
+            for data in records:
+                f.write(frame(data))
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
     return path.stat().st_size

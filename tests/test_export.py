@@ -1,0 +1,167 @@
+"""Scenes back into Scenario protos, and ``occsim export`` as a user runs it.
+
+What comes back is equal, field by field (``==`` of the official messages, which also compares which optional
+fields are set and the unknown fields), to what convert read; through a scenes dataset, world positions are the
+whole millimetres it stores (``as_stored``).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import duckdb
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+
+from occsim.convert import convert
+from occsim.datasets.scenes import read_scenes
+from occsim.errors import OccsimError
+from occsim.export import export
+from occsim.womd.encode import scene_to_proto
+from occsim.womd.scenario import decode_scenario
+from occsim.womd.tfrecord import read_records
+from tests.factories import box_scene, protos, small_scenario, with_sensor_fields, write_scenarios
+from tests.womd_reference import as_stored, scenarios
+
+OCCSIM = [sys.executable, "-m", "occsim.cli"]
+HALF_MM = 0.5e-3 + 1e-9
+
+
+def occsim(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([*OCCSIM, *map(str, args)], capture_output=True, text=True)
+
+
+def exported(path) -> list:
+    return [protos().Scenario.FromString(data) for _, data in read_records(path)]
+
+
+def test_the_real_record_decodes_and_encodes_back_byte_for_byte(real_record):
+    proto = scene_to_proto(decode_scenario(real_record))
+    assert proto == protos().Scenario.FromString(real_record)
+    assert proto.SerializeToString() == real_record
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenarios())
+def test_random_scenarios_decode_and_encode_back_to_an_equal_message(proto):
+    # fields left unset at random, lidar, camera tokens and unknown fields: each comes back as it was
+    data = proto.SerializeToString()
+    assert scene_to_proto(decode_scenario(data)) == protos().Scenario.FromString(data)
+
+
+def test_the_real_scene_comes_back_from_a_dataset_equal_but_for_positions_in_whole_millimetres(real_tfrecord, tmp_path):
+    convert([str(real_tfrecord)], tmp_path / "scenes", workers=1, progress=False)
+    export(tmp_path / "scenes", tmp_path / "back.tfrecord", progress=False)
+    original = protos().Scenario.FromString(next(read_records(real_tfrecord))[1])
+    (back,) = exported(tmp_path / "back.tfrecord")
+    assert back == as_stored(original)
+    for got, want in zip(back.tracks, original.tracks):
+        x = np.array([[s.center_x, s.center_y, s.center_z] for s in got.states])
+        assert np.abs(x - [[s.center_x, s.center_y, s.center_z] for s in want.states]).max() <= HALF_MM
+
+
+def test_scenarios_with_lidar_and_camera_tokens_convert_are_counted_and_export_back_equal(tmp_path):
+    made = [with_sensor_fields(small_scenario(i, steps=91, tracks=3)) for i in range(3)] + [small_scenario(3)]
+    write_scenarios(tmp_path / "sensors.tfrecord", made)
+    run = occsim("convert", tmp_path / "sensors.tfrecord", "--out", tmp_path / "scenes")
+    assert run.returncode == 0, run.stderr
+    assert "kept undecoded, byte for byte: scenarios 3 with lidar, 3 with camera tokens, 3 with unknown fields" in (
+        run.stdout
+    )
+    counts = json.loads(occsim("info", tmp_path / "scenes", "--json").stdout)["scenarios_with"]
+    assert counts == {"lidar": 3, "camera_tokens": 3, "unknown_fields": 3}
+    table = occsim("info", tmp_path / "scenes").stdout
+    assert re.search(r"^scenarios_with +lidar 3, camera_tokens 3, unknown_fields 3$", table, re.M), table
+    back = tmp_path / "back.tfrecord"
+    run = occsim("export", tmp_path / "scenes", "--out", back)
+    assert run.returncode == 0, run.stderr
+    assert f"wrote {back}: 4 scenarios" in run.stdout
+    assert exported(back) == [as_stored(s) for s in made]
+    assert [f.SerializeToString() for f in exported(back)[0].compressed_frame_laser_data] == [
+        f.SerializeToString() for f in made[0].compressed_frame_laser_data
+    ]
+
+
+def test_a_duckdb_subset_of_a_dataset_exports_to_the_scenarios_it_selected(tmp_path):
+    made = [with_sensor_fields(small_scenario(i), frames=i) for i in range(5)]
+    write_scenarios(tmp_path / "in.tfrecord", made)
+    convert([str(tmp_path / "in.tfrecord")], tmp_path / "scenes", workers=1, progress=False)
+    subset = tmp_path / "subset.parquet"
+    duckdb.sql(
+        f"COPY (SELECT * FROM '{tmp_path / 'scenes'}/*.parquet' WHERE len(lidar) >= 3 ORDER BY scenario_id) "
+        f"TO '{subset}' (FORMAT parquet)"
+    )
+    summary = export(subset, tmp_path / "subset.tfrecord", progress=False)
+    assert summary.scenarios == 2
+    assert exported(tmp_path / "subset.tfrecord") == [as_stored(s) for s in made[3:]]
+
+
+def test_export_never_replaces_a_file_without_overwrite(tmp_path):
+    write_scenarios(tmp_path / "in.tfrecord", [small_scenario(0)])
+    convert([str(tmp_path / "in.tfrecord")], tmp_path / "scenes", workers=1, progress=False)
+    out = tmp_path / "out.tfrecord"
+    out.write_bytes(b"precious")
+    with pytest.raises(OccsimError, match=r"out\.tfrecord already exists; pass --overwrite"):
+        export(tmp_path / "scenes", out, progress=False)
+    assert out.read_bytes() == b"precious"
+    run = occsim("export", tmp_path / "scenes", "--out", out)
+    assert run.returncode == 1 and "already exists; pass --overwrite" in run.stderr and "Traceback" not in run.stderr
+    export(tmp_path / "scenes", out, overwrite=True, progress=False)
+    assert exported(out) == [as_stored(small_scenario(0))]
+
+
+def test_export_refuses_what_is_not_a_scenes_dataset_naming_it(tmp_path):
+    with pytest.raises(OccsimError, match="no such scenes dataset or Parquet file"):
+        export(tmp_path / "nothing", tmp_path / "out.tfrecord", progress=False)
+    (tmp_path / "notes.txt").write_text("not parquet")
+    with pytest.raises(OccsimError, match=r"notes\.txt is neither a scenes dataset"):
+        export(tmp_path / "notes.txt", tmp_path / "out.tfrecord", progress=False)
+    duckdb.sql(f"COPY (SELECT 'a' AS scenario_id) TO '{tmp_path / 'ids.parquet'}' (FORMAT parquet)")
+    with pytest.raises(OccsimError, match=r"ids\.parquet lacks columns of the scenes schema \(timestamps, "):
+        export(tmp_path / "ids.parquet", tmp_path / "out.tfrecord", progress=False)
+    (tmp_path / "folder.tfrecord").mkdir()
+    with pytest.raises(OccsimError, match="is a folder; --out names the TFRecord file"):
+        export(tmp_path / "nothing", tmp_path / "folder.tfrecord", progress=False)
+    assert not (tmp_path / "out.tfrecord").exists()
+
+
+def test_a_scene_read_without_its_undecoded_fields_is_refused_rather_than_exported_short(tmp_path):
+    write_scenarios(tmp_path / "in.tfrecord", [with_sensor_fields(small_scenario(0))])
+    convert([str(tmp_path / "in.tfrecord")], tmp_path / "scenes", workers=1, progress=False)
+    scene = next(iter(read_scenes(tmp_path / "scenes", links=False)))
+    assert scene.undecoded is None and scene.presence is None
+    with pytest.raises(ValueError, match="read without its undecoded fields"):
+        scene_to_proto(scene)
+
+
+def test_a_scene_made_in_memory_exports_with_every_field_set():
+    scene = box_scene([[0.0, 0.0, 0.0, 4.5, 2.0], [10.0, 5.0, 1.0, 4.0, 1.8]])
+    proto = scene_to_proto(scene)
+    state = proto.tracks[1].states[0]
+    assert all(state.HasField(f.name) for f in state.DESCRIPTOR.fields)
+    assert proto.HasField("current_time_index") and proto.HasField("sdc_track_index")
+    again = decode_scenario(proto.SerializeToString())
+    np.testing.assert_array_equal(again.tracks.x, scene.tracks.x)
+    assert (again.presence.states == 0x3FF).all()
+
+
+def test_a_scene_that_cannot_be_written_stops_export_naming_it_and_leaves_no_file(tmp_path, monkeypatch):
+    import occsim.export
+
+    write_scenarios(tmp_path / "in.tfrecord", [small_scenario(i) for i in range(3)])
+    convert([str(tmp_path / "in.tfrecord")], tmp_path / "scenes", workers=1, progress=False)
+    second = small_scenario(1).scenario_id
+
+    def encode(scene):
+        if scene.scenario_id == second:
+            raise ValueError("Value out of range: 9")
+        return scene_to_proto(scene)
+
+    monkeypatch.setattr(occsim.export, "scene_to_proto", encode)
+    with pytest.raises(OccsimError, match=rf"scenes, scenario {second}: not a valid Scenario \(Value out of range"):
+        export(tmp_path / "scenes", tmp_path / "out.tfrecord", progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.tfrecord", "scenes"]
