@@ -11,6 +11,8 @@ import json
 import re
 import subprocess
 import sys
+from operator import attrgetter
+from pathlib import Path
 
 import duckdb
 import numpy as np
@@ -28,6 +30,7 @@ from tests.factories import box_scene, protos, small_scenario, with_sensor_field
 from tests.womd_reference import as_stored, scenarios
 
 OCCSIM = [sys.executable, "-m", "occsim.cli"]
+ROOT = Path(__file__).resolve().parents[1]
 HALF_MM = 0.5e-3 + 1e-9
 
 
@@ -86,18 +89,22 @@ def test_scenarios_with_lidar_and_camera_tokens_convert_are_counted_and_export_b
     ]
 
 
-def test_a_duckdb_subset_of_a_dataset_exports_to_the_scenarios_it_selected(tmp_path):
-    made = [with_sensor_fields(small_scenario(i), frames=i) for i in range(5)]
+def test_the_documented_duckdb_subset_exports_to_the_scenarios_it_selected(tmp_path, monkeypatch):
+    made = [with_sensor_fields(small_scenario(i, tracks=2), frames=i % 3) for i in range(8)]
     write_scenarios(tmp_path / "in.tfrecord", made)
     convert([str(tmp_path / "in.tfrecord")], tmp_path / "scenes", workers=1, progress=False)
-    subset = tmp_path / "subset.parquet"
-    duckdb.sql(
-        f"COPY (SELECT * FROM '{tmp_path / 'scenes'}/*.parquet' WHERE len(lidar) >= 3 ORDER BY scenario_id) "
-        f"TO '{subset}' (FORMAT parquet)"
-    )
-    summary = export(subset, tmp_path / "subset.tfrecord", progress=False)
-    assert summary.scenarios == 2
-    assert exported(tmp_path / "subset.tfrecord") == [as_stored(s) for s in made[3:]]
+    docs = (ROOT / "docs" / "format.md").read_text()
+    query = next(block for block in docs.split("```sql")[1:] if "COPY" in block).split("```")[0]
+    command = docs.split("```console\noccsim export")[1].split("```")[0].split()
+    monkeypatch.chdir(tmp_path)
+    duckdb.sql(query)
+    run = occsim("export", *command)
+    assert run.returncode == 0, run.stderr
+    with_cyclists = [s for s in made if any(t.object_type == 3 for t in s.tracks)]
+    assert 0 < len(with_cyclists) < len(made)
+    by_id = attrgetter("scenario_id")
+    back = exported(tmp_path / "with-cyclists.tfrecord")
+    assert sorted(back, key=by_id) == sorted(map(as_stored, with_cyclists), key=by_id)
 
 
 def test_export_never_replaces_a_file_without_overwrite(tmp_path):
