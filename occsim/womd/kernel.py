@@ -306,16 +306,9 @@ _POINT_BYTES = 27
 each with its double."""
 
 
-class Arrays(NamedTuple):
-    """What a walk fills: one row per record of each kind, N_* of them.
+class TrackArrays(NamedTuple):
+    """What a walk fills of the tracks (see :class:`Arrays`)."""
 
-    An ``*_owner`` array gives each row its parent's row (a state's track, a point's feature). A ``set``
-    column or array says which of the message's optional fields the record set: bit i for the message's
-    field numbered ``first + i``, as each field's note says.
-    """
-
-    timestamps: np.ndarray
-    """(N_TIMESTAMP,) float64 seconds."""
     tracks: np.ndarray
     """(N_TRACK, 3) int64: id, object type, set (bit 0 id, bit 1 object_type)."""
     xyz: np.ndarray
@@ -327,10 +320,11 @@ class Arrays(NamedTuple):
     state_set: np.ndarray
     """(N_STATE,) uint16: bit i for ObjectState field STATE_CENTER_X + i (center_x .. valid)."""
     state_owner: np.ndarray
-    predict: np.ndarray
-    """(N_PREDICT, 3) int64: track index, difficulty, set (bits 0-1 for fields 1-2)."""
-    interest: np.ndarray
-    interest_owner: np.ndarray
+
+
+class MapArrays(NamedTuple):
+    """What a walk fills of the map (see :class:`Arrays`)."""
+
     feat_i: np.ndarray
     """(N_FEATURE, 5) int64: id, kind (MapKind), subtype, interpolating, set: bit 0 the id, bit n (1-3) the
     member's field n (a lane's speed limit, type, interpolating; a road line's or edge's type)."""
@@ -355,15 +349,40 @@ class Arrays(NamedTuple):
     nb_bounds: np.ndarray
     """(N_NEIGHBOR_BOUNDARY, 5) int64: as ``bounds``."""
     nb_owner: np.ndarray
+
+
+class SignalArrays(NamedTuple):
+    """What a walk fills of the signals (see :class:`Arrays`)."""
+
     lane_states: np.ndarray
     """(N_LANE_STATE, 3) int64: lane, state, set: bits 0-2 for fields 1-3, bits LANE_STATE_POINT_SET + 0-2 for
     the stop point's x, y, z."""
     lane_xyz: np.ndarray
     lane_owner: np.ndarray
+
+
+class Arrays(NamedTuple):
+    """What a walk fills: one row per record of each kind, N_* of them.
+
+    An ``*_owner`` array gives each row its parent's row (a state's track, a point's feature). A ``set``
+    column or array says which of the message's optional fields the record set: bit i for the message's
+    field numbered ``first + i``, as each field's note says. The tracks', the map's and the signals' arrays
+    are structures of their own, each taken by the walk of its messages.
+    """
+
+    timestamps: np.ndarray
+    """(N_TIMESTAMP,) float64 seconds."""
+    predict: np.ndarray
+    """(N_PREDICT, 3) int64: track index, difficulty, set (bits 0-1 for fields 1-2)."""
+    interest: np.ndarray
+    interest_owner: np.ndarray
     kept: np.ndarray
     """(N_KEPT, 3) int64: each Scenario field kept undecoded, in record order: its number, and where its bytes
     lie, [start, end): for 12 and 13 the message, for a field scenario.proto does not define the whole field,
     key included."""
+    track: TrackArrays
+    map: MapArrays
+    signal: SignalArrays
 
 
 LANE_STATE_POINT_SET = 3
@@ -568,12 +587,10 @@ def _track(data, a, b, sc, fill, cnt, out):
 
 
 @njit(cache=True)
-def _neighbor(data, a, b, sc, fill, cnt, neighbors, neighbor_owner, owner, nb_bounds, nb_owner):
-    """A LaneNeighbor: feature id and point ranges (1-5), and its boundary segments (6).
-
-    It takes the arrays it fills, not all of :class:`Arrays`: it runs for every neighbour of every lane,
-    and each array a call takes costs a little.
-    """
+def _neighbor(data, a, b, sc, fill, cnt, out, owner):
+    """A LaneNeighbor of the lane ``owner`` (its feature row * 2 + side): feature id and point ranges (1-5), and
+    its boundary segments (6), into ``out`` (:class:`MapArrays`)."""
+    neighbors, neighbor_owner, nb_bounds, nb_owner = out.neighbors, out.neighbor_owner, out.nb_bounds, out.nb_owner
     row = cnt[N_NEIGHBOR]
     here = fill and row < len(neighbor_owner)
     if here:
@@ -751,19 +768,7 @@ def _feature(data, a, b, sc, fill, cnt, out):
                 elif k == LANE_LEFT_NEIGHBORS or k == LANE_RIGHT_NEIGHBORS:
                     if w == LEN:
                         side = 0 if k == LANE_LEFT_NEIGHBORS else 1
-                        ok &= _neighbor(
-                            data,
-                            e,
-                            f,
-                            sc,
-                            fill,
-                            cnt,
-                            out.neighbors,
-                            out.neighbor_owner,
-                            row * 2 + side,
-                            out.nb_bounds,
-                            out.nb_owner,
-                        )
+                        ok &= _neighbor(data, e, f, sc, fill, cnt, out, row * 2 + side)
                     else:
                         ok = _fail(sc, E_WIRE_TYPE, q)
                 elif k == LANE_LEFT_BOUNDARIES or k == LANE_RIGHT_BOUNDARIES:
@@ -866,13 +871,13 @@ def walk(data, fill, cnt, sc, out):
         if number < 0:
             return _fail(sc, wire, pos)
         if number == SCENARIO_TRACKS:
-            if _wrong(sc, wire, LEN, start) or not _track(data, a, b, sc, fill, cnt, out):
+            if _wrong(sc, wire, LEN, start) or not _track(data, a, b, sc, fill, cnt, out.track):
                 return False
         elif number == SCENARIO_MAP:
-            if _wrong(sc, wire, LEN, start) or not _feature(data, a, b, sc, fill, cnt, out):
+            if _wrong(sc, wire, LEN, start) or not _feature(data, a, b, sc, fill, cnt, out.map):
                 return False
         elif number == SCENARIO_DYNAMIC:
-            if _wrong(sc, wire, LEN, start) or not _dynamic(data, a, b, sc, fill, cnt, out):
+            if _wrong(sc, wire, LEN, start) or not _dynamic(data, a, b, sc, fill, cnt, out.signal):
                 return False
         elif number == SCENARIO_TIMESTAMPS:  # unpacked or packed doubles
             timestamps = out.timestamps

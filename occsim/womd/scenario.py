@@ -23,32 +23,38 @@ def _arrays(n: np.ndarray) -> k.Arrays:
     lists = (k.N_ENTRY, k.N_EXIT, k.N_STOP_LANE)
     return k.Arrays(
         timestamps=np.empty(n[k.N_TIMESTAMP], np.float64),
-        tracks=np.empty((n[k.N_TRACK], 3), np.int64),
-        xyz=np.empty((n[k.N_STATE], 3), np.float64),
-        f32=np.empty((n[k.N_STATE], 6), np.float32),
-        valid=np.empty(n[k.N_STATE], np.uint8),
-        state_set=np.empty(n[k.N_STATE], np.uint16),
-        state_owner=np.empty(n[k.N_STATE], np.int64),
         predict=np.empty((n[k.N_PREDICT], 3), np.int64),
         interest=np.empty(n[k.N_INTEREST], np.int64),
         interest_owner=np.empty(n[k.N_INTEREST], np.int64),
-        feat_i=np.empty((n[k.N_FEATURE], 5), np.int64),
-        feat_f=np.empty(n[k.N_FEATURE], np.float64),
-        points=np.empty((n[k.N_POINT], 3), np.float64),
-        point_set=np.empty(n[k.N_POINT], np.uint8),
-        point_owner=np.empty(n[k.N_POINT], np.int64),
-        lists=tuple(np.empty(n[s], np.int64) for s in lists),
-        list_owner=tuple(np.empty(n[s], np.int64) for s in lists),
-        bounds=np.empty((n[k.N_BOUNDARY], 5), np.int64),
-        bound_owner=np.empty(n[k.N_BOUNDARY], np.int64),
-        neighbors=np.empty((n[k.N_NEIGHBOR], 6), np.int64),
-        neighbor_owner=np.empty(n[k.N_NEIGHBOR], np.int64),
-        nb_bounds=np.empty((n[k.N_NEIGHBOR_BOUNDARY], 5), np.int64),
-        nb_owner=np.empty(n[k.N_NEIGHBOR_BOUNDARY], np.int64),
-        lane_states=np.empty((n[k.N_LANE_STATE], 3), np.int64),
-        lane_xyz=np.empty((n[k.N_LANE_STATE], 3), np.float64),
-        lane_owner=np.empty(n[k.N_LANE_STATE], np.int64),
         kept=np.empty((n[k.N_KEPT], 3), np.int64),
+        track=k.TrackArrays(
+            tracks=np.empty((n[k.N_TRACK], 3), np.int64),
+            xyz=np.empty((n[k.N_STATE], 3), np.float64),
+            f32=np.empty((n[k.N_STATE], 6), np.float32),
+            valid=np.empty(n[k.N_STATE], np.uint8),
+            state_set=np.empty(n[k.N_STATE], np.uint16),
+            state_owner=np.empty(n[k.N_STATE], np.int64),
+        ),
+        map=k.MapArrays(
+            feat_i=np.empty((n[k.N_FEATURE], 5), np.int64),
+            feat_f=np.empty(n[k.N_FEATURE], np.float64),
+            points=np.empty((n[k.N_POINT], 3), np.float64),
+            point_set=np.empty(n[k.N_POINT], np.uint8),
+            point_owner=np.empty(n[k.N_POINT], np.int64),
+            lists=tuple(np.empty(n[s], np.int64) for s in lists),
+            list_owner=tuple(np.empty(n[s], np.int64) for s in lists),
+            bounds=np.empty((n[k.N_BOUNDARY], 5), np.int64),
+            bound_owner=np.empty(n[k.N_BOUNDARY], np.int64),
+            neighbors=np.empty((n[k.N_NEIGHBOR], 6), np.int64),
+            neighbor_owner=np.empty(n[k.N_NEIGHBOR], np.int64),
+            nb_bounds=np.empty((n[k.N_NEIGHBOR_BOUNDARY], 5), np.int64),
+            nb_owner=np.empty(n[k.N_NEIGHBOR_BOUNDARY], np.int64),
+        ),
+        signal=k.SignalArrays(
+            lane_states=np.empty((n[k.N_LANE_STATE], 3), np.int64),
+            lane_xyz=np.empty((n[k.N_LANE_STATE], 3), np.float64),
+            lane_owner=np.empty(n[k.N_LANE_STATE], np.int64),
+        ),
     )
 
 
@@ -91,7 +97,10 @@ def _walk(data: np.ndarray) -> tuple[np.ndarray, np.ndarray, k.Arrays]:
     sizes = _arrays(cnt)
 
     def cut(array, small):
-        return tuple(map(cut, array, small)) if isinstance(array, tuple) else array[: len(small)]
+        if not isinstance(array, tuple):
+            return array[: len(small)]
+        parts = map(cut, array, small)
+        return type(array)(*parts) if hasattr(array, "_fields") else tuple(parts)
 
     return cnt, sc, k.Arrays(*map(cut, out, sizes))
 
@@ -150,34 +159,35 @@ def decode_scenario(buf: bytes) -> Scene:
         scenario_id = buf[sc[k.S_ID_START] : sc[k.S_ID_END]].decode("utf-8")
     except UnicodeDecodeError:
         raise WireError(f"scenario_id is not UTF-8 text (at byte {int(sc[k.S_ID_START])})") from None
-    num_tracks, num_steps = len(a.tracks), len(a.timestamps)
-    per_track = np.bincount(a.state_owner, minlength=num_tracks)
+    t, m, g = a.track, a.map, a.signal
+    num_tracks, num_steps = len(t.tracks), len(a.timestamps)
+    per_track = np.bincount(t.state_owner, minlength=num_tracks)
     if num_tracks and not (per_track == num_steps).all():
         bad = int(np.argmax(per_track != num_steps))
         raise WireError(
-            f"track {bad} (id {a.tracks[bad, 0]}) has {per_track[bad]} states but the scenario has {num_steps} steps"
+            f"track {bad} (id {t.tracks[bad, 0]}) has {per_track[bad]} states but the scenario has {num_steps} steps"
         )
     shape = (num_tracks, num_steps)
     tracks = Tracks(
-        id=a.tracks[:, 0].copy(),
-        type=a.tracks[:, 1].astype(np.int8),
-        x=a.xyz[:, 0].reshape(shape),
-        y=a.xyz[:, 1].reshape(shape),
-        z=a.xyz[:, 2].reshape(shape),
-        **{name: a.f32[:, i].reshape(shape) for i, name in enumerate(_STATE_FLOATS)},
-        valid=a.valid.astype(bool).reshape(shape),
+        id=t.tracks[:, 0].copy(),
+        type=t.tracks[:, 1].astype(np.int8),
+        x=t.xyz[:, 0].reshape(shape),
+        y=t.xyz[:, 1].reshape(shape),
+        z=t.xyz[:, 2].reshape(shape),
+        **{name: t.f32[:, i].reshape(shape) for i, name in enumerate(_STATE_FLOATS)},
+        valid=t.valid.astype(bool).reshape(shape),
     )
-    num_features = len(a.feat_i)
-    entry, exit_, stop = (_ragged(v, o, num_features) for v, o in zip(a.lists, a.list_owner))
-    bounds, owner = a.bounds, a.bound_owner
-    nbr, nbr_owner = a.neighbors, a.neighbor_owner
+    num_features = len(m.feat_i)
+    entry, exit_, stop = (_ragged(v, o, num_features) for v, o in zip(m.lists, m.list_owner))
+    bounds, owner = m.bounds, m.bound_owner
+    nbr, nbr_owner = m.neighbors, m.neighbor_owner
     map_features = MapFeatures(
-        id=a.feat_i[:, 0].copy(),
-        kind=a.feat_i[:, 1].astype(np.int8),
-        subtype=a.feat_i[:, 2].astype(np.int8),
-        points=_ragged(a.points, a.point_owner, num_features),
-        speed_limit_mph=a.feat_f,
-        interpolating=a.feat_i[:, 3].astype(bool),
+        id=m.feat_i[:, 0].copy(),
+        kind=m.feat_i[:, 1].astype(np.int8),
+        subtype=m.feat_i[:, 2].astype(np.int8),
+        points=_ragged(m.points, m.point_owner, num_features),
+        speed_limit_mph=m.feat_f,
+        interpolating=m.feat_i[:, 3].astype(bool),
         entry_lanes=entry,
         exit_lanes=exit_,
         stop_sign_lanes=stop,
@@ -197,25 +207,25 @@ def decode_scenario(buf: bytes) -> Scene:
             self_end_index=nbr[:, 2].astype(np.int32),
             neighbor_start_index=nbr[:, 3].astype(np.int32),
             neighbor_end_index=nbr[:, 4].astype(np.int32),
-            boundaries=_ragged(a.nb_bounds[:, :4], a.nb_owner, len(nbr)),
+            boundaries=_ragged(m.nb_bounds[:, :4], m.nb_owner, len(nbr)),
         ),
     )
-    states = a.lane_states
+    states = g.lane_states
     signals = Signals(
-        lane=_ragged(states[:, 0].copy(), a.lane_owner, int(counts[k.N_DYNAMIC])),
+        lane=_ragged(states[:, 0].copy(), g.lane_owner, int(counts[k.N_DYNAMIC])),
         state=states[:, 1].astype(np.int8),
-        stop_point=a.lane_xyz,
+        stop_point=g.lane_xyz,
     )
     presence = Presence(
         scenario=int(sc[k.S_SET]),
-        tracks=a.tracks[:, 2].astype(np.uint8),
-        states=a.state_set.reshape(shape),
+        tracks=t.tracks[:, 2].astype(np.uint8),
+        states=t.state_set.reshape(shape),
         predict=a.predict[:, 2].astype(np.uint8),
-        map=a.feat_i[:, 4].astype(np.uint8),
-        points=a.point_set,
+        map=m.feat_i[:, 4].astype(np.uint8),
+        points=m.point_set,
         boundaries=bounds[:, 4].astype(np.uint8),
         neighbors=nbr[:, 5].astype(np.uint8),
-        neighbor_boundaries=a.nb_bounds[:, 4].astype(np.uint8),
+        neighbor_boundaries=m.nb_bounds[:, 4].astype(np.uint8),
         signals=states[:, 2].astype(np.uint8),
     )
     return Scene(
