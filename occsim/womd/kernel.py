@@ -390,6 +390,13 @@ LANE_STATE_POINT_SET = 3
 
 
 @njit(cache=True, inline="always")
+def _new_row(table, owners, row, owner):
+    """Start ``table``'s row ``row`` for a record of the parent ``owner``: zeroed, as protobuf's defaults are."""
+    table[row, :] = 0
+    owners[row] = owner
+
+
+@njit(cache=True, inline="always")
 def _unknown(sc, message, number, pos):
     """Record a field number that ``message`` (M_*) does not define, at ``pos``; returns False."""
     if sc[S_ERROR] == E_NONE:
@@ -594,9 +601,7 @@ def _neighbor(data, a, b, sc, fill, cnt, out, owner):
     row = cnt[N_NEIGHBOR]
     here = fill and row < len(neighbor_owner)
     if here:
-        for k in range(6):
-            neighbors[row, k] = 0
-        neighbor_owner[row] = owner
+        _new_row(neighbors, neighbor_owner, row, owner)
     pos = a
     while pos < b:
         start = pos
@@ -703,9 +708,8 @@ def _feature(data, a, b, sc, fill, cnt, out):
                         position_at = cnt[N_POINT]
                         cnt[N_POINT] += 1
                         if fill and position_at < len(point_owner):
-                            points[position_at, :] = 0.0
+                            _new_row(points, point_owner, position_at, row)
                             point_set[position_at] = 0
-                            point_owner[position_at] = row
                     if fill and position_at < len(point_owner):
                         sound, held = _point(data, e, f, sc, points, position_at)
                         ok &= sound
@@ -823,10 +827,8 @@ def _dynamic(data, a, b, sc, fill, cnt, out):
             return False
         if fill and cnt[N_LANE_STATE] < len(lane_owner):
             row = cnt[N_LANE_STATE]
-            for i in range(3):
-                lane_states[row, i] = 0
-                lane_xyz[row, i] = 0.0
-            lane_owner[row] = step
+            _new_row(lane_states, lane_owner, row, step)
+            lane_xyz[row, :] = 0.0
             p = e
             while p < f:
                 r = p
