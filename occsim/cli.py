@@ -300,6 +300,9 @@ def convert(
         notes.append(f"{t.single_point_polylines} single-point polylines")
     if notes:
         lines.append("  converted as they are: scenarios " + "; ".join(notes))
+    carrying = [f"{v} with {k.replace('_', ' ')}" for k, v in t.scenarios_with.items() if v]
+    if carrying:
+        lines.append("  kept undecoded, byte for byte: scenarios " + ", ".join(carrying))
     if t.skipped:
         rest = sum(bool(s.get("rest_of_file")) for s in t.skipped)
         lines.append(
@@ -332,6 +335,25 @@ def info(
         return
     facts = _run(dataset_info, dataset, verify=verify)
     typer.echo(json.dumps(facts, indent=2) if as_json else format_info(facts))
+
+
+@app.command()
+def export(
+    scenes: Annotated[
+        Path,
+        typer.Argument(help="A scenes dataset (occsim convert), or a Parquet file in its schema (a DuckDB query's)."),
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="TFRecord file of WOMD Scenario protos to write.")],
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the file already at --out.")] = False,
+):
+    """Write scenes back as WOMD Scenario TFRecords, one record per scene, for any WOMD tool.
+
+    Fields come back as convert read them (lidar and camera tokens byte for byte), positions to the millimetre.
+    """
+    from occsim.export import export as run
+
+    summary = _run(run, scenes, out, overwrite=overwrite)
+    typer.echo(f"wrote {out}: {summary.scenarios} scenarios, {_size(summary.bytes)} in {summary.seconds:.1f} s")
 
 
 @app.command()

@@ -28,7 +28,8 @@ def dataset_info(path: str | Path, verify: bool = False) -> dict:
     """Facts about a dataset: its kind, schema version, counts (from the data) and provenance.
 
     The shards are checked against the manifest: each is there, with the size and rows it records,
-    and with ``verify`` the sha256 too.
+    and with ``verify`` the sha256 too. A scenes dataset's ``scenarios_with`` (lidar, camera tokens,
+    unknown fields), ``skipped`` and ``bytes_in`` come from its manifest.
 
     Raises:
         OccsimError: the folder is not a dataset, or a shard is missing, damaged or not the one
@@ -62,6 +63,8 @@ def dataset_info(path: str | Path, verify: bool = False) -> dict:
         facts["map_features"], by_kind = _tally_codes(files, "map_kind", {k.value: k.name.lower() for k in MapKind})
         by_kind.pop("none")
         facts["map_features_by_kind"] = by_kind
+        # counted by convert as it decoded them: counting them here would read every byte of the lidar
+        facts["scenarios_with"] = manifest.counts.get("scenarios_with")
         facts["skipped"] = len(manifest.counts.get("skipped", []))
         facts["bytes_in"] = manifest.counts.get("bytes_in")
     elif manifest.kind == "samples":

@@ -168,7 +168,7 @@ def frame(data: bytes) -> bytes:
 def write_records(path: str | os.PathLike, records: Iterator[bytes] | list[bytes], compress: bool = False) -> int:
     """Write records to ``path`` (GZIP when ``compress``); return the bytes written.
 
-    The file appears under its name only when complete.
+    The file appears under its name only when complete; when ``records`` raises, nothing is left behind.
     """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
