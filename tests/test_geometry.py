@@ -390,6 +390,17 @@ def test_a_box_nested_in_another_is_not_in_its_shadow():
     assert fraction[0, 0] == pytest.approx(0.10208333, abs=1e-6)  # the part of the outer box behind the inner
 
 
+def test_the_fraction_of_a_box_cut_by_the_range_circle_is_exact():
+    """The shadow ends on the circle itself, not on chords of it: the share is the integral, to rounding."""
+    ego, boxes, valid, active = scene([car(10, 0, 0, 1, 40), car(60, 0, 0, 4, 2)])
+
+    def circle_area(y):  # the integral of sqrt(R^2 - y^2) dy
+        return 0.5 * (y * math.sqrt(3600 - y * y) + 3600 * math.asin(y / 60))
+
+    inside = circle_area(1.0) - circle_area(-1.0) - 58.0 * 2.0  # of the box [58, 62] x [-1, 1]
+    assert hidden_fraction(ego, boxes, valid, active, 60.0)[1, 0] == pytest.approx(inside / 8.0, abs=1e-12)
+
+
 def test_fraction_agrees_with_the_reference_on_rows_of_aligned_cars():
     """Parked rows share headings and edge lines exactly, the hard case for polygon overlays."""
     rng = np.random.default_rng(11)

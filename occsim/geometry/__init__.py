@@ -1,7 +1,8 @@
 """Line of sight: oriented boxes, the shadows they cast from the ego, and who is hidden.
 
 Everything here is numpy over whole ``(agents, steps)`` arrays, with shapely 2's
-vectorized functions where polygons are needed (shadow areas, the fraction rule).
+vectorized functions where polygons are made (the shadows a sample stores). The
+fraction rule's areas are integrated about the ego (``fraction.py``).
 The union of a sample's shadows is built from their polar envelope (``union.py``).
 """
 

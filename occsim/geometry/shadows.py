@@ -13,10 +13,10 @@ products in ego-relative coordinates. The silhouette corners follow from which
 of the nine regions around B (in B's frame) holds the ego (the farther of two
 corners in line with the ego, so that a silhouette ray never runs back along an
 edge of B), and the arc between them is the angle between the two silhouette
-rays, which never exceeds pi. Polygons
-(:func:`shadow_polygons`, and the ``fraction`` rule) sample the arc every
-``GEOMETRY.arc_step_rad``, so they agree with the point test to within the
-arc's sagitta (about 2 mm at 60 m and 1 degree).
+rays, which never exceeds pi. Polygons (:func:`shadow_polygons`) sample the
+arc every ``GEOMETRY.arc_step_rad``, so they agree with the point test to within
+the arc's sagitta (about 2 mm at 60 m and 1 degree). The ``fraction`` rule's
+areas are exact too: ``fraction.py`` integrates them about the ego.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ import numpy as np
 import shapely
 
 from occsim.config import GEOMETRY
-from occsim.geometry.boxes import box_corners, box_polygons, in_range, to_box_frame
+from occsim.geometry.boxes import box_corners, in_range, to_box_frame
+from occsim.geometry.fraction import covered_fraction
 
 _POINT_KINDS = ("center", "all-corners", "any-corner")
 _VALID_FORMS = "'center' (the default), 'all-corners', 'any-corner', or 'fraction:F' with 0 < F <= 1"
@@ -39,10 +40,6 @@ _PAIRS_PER_CHUNK = 1 << 18
 # Fractions within this of the threshold count as reaching it, so that a box
 # fully in shadow is hidden under 'fraction:1' despite rounding in the areas.
 _FRACTION_SLACK = 1e-6
-# How far (m per m of the coordinates' size) the fraction rule shrinks a box before cutting it
-# from the union: some 1e5 ulps of the coordinates, so that GEOS never sees the box's edges
-# coincide with its own shadow's.
-_HAIR = 1e-11
 
 
 @dataclass(frozen=True)
@@ -380,47 +377,31 @@ def hidden_fraction(
 ) -> np.ndarray:
     """Share of each agent's box area inside the union of the active shadows at its step.
 
-    Arguments as for :func:`hidden_mask`. An agent's own shadow meets its own box
-    only on the boundary, so one union per step serves every agent.
+    Arguments as for :func:`hidden_mask`. The areas are exact (see ``fraction.py``): the range
+    circle is not drawn with chords, as :func:`shadow_polygons` draws it.
 
     Returns:
         ``(A, T)`` float in [0, 1]; 0 where ``valid`` is false or the box has no area.
     """
-    ego_xy, boxes, valid, active = _check_scene(ego_xy, boxes, valid, active)
-    agents, steps = valid.shape
-    fraction = np.zeros((agents, steps))
-    step, agent = _occluder_states(ego_xy, boxes, valid, active, range_m)
-    if step.size == 0:
-        return fraction
-    # GEOS's union can drop a shadow that comes twice (two agents with the same box at a step):
-    # each once. The states stay sorted by step.
-    _, once = np.unique(np.column_stack([step, boxes[agent, step]]), axis=0, return_index=True)
-    once.sort()
-    step, agent = step[once], agent[once]
-    # One column per step, padded with None (which union_all skips).
-    slot = np.arange(step.size) - np.searchsorted(step, step)
-    table = np.full((slot.max() + 1, steps), None, dtype=object)
-    table[slot, step] = shadow_polygons(ego_xy[step], boxes[agent, step], range_m)
-    unions = shapely.union_all(table, axis=0)
-    area = boxes[..., 3] * boxes[..., 4]
-    who, when = np.nonzero(valid & (area > 0.0))
-    # A box meets its own shadow along its far side, and GEOS's overlay can misjudge such shared
-    # edges, above all where the range circle cut the shadow: it once found a box wholly inside its
-    # own shadow. So each box is cut from the union shrunk by a hair, which moves the fraction of a
-    # box a metre or more across, within a few hundred metres of the origin, by some 1e-8 at most.
-    tested = boxes[who, when]
-    scale = 1.0 + float(np.abs(tested[:, :2]).max(initial=0.0)) + float(tested[:, 3:5].max(initial=0.0))
-    tested[:, 3:5] = np.maximum(tested[:, 3:5] - 2.0 * _HAIR * scale, 0.0)
-    footprints = box_polygons(tested)
-    # Prepared predicates settle the boxes wholly outside or inside the union, which
-    # is most of them, far faster than cutting each box out of it.
-    shapely.prepare(unions)
-    whole = shapely.contains_properly(unions[when], footprints)
-    fraction[who[whole], when[whole]] = 1.0
-    partly = shapely.intersects(unions[when], footprints) & ~whole
-    covered = shapely.area(shapely.intersection(footprints[partly], unions[when[partly]]))
-    fraction[who[partly], when[partly]] = np.clip(covered / area[who[partly], when[partly]], 0.0, 1.0)
-    return fraction
+    return _fractions([_check_scene(ego_xy, boxes, valid, active)], range_m)[0]
+
+
+def _fractions(scenes: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], range_m: float) -> list[np.ndarray]:
+    """:func:`hidden_fraction` of checked scenes in one pass, each step of each scene a frame."""
+    first_frame = np.cumsum([0] + [len(ego_xy) for ego_xy, *_ in scenes])
+    states = [np.nonzero(valid) for _, _, valid, _ in scenes]  # (agent, step) of each valid state
+    frame = np.concatenate([np.zeros(0, np.int64)] + [f + step for f, (_, step) in zip(first_frame, states)])
+    ego = np.concatenate([np.zeros((0, 2))] + [scene[0][step] for scene, (_, step) in zip(scenes, states)])
+    boxes = np.concatenate([np.zeros((0, 5))] + [scene[1][agent, step] for scene, (agent, step) in zip(scenes, states)])
+    casts = np.concatenate([np.zeros(0, bool)] + [scene[3][agent] for scene, (agent, _) in zip(scenes, states)])
+    casts &= in_range(ego, boxes[:, :2], range_m)
+    share = covered_fraction(frame, ego, boxes, casts, boxes[:, 3] * boxes[:, 4] > 0.0, range_m)
+    fractions = []
+    for (_, _, valid, _), (agent, step), end in zip(scenes, states, np.cumsum([len(a) for a, _ in states])):
+        fraction = np.zeros(valid.shape)
+        fraction[agent, step] = share[end - len(agent) : end]
+        fractions.append(fraction)
+    return fractions
 
 
 def _hidden_points(
@@ -503,10 +484,8 @@ def hidden_masks(
         rule = parse_visibility(rule)
     scenes = [_check_scene(*scene) for scene in scenes]
     if rule.kind == "fraction":
-        return [
-            valid & (hidden_fraction(ego_xy, boxes, valid, active, range_m) >= rule.fraction - _FRACTION_SLACK)
-            for ego_xy, boxes, valid, active in scenes
-        ]
+        fractions = _fractions(scenes, range_m)
+        return [valid & (f >= rule.fraction - _FRACTION_SLACK) for (_, _, valid, _), f in zip(scenes, fractions)]
     states = [_occluder_states(*scene, range_m) for scene in scenes]
     counts = [len(step) for step, _ in states]
     table = np.zeros((_Casters.ROWS, 0))
