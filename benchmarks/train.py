@@ -74,6 +74,37 @@ def steps_per_second(step, batches: list, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def held_batches(examples: list, config, batch_size: int) -> tuple[dict, list]:
+    """The batch spec and the first ``TURN_BATCHES`` padded batches of ``examples``, as ``train`` makes them."""
+    from occsim.model.batching import make_dataset
+
+    stream = make_dataset(lambda: examples, batch_size, seed=0, repeat=True, model_config=config)
+    return stream.element_spec, list(stream.take(TURN_BATCHES))
+
+
+def train_from_parquet(dataset, config, train_config, steps: int):
+    """``occsim.model.training.train`` for ``steps`` steps on a samples dataset, as ``occsim train`` runs it."""
+    from occsim.model.training import train
+
+    with tempfile.TemporaryDirectory() as out_dir:
+        return train(
+            lambda: (sample.to_example() for sample in dataset), out_dir, config, train_config, steps, progress=False
+        )
+
+
+def predict_samples_per_second(model, examples: list, batch_size: int) -> float:
+    """Examples per second of ``occsim.model.training.predict`` over ``examples``, its first batch untimed."""
+    from occsim.model.training import predict
+
+    # The clock starts when the first batch, which traces the graph, is out.
+    outputs = predict(model, examples, batch_size)
+    for _ in range(batch_size):
+        next(outputs)
+    start = time.perf_counter()
+    timed = sum(1 for _ in outputs)
+    return timed / (time.perf_counter() - start)
+
+
 def measure(name: str, samples: Path, args: argparse.Namespace) -> dict:
     """Both steps in turns, then ``train`` and prediction; throughput and peak RSS of this process."""
     from occsim.model import backend
@@ -82,21 +113,19 @@ def measure(name: str, samples: Path, args: argparse.Namespace) -> dict:
     import keras
 
     from occsim.datasets.samples import read_samples
-    from occsim.model.batching import make_dataset
     from occsim.model.config import ModelConfig, TrainConfig
     from occsim.model.loss import scene_informer_loss
     from occsim.model.network import build_model
-    from occsim.model.training import make_optimizer, make_train_step, predict, train
+    from occsim.model.training import make_optimizer, make_train_step
 
     config = ModelConfig.named(name)
     train_config = TrainConfig(batch_size=args.batch_size, grad_accumulation=1)
     dataset = read_samples(samples)
     examples = [sample.to_example() for sample in dataset]
-    stream = make_dataset(lambda: examples, args.batch_size, seed=0, repeat=True, model_config=config)
-    batches = list(stream.take(TURN_BATCHES))
+    spec, batches = held_batches(examples, config, args.batch_size)
 
     def plain_step(model, optimizer):
-        @tf.function(input_signature=[stream.element_spec])
+        @tf.function(input_signature=[spec])
         def step(batch):
             with tf.GradientTape() as tape:
                 parts = scene_informer_loss(model(batch, training=True), batch, train_config.occupancy_pos_weight)
@@ -114,7 +143,7 @@ def measure(name: str, samples: Path, args: argparse.Namespace) -> dict:
         if kind == "plain":
             steps[kind] = plain_step(model, optimizer)
         else:
-            steps[kind] = make_train_step(model, optimizer, train_config, stream.element_spec)
+            steps[kind] = make_train_step(model, optimizer, train_config, spec)
         start = time.perf_counter()
         steps[kind](batches[0])
         first[kind] = time.perf_counter() - start
@@ -123,22 +152,8 @@ def measure(name: str, samples: Path, args: argparse.Namespace) -> dict:
         for kind, step in steps.items():
             rates[kind].append(steps_per_second(step, batches, args.steps))
 
-    with tempfile.TemporaryDirectory() as out_dir:
-        result = train(
-            lambda: (sample.to_example() for sample in dataset),
-            out_dir,
-            config,
-            train_config,
-            steps=args.train_steps,
-            progress=False,
-        )
-    # The clock starts when the first batch, which traces the graph, is out.
-    outputs = predict(result.model, examples, args.batch_size)
-    for _ in range(args.batch_size):
-        next(outputs)
-    start = time.perf_counter()
-    timed = sum(1 for _ in outputs)
-    predict_rate = timed / (time.perf_counter() - start)
+    result = train_from_parquet(dataset, config, train_config, args.train_steps)
+    predict_rate = predict_samples_per_second(result.model, examples, args.batch_size)
     return {
         "config": name,
         "parameters": int(sum(np.prod(v.shape) for v in result.model.trainable_variables)),
