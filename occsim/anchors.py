@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import shapely
+from scipy.optimize import linear_sum_assignment
 
 from occsim.config import ANCHORS
 from occsim.geometry.boxes import in_box
@@ -388,8 +389,6 @@ def label_matched(anchors: np.ndarray, hidden_xy: np.ndarray) -> tuple[np.ndarra
         ``occupied`` ``(N,)`` bool and ``owner`` ``(N,)`` int64, the row of
         ``hidden_xy`` that occupies each anchor, -1 where free.
     """
-    from scipy.optimize import linear_sum_assignment
-
     anchors = _check_points("anchors", anchors, 2)
     hidden_xy = _check_points("hidden_xy", hidden_xy, 2)
     occupied, owner = _free(len(anchors))

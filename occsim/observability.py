@@ -125,6 +125,8 @@ def make_samples(requests: list[tuple[Scene, int, int]], config: OccludeConfig) 
     """
     drafts = [_draft(scene, ego, t, config) for scene, ego, t in requests]
     ready = [d for d in drafts if not isinstance(d, str)]
+    if config.interest == Interest.single:
+        _pick_single(ready)
     scenes = [(d.boxes[0, :, :2], d.boxes, d.valid, d.active) for d in ready]
     hidden = hidden_masks(scenes, config.visibility, config.range_m)
     casters = [d.casters for d in ready]
@@ -164,13 +166,7 @@ def _draft(scene: Scene, ego: int, t: int, config: OccludeConfig) -> _Draft | st
         axis=-1,
     )
     valid = valid_all[agents] & ego_seen[None]  # without a viewpoint nothing is seen, nor hidden
-
-    interest_occluder = -1
-    if config.interest == Interest.single:
-        interest_occluder = _pick_single(boxes[:, _AT_T], valid[:, _AT_T], rng)
-        if interest_occluder >= 0:
-            active[interest_occluder] = True
-    return _Draft(scene, ego, t, pose, agents, boxes, valid, active, interest_occluder, rng)
+    return _Draft(scene, ego, t, pose, agents, boxes, valid, active, -1, rng)
 
 
 def _finish(d: _Draft, hidden: np.ndarray, polygons: np.ndarray, config: OccludeConfig) -> Sample:
@@ -336,27 +332,39 @@ def _assemble(
     )
 
 
-def _pick_single(boxes_t: np.ndarray, valid_t: np.ndarray, rng: np.random.Generator) -> int:
-    """The paper's one occluder: within 30 m of the ego, half the time one that hides someone.
+def _pick_single(drafts: list[_Draft]) -> None:
+    """The paper's one occluder of each draft, made active: within 30 m of the ego, half the time one
+    that hides someone; ``interest_occluder`` stays -1 where no agent is near enough.
 
-    Returns its agent index, or -1 when no agent is near enough.
+    Whether each candidate's shadow holds another agent's centre at t is tested for every
+    draft at once; then each draft draws from its own generator, in its order.
     """
     radius = GEOMETRY.single_occluder_radius_m
-    near = valid_t & ((boxes_t[:, :2] ** 2).sum(-1) <= radius**2)
-    near[0] = False
-    candidates = np.flatnonzero(near)
-    want_hidden = rng.random() < 0.5
-    if not len(candidates):
-        return -1
-    others = np.flatnonzero(valid_t)[1:]
-    # (candidates, others): does the candidate's shadow hold the other agent's centre?
-    covers = in_shadow(np.zeros(2), boxes_t[others][None, :, :2], boxes_t[candidates][:, None, :])
-    covers &= others[None, :] != candidates[:, None]
-    hides = covers.any(axis=1)
-    pool = candidates[hides == want_hidden]
-    if not len(pool):
-        pool = candidates
-    return int(pool[rng.integers(len(pool))])
+    candidates, others = [], []
+    for d in drafts:
+        boxes_t, valid_t = d.boxes[:, _AT_T], d.valid[:, _AT_T]
+        near = valid_t & ((boxes_t[:, :2] ** 2).sum(-1) <= radius**2)
+        near[0] = False
+        candidates.append(np.flatnonzero(near))
+        others.append(np.flatnonzero(valid_t)[1:])
+    # (draft, candidate, other), padded to the most of each: does the candidate's shadow hold the other's centre?
+    most = max((len(c) for c in candidates), default=0), max((len(o) for o in others), default=0)
+    casters, points = np.zeros((len(drafts), most[0], 1, 5)), np.zeros((len(drafts), 1, most[1], 2))
+    tested = np.zeros((len(drafts), *most), bool)
+    for i, (d, candidate, other) in enumerate(zip(drafts, candidates, others)):
+        casters[i, : len(candidate), 0] = d.boxes[candidate, _AT_T]
+        points[i, 0, : len(other)] = d.boxes[other, _AT_T, :2]
+        tested[i, : len(candidate), : len(other)] = candidate[:, None] != other[None, :]
+    hides = (in_shadow(np.zeros(2), points, casters) & tested).any(axis=2)
+    for d, candidate, hide in zip(drafts, candidates, hides):
+        want_hidden = d.rng.random() < 0.5
+        if not len(candidate):
+            continue
+        pool = candidate[hide[: len(candidate)] == want_hidden]
+        if not len(pool):
+            pool = candidate
+        d.interest_occluder = int(pool[d.rng.integers(len(pool))])
+        d.active[d.interest_occluder] = True
 
 
 def _anchors(region: shapely.Geometry, config: OccludeConfig, rng: np.random.Generator) -> tuple[np.ndarray, float]:
