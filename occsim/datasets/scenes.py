@@ -197,9 +197,8 @@ def _to_mm(values: np.ndarray) -> np.ndarray:
 
 
 def _from_mm(values: np.ndarray) -> np.ndarray:
-    metres = values.astype(np.float64)
-    metres /= STORAGE.position_scale
-    return metres
+    """Metres (float64) of millimetres, converted and scaled in one pass."""
+    return np.divide(values, STORAGE.position_scale, dtype=np.float64)
 
 
 def scenes_to_table(scenes: list[Scene]) -> pa.Table:
