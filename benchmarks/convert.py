@@ -81,8 +81,8 @@ def main() -> int:
             f"{label:24}{ms[key]:>12.2f}{bytes_in / 1e6 / r['seconds']:>8.0f}{r['peak_rss_mb']:>13.0f}"
             f"{r['spread']:>8.2f}"
         )
-    print(f"convert/decode-only, 1 worker:   {ms['convert1'] / ms['decode']:.2f}   (target <= 4)")
-    print(f"speed-up of 2 workers over 1:    {ms['convert1'] / ms['convert2']:.2f}   (target >= 1.7)")
+    print(f"convert/decode-only, 1 worker:   {ms['convert1'] / ms['decode']:.2f}   (target <= 3)")
+    print(f"speed-up of 2 workers over 1:    {ms['convert1'] / ms['convert2']:.2f}   (target >= 1.8)")
     print(f"output bytes / input bytes:      {bytes_out / bytes_in:.3f}  (target <= 0.5)")
     print(
         f"peak RSS, 1 worker, {args.scenarios // 4} vs {runs['decode']['scenarios']} scenarios: "

@@ -172,7 +172,7 @@ def end_to_end(scenarios: int, runs: int) -> None:
         f"  occsim occlude                      {o_ms:8.2f} ms/sample "
         f"({1000 / o_ms:.0f} samples/s, spread {occ['spread']:.2f})"
     )
-    print(f"  occlude / decode-only               {o_ms / d_ms:8.2f}     (target <= 2)")
+    print(f"  occlude / decode-only               {o_ms / d_ms:8.2f}     (target <= 2.5)")
     print(
         f"  start-up, before the timing: TensorFlow's import {decode['startup']:.2f} s, "
         f"occsim's (with its compiled map kernel) {occ['startup']:.2f} s"
@@ -212,7 +212,8 @@ def main() -> int:
         agree &= differ == 0
         verdict = "same" if differ == 0 else f"{differ} differ"
         speed_up = f"{plain_ms / engine_ms:.0f}x"
-        print(f"{rule:<14}{engine_ms:>11.2f}{plain_ms:>11.1f}{speed_up:>10}{int(engine.sum()):>8}  {verdict}")
+        target = "  (target >= 20x)" if rule.startswith("fraction") else ""
+        print(f"{rule:<14}{engine_ms:>11.2f}{plain_ms:>11.1f}{speed_up:>10}{int(engine.sum()):>8}  {verdict}{target}")
     if args.scenarios:
         end_to_end(args.scenarios, args.runs)
     return 0 if agree else 1
