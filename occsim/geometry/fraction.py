@@ -181,7 +181,7 @@ def covered_fraction(
     Args:
         frame: ``(N,)`` int, the frame (ego position) of each box.
         ego_xy: ``(N, 2)`` float, the ego centre of each box's frame (m).
-        boxes: ``(N, 5)`` float, ``[x, y, heading, length, width]`` (m, rad), in the ego's frame of reference.
+        boxes: ``(N, 5)`` float, ``[x, y, heading, length, width]`` (m, rad), in the same frame as ``ego_xy``.
         casts: ``(N,)`` bool, the box casts a shadow (one that holds its frame's ego casts none).
         tested: ``(N,)`` bool, the box's share is wanted (it must have an area).
         range_m: how far shadows reach from the ego (m).
@@ -246,7 +246,8 @@ def covered_fraction(
             triangle(pieces, leave_axis[pieces], leave_side[pieces]),
             0.5 * range_m * range_m * (b - a),
         )
-        # the envelope, or else the box's near face (the envelope lies past an ego inside the box)
+        # from the envelope where it lies past the box's near face, else from that face (which a box
+        # holding the ego has not: its near point is the ego, and the envelope lies past it)
         inner = np.where(
             leave[env] >= near[pieces],
             triangle(env, leave_axis[env], leave_side[env]),
