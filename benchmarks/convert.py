@@ -5,7 +5,8 @@ official ``Scenario.FromString`` parses them. ``occsim convert`` runs with one
 and with two workers on the same records (the corpus of ``corpus.py``). Each
 measurement runs in a fresh process so that its peak RSS is its own, ``--runs``
 times in turn with the others; the fastest run of each counts, and the spread
-(slowest over fastest) shows how noisy the machine was.
+(slowest over fastest) shows how noisy the machine was, and so do the cores
+found free before and after (:func:`corpus.free_cores`).
 
     python benchmarks/convert.py [--scenarios 1000] [--files 4] [--runs 3]
 """
@@ -19,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from corpus import REAL, WORK, decode_only, fastest_of, in_child, make_corpus, peak_rss_mb
+from corpus import REAL, WORK, decode_only, fastest_of, free_cores, in_child, make_corpus, peak_rss_mb
 
 
 def child(mode: str, paths: list[str], out: str) -> dict:
@@ -59,7 +60,9 @@ def main() -> int:
     paths = make_corpus(args.scenarios, args.files)
     bytes_in = sum(p.stat().st_size for p in paths)
     out = WORK / "convert-out"
+    free_before = free_cores()
     runs = fastest_of(args.runs, {mode: lambda mode=mode: measure(mode, paths, out) for mode in MODES})
+    free_after = free_cores()
     bytes_out = sum(p.stat().st_size for p in out.glob("*.parquet"))
     small = make_corpus(args.scenarios // 4, 1)
     small_rss = measure("convert1", small, WORK / "convert-out-small")["peak_rss_mb"]
@@ -83,6 +86,7 @@ def main() -> int:
         )
     print(f"convert/decode-only, 1 worker:   {ms['convert1'] / ms['decode']:.2f}   (target <= 3)")
     print(f"speed-up of 2 workers over 1:    {ms['convert1'] / ms['convert2']:.2f}   (target >= 1.8)")
+    print(f"cores free, of 2:                {free_before:.2f} before, {free_after:.2f} after (quiet: 2)")
     print(f"output bytes / input bytes:      {bytes_out / bytes_in:.3f}  (target <= 0.5)")
     print(
         f"peak RSS, 1 worker, {args.scenarios // 4} vs {runs['decode']['scenarios']} scenarios: "

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import os
 import resource
 import subprocess
@@ -91,6 +92,25 @@ def peak_rss_mb() -> float:
     own = int(status.split("VmHWM:")[1].split()[0])  # kB
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return max(own, children) / 1024
+
+
+def _spin(_=None) -> float:
+    """Seconds a fixed pure-Python loop takes."""
+    start = time.perf_counter()
+    total = 0
+    for i in range(3_000_000):
+        total += i
+    return time.perf_counter() - start
+
+
+def free_cores(workers: int = 2) -> float:
+    """How many of ``workers`` cores are free now: ``workers`` times a loop's time alone, over its
+    time when ``workers`` copies run at once. On a quiet machine it is ``workers``; other users' work
+    takes its share, and a speed-up measured then says as much about them as about occsim."""
+    alone = min(_spin() for _ in range(3))
+    with multiprocessing.get_context("fork").Pool(workers) as pool:
+        together = min(max(pool.map(_spin, range(workers))) for _ in range(3))
+    return workers * alone / together
 
 
 def fastest_of(runs: int, measurements: dict[str, Callable[[], dict]]) -> dict[str, dict]:

@@ -13,7 +13,8 @@
    shows how noisy the machine was), and compares the peak RSS of a quarter of
    the corpus with the whole. Each side's start-up (its imports: TensorFlow's;
    occsim's, which load its compiled map kernel) comes before its timing and is
-   printed apart.
+   printed apart, and so are the cores found free before and after, since
+   occlude reads and writes on a second thread.
 
     python benchmarks/occlude.py [--repeat N] [--scenarios 1000] [--runs 3]
 """
@@ -40,7 +41,7 @@ from occsim.womd.tfrecord import read_records  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from corpus import REAL as REAL_SCENE  # noqa: E402
-from corpus import WORK, decode_only, fastest_of, in_child, make_corpus, peak_rss_mb  # noqa: E402
+from corpus import WORK, decode_only, fastest_of, free_cores, in_child, make_corpus, peak_rss_mb  # noqa: E402
 
 RULES = ["center", "all-corners", "any-corner", "fraction:0.5"]
 
@@ -154,6 +155,7 @@ def scenes_of(paths: list[Path], name: str) -> Path:
 def end_to_end(scenarios: int, runs: int) -> None:
     paths = make_corpus(scenarios, 4)
     scenes = scenes_of(paths, f"scenes-{scenarios}")
+    free_before = free_cores()
     best = fastest_of(
         runs,
         {
@@ -161,6 +163,7 @@ def end_to_end(scenarios: int, runs: int) -> None:
             "occlude": lambda: measure("occlude", [scenes, WORK / "occlude-out"]),
         },
     )
+    free_after = free_cores()
     decode, occ = best["decode"], best["occlude"]
     small = scenes_of(make_corpus(scenarios // 4, 1), f"scenes-{scenarios // 4}")
     small_rss = measure("occlude", [small, WORK / "occlude-out-small"])["peak_rss_mb"]
@@ -173,6 +176,8 @@ def end_to_end(scenarios: int, runs: int) -> None:
         f"({1000 / o_ms:.0f} samples/s, spread {occ['spread']:.2f})"
     )
     print(f"  occlude / decode-only               {o_ms / d_ms:8.2f}     (target <= 2.5)")
+    # occlude reads and writes on a second thread: a busy machine slows it more than decode-only
+    print(f"  cores free, of 2                    {free_before:.2f} before, {free_after:.2f} after (quiet: 2)")
     print(
         f"  start-up, before the timing: TensorFlow's import {decode['startup']:.2f} s, "
         f"occsim's (with its compiled map kernel) {occ['startup']:.2f} s"
