@@ -193,7 +193,9 @@ def check_positions(scene: Scene) -> None:
 
 
 def _to_mm(values: np.ndarray) -> np.ndarray:
-    return np.rint(values * STORAGE.position_scale).astype(np.int32)
+    """Integer millimetres of metres, rounded in place of one scaled copy: positions are most of a scene."""
+    scaled = values * STORAGE.position_scale
+    return np.rint(scaled, out=scaled).astype(np.int32)
 
 
 def _from_mm(values: np.ndarray) -> np.ndarray:
