@@ -230,13 +230,14 @@ def check_positions(scene: Scene) -> None:
 
 
 def _to_mm(values: np.ndarray) -> np.ndarray:
-    return np.rint(values * STORAGE.position_scale).astype(np.int32)
+    """Integer millimetres of metres, rounded in place of one scaled copy: positions are most of a scene."""
+    scaled = values * STORAGE.position_scale
+    return np.rint(scaled, out=scaled).astype(np.int32)
 
 
 def _from_mm(values: np.ndarray) -> np.ndarray:
-    metres = values.astype(np.float64)
-    metres /= STORAGE.position_scale
-    return metres
+    """Metres (float64) of millimetres, converted and scaled in one pass."""
+    return np.divide(values, STORAGE.position_scale, dtype=np.float64)
 
 
 def scenes_to_table(scenes: list[Scene]) -> pa.Table:
