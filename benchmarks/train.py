@@ -239,6 +239,10 @@ def main() -> None:
         f"({rates[2] / rates[1]:.2f}x)"
         + (f"; the default model's step trains {step_rates['default']:.1f}/s here" if "default" in step_rates else "")
     )
+    if "tiny" in step_rates:
+        tiny = step_rates["tiny"]
+        keeps = "keep up with" if rates[2] >= tiny else "fall behind"
+        print(f"two workers {keeps} the tiny model's step here ({rates[2]:.1f} against {tiny:.1f} samples/s)")
     print(
         f"cores to keep a GPU training at {args.gpu_rate:.0f} samples/s fed: {math.ceil(args.gpu_rate / rates[1])} "
         f"(at {rates[1]:.1f} samples/s per worker process)"
