@@ -58,16 +58,22 @@ DRAW_EPOCHS = 4
 
 
 def make_samples(scenarios: int) -> Path:
-    """The samples of ``scenarios`` generated scenarios (occ. inf.), made once."""
+    """The samples of ``scenarios`` generated scenarios (occ. inf.), made once for each version of the schemas."""
     from occsim.convert import convert
-    from occsim.datasets.manifest import MANIFEST
+    from occsim.datasets.manifest import MANIFEST, Manifest
+    from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION
+    from occsim.datasets.scenes import SCENES_SCHEMA_VERSION
     from occsim.occlude import occlude
     from occsim.protocol import OccludeConfig
     from occsim.synth import synthesize
 
     folder = WORK / f"train-{scenarios}"
     samples = folder / "samples"
-    if not (samples / MANIFEST).exists():
+    made = {"scenes": SCENES_SCHEMA_VERSION, "samples": SAMPLES_SCHEMA_VERSION}
+    if not all(
+        (folder / kind / MANIFEST).exists() and Manifest.read(folder / kind).schema_version == version
+        for kind, version in made.items()
+    ):  # made again by an occsim whose schemas have changed since
         shutil.rmtree(folder, ignore_errors=True)
         synthesize(folder / "womd", scenarios, shards=2, seed=0, workers=2, progress=False)
         convert([str(folder / "womd")], folder / "scenes", workers=2, progress=False)
