@@ -96,6 +96,8 @@ class OccludeTask:
     shard: str
     out: str
     config: OccludeConfig
+    sha256: str | None = None
+    """The scenes shard's digest, as its manifest records it: a worker process checks the shard against it."""
     then: str | None = None
     """The scenes shard this process works on next, when it runs the tasks in turn: read ahead."""
 
@@ -160,7 +162,7 @@ def _occlude_shard(task: OccludeTask) -> tuple[str, int, SampleTally, Written, s
         writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA, behind=True)
         try:
             rows = _occlude_scenes(task, tally, writer)
-            verify_shard(task.scenes, digest.result())
+            verify_shard(task.scenes, task.sha256, digest.result())
             written = writer.close({"occsim.tally": json.dumps(asdict(tally))})
         except BaseException:
             writer.abort()
@@ -229,7 +231,10 @@ def occlude(
         {"path": str(f.resolve()), "bytes": f.stat().st_size, "rows": entry["rows"]}
         for f, entry in zip(files, source.shards)
     ]
-    tasks = [OccludeTask(str(f), f"samples-{i:05d}.parquet", str(out), config) for i, f in enumerate(files)]
+    tasks = [
+        OccludeTask(str(f), f"samples-{i:05d}.parquet", str(out), config, entry.get("sha256"))
+        for i, (f, entry) in enumerate(zip(files, source.shards))
+    ]
     plan = {"config": config.as_dict(), "inputs": inputs}
     with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:
         todo = [t for t in tasks if t.shard not in done]

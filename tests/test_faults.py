@@ -226,6 +226,26 @@ def test_a_cut_short_or_swapped_shard_is_named_by_info_and_occlude(copied_scenes
         read_scenes(copied_scenes)
 
 
+def test_a_worker_that_never_read_the_manifest_still_refuses_a_damaged_shard(copied_scenes, tmp_path, monkeypatch):
+    # a fork server's or Dask's worker: the task carries the digest its process never read
+    from occsim.datasets import output
+    from occsim.model.draws import SceneDraws, _examples_of, _Task
+    from occsim.occlude import OccludeTask, _occlude_shard
+
+    shard = copied_scenes / "scenes-00000-00001.parquet"
+    draws = SceneDraws(copied_scenes, OccludeConfig(), workers=0)
+    [(_, sha256, group)] = [g for g in draws.groups if g[0] == str(shard)][:1]
+    shutil.copyfile(copied_scenes / "scenes-00000-00000.parquet", shard)  # whole pages: only the digest tells
+    monkeypatch.setattr(output, "_EXPECTED", {})
+    monkeypatch.setattr(output, "_VERIFIED", set())
+    (tmp_path / "samples").mkdir()
+    with pytest.raises(OccsimError, match="scenes-00000-00001.parquet is damaged: its sha256"):
+        _occlude_shard(OccludeTask(str(shard), "samples-1.parquet", str(tmp_path / "samples"), OccludeConfig(), sha256))
+    assert list((tmp_path / "samples").iterdir()) == []
+    with pytest.raises(OccsimError, match="scenes-00000-00001.parquet is damaged: its sha256"):
+        _examples_of(_Task(str(shard), sha256, group, OccludeConfig()))
+
+
 def test_manifests_record_each_shards_sha256_and_info_verifies_them(scenes, tmp_path):
     occlude(scenes, tmp_path / "samples", OccludeConfig(prob=0.5), workers=1, progress=False)
     for folder in (scenes, tmp_path / "samples"):

@@ -316,17 +316,19 @@ _VERIFIED: set[tuple[str, int, int, int]] = set()
 """The shards (path, inode, size, mtime) this process has checked against their manifest's digest."""
 
 
-def verify_shard(path: str | os.PathLike, digest: str | None = None) -> None:
+def verify_shard(path: str | os.PathLike, expected: str | None = None, digest: str | None = None) -> None:
     """Check a shard against the sha256 its manifest records, once per process for a file left unchanged.
 
-    ``digest`` is the file's sha256 if the caller has it already. A dataset made
-    before occsim recorded digests is checked by size alone (:func:`shard_files`).
+    ``expected`` is that sha256; without it, the one :func:`shard_files` found in this process.
+    A task that runs in another process (a fork server's worker, a Dask worker) carries it, since
+    that process never read the manifest. ``digest`` is the file's sha256 if the caller has it
+    already. A dataset made before occsim recorded digests is checked by size alone.
 
     Raises:
         OccsimError: the shard's bytes are not the ones written; the message names it.
     """
     path = str(path)
-    expected = _EXPECTED.get(path)
+    expected = expected or _EXPECTED.get(path)
     if expected is None:
         return
     stat = os.stat(path)

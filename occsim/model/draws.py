@@ -47,13 +47,15 @@ def spare_cores() -> int:
 @dataclasses.dataclass(frozen=True)
 class _Task:
     shard: str
+    sha256: str | None
+    """The shard's digest, as the manifest records it: the worker checks the shard against it."""
     group: int
     config: OccludeConfig
 
 
 def _examples_of(task: _Task) -> list[dict[str, np.ndarray]]:
     """The examples of one row group of scenes, drawn with ``task.config``: the unit of work of a worker."""
-    verify_shard(task.shard)
+    verify_shard(task.shard, task.sha256)
     with reading(task.shard):
         table = parquet_file(task.shard).read_row_group(task.group, columns=GEOMETRY_COLUMNS, use_threads=False)
     samples, _ = samples_of(table_to_scenes(table), task.config)
@@ -74,11 +76,15 @@ class SceneDraws:
 
     def __init__(self, scenes: str | Path, config: OccludeConfig, seed: int = 0, workers: int | None = None):
         self.scenes = Path(scenes)
-        Manifest.require(self.scenes, "scenes", SCENES_SCHEMA_VERSION, "train")
         self.config = config
         self.seed = seed
         self.workers = spare_cores() if workers is None else workers
-        self.groups = [(str(f), g) for f in shard_files(self.scenes) for g in range(parquet_file(f).num_row_groups)]
+        manifest = Manifest.require(self.scenes, "scenes", SCENES_SCHEMA_VERSION, "train")
+        self.groups = [
+            (str(f), entry.get("sha256"), g)
+            for f, entry in zip(shard_files(self.scenes), manifest.shards)
+            for g in range(parquet_file(f).num_row_groups)
+        ]
         self._pool = None
 
     def digest(self) -> str:
@@ -91,7 +97,7 @@ class SceneDraws:
 
     def __call__(self, epoch: int) -> Iterator[dict[str, np.ndarray]]:
         config = dataclasses.replace(self.config, seed=draw_seed(self.seed, epoch))
-        tasks = (_Task(shard, group, config) for shard, group in self.groups)
+        tasks = (_Task(shard, sha256, group, config) for shard, sha256, group in self.groups)
         if self.workers == 0:
             for task in tasks:
                 yield from _examples_of(task)
