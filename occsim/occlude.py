@@ -255,8 +255,8 @@ def occlude(
                 meta = pq.read_metadata(path)
                 rows, t = meta.num_rows, SampleTally(**json.loads(meta.metadata[b"occsim.tally"]))
                 written = Written(path.stat().st_size, file_digest(path))
-                verify_shard(entry["path"])
-                entry["sha256"] = file_digest(entry["path"])
+                verify_shard(entry["path"], task.sha256)  # the input a kept shard was made from is still that
+                entry["sha256"] = task.sha256 or file_digest(entry["path"])
             tally.merge(t)
             shards.append(
                 {
