@@ -14,26 +14,25 @@ import inspect
 import json
 import sys
 import typing
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from occsim.config import STORAGE, TIMING
-from occsim.model.config import TrainConfig
+from occsim.config import GEOMETRY, STORAGE, TIMING
+from occsim.errors import OnError
+from occsim.executor import Kind
+from occsim.model.config import TrainConfig, Variant
 from occsim.protocol import (
-    OCCINF,
     Ego,
     Interest,
     Label,
+    Mode,
     Obs,
     Observed,
     OccludeConfig,
     Query,
     Sampler,
-    parse_times,
-    resolve_prob,
 )
 
 app = typer.Typer(
@@ -47,18 +46,11 @@ app = typer.Typer(
 )
 
 
-class OnError(StrEnum):
-    """What ``convert`` does at a bad record."""
-
-    fail = "fail"
-    skip = "skip"
-
-
 Workers = Annotated[
     int | None, typer.Option("--workers", "-w", min=1, help="Local worker processes (default: all cores).")
 ]
 ExecutorKind = Annotated[
-    str, typer.Option("--executor", help="local (processes on this machine) or dask (a cluster, or a LocalCluster).")
+    Kind, typer.Option("--executor", help="local (processes on this machine) or dask (a cluster, or a LocalCluster).")
 ]
 Scheduler = Annotated[
     str | None,
@@ -122,7 +114,8 @@ def _draw_options(
     ] = None,
     obs: Annotated[Obs | None, typer.Option(help="full (prob 0), partial (needs --prob) or limited (prob 1).")] = None,
     mode: Annotated[
-        str | None, typer.Option(help=f"{OCCINF}: the paper's training variant, one occlusion at full observability.")
+        Mode | None,
+        typer.Option(help=f"{Mode.occinf}: the paper's training variant, one occlusion at full observability."),
     ] = None,
     interest: Annotated[
         Interest,
@@ -155,16 +148,17 @@ def _draw_options(
     ] = _OCCLUDE.range_m,
     seed: Annotated[int, typer.Option(help="Seed of every draw.")] = _OCCLUDE.seed,
     anchors: Annotated[Sampler, typer.Option(help="Occlusion anchor sampler.")] = _OCCLUDE.anchors,
-    spacing: Annotated[
-        float, typer.Option(help="Grid step, or poisson minimum distance (m); coarsened evenly past --cap.")
+    spacing_m: Annotated[
+        float,
+        typer.Option("--spacing", help="Grid step, or poisson minimum distance (m); coarsened evenly past --cap."),
     ] = _OCCLUDE.spacing_m,
     count: Annotated[int, typer.Option(help="How many uniform anchors.")] = _OCCLUDE.count,
     cap: Annotated[int, typer.Option(help="At most this many occlusion anchors per sample.")] = _OCCLUDE.cap,
     query: Annotated[
         Query, typer.Option(help="all, or corridor: only occlusions along the ego's future path.")
     ] = _OCCLUDE.query,
-    corridor_width: Annotated[
-        float, typer.Option(help="Width of the --query corridor (m).")
+    corridor_width_m: Annotated[
+        float, typer.Option("--corridor-width", help="Width of the --query corridor (m).")
     ] = _OCCLUDE.corridor_width_m,
     label: Annotated[
         Label,
@@ -182,30 +176,7 @@ def _draw_options(
     ] = _OCCLUDE.observed,
 ) -> OccludeConfig:
     """occlude's observability and sampling options, which ``train`` takes too, as an :class:`OccludeConfig`."""
-    p = _run(resolve_prob, prob, obs, mode)
-    if mode == OCCINF and interest != Interest.single:
-        _fail(f"--mode {OCCINF} is the single occlusion of interest; it takes no --interest {interest.value}")
-    chosen_times, random_times = _run(parse_times, times)
-    return _run(
-        OccludeConfig,
-        prob=p,
-        interest=interest,
-        visibility=visibility,
-        ego=ego,
-        times=chosen_times,
-        random_times=random_times,
-        split=_run(_split, split),
-        range_m=range_m,
-        seed=seed,
-        anchors=anchors,
-        spacing_m=spacing,
-        count=count,
-        cap=cap,
-        query=query,
-        corridor_width_m=corridor_width,
-        label=label,
-        observed=observed,
-    )
+    return _run(OccludeConfig.from_options, **locals())
 
 
 def _in_panel(option: inspect.Parameter) -> inspect.Parameter:
@@ -236,23 +207,13 @@ def with_draw_options(command):
     return run
 
 
-def _split(text: str) -> tuple[float, float]:
-    from occsim.errors import OccsimError
-
-    try:
-        lo, hi = (float(x) for x in text.split(":"))
-    except ValueError:
-        raise OccsimError(f"--split takes LO:HI, two numbers in 0..1 (got {text!r})") from None
-    return lo, hi
-
-
 @app.command()
 def convert(
     inputs: Annotated[list[str], typer.Argument(help="Scenario TFRecord files, globs or folders (plain or GZIP).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the scenes dataset to write.")],
     shard_size: Annotated[int, typer.Option(min=1, help="Scenarios per Parquet shard.")] = STORAGE.scenes_per_shard,
     workers: Workers = None,
-    executor: ExecutorKind = "local",
+    executor: ExecutorKind = Kind.local,
     scheduler: Scheduler = None,
     limit: Annotated[int | None, typer.Option(min=1, help="Convert at most N scenarios.")] = None,
     resume: Resume = False,
@@ -275,7 +236,7 @@ def convert(
         limit=limit,
         resume=resume,
         overwrite=overwrite,
-        on_error=on_error.value,
+        on_error=on_error,
     )
     t = summary.tally
     rate = t.scenarios / summary.seconds if summary.seconds else 0.0
@@ -369,7 +330,9 @@ def render(
     predictions: Annotated[
         Path | None, typer.Option(help="A .npz of predictions from `occsim eval --save-predictions` to draw.")
     ] = None,
-    range_m: Annotated[float, typer.Option("--range", min=1.0, help="Half the width of the view (m).")] = 60.0,
+    range_m: Annotated[
+        float, typer.Option("--range", min=1.0, help="Half the width of the view (m).")
+    ] = GEOMETRY.range_m,
     dpi: Annotated[int, typer.Option(min=10, help="Resolution of a PNG.")] = 150,
 ):
     """Draw a bird's-eye preview of a scene, a sample, its predictions, or a contact sheet."""
@@ -406,8 +369,8 @@ def train(
         str, typer.Option(help="Model size: default (the paper's, 11.3M), tiny, or a JSON file.")
     ] = "default",
     variant: Annotated[
-        str, typer.Option(help="scene-informer, vanilla (no occlusion anchors), occ-only, or prior (non-learned).")
-    ] = "scene-informer",
+        Variant, typer.Option(help="scene-informer, vanilla (no occlusion anchors), occ-only, or prior (non-learned).")
+    ] = Variant.scene_informer,
     steps: Annotated[int | None, typer.Option(min=1, help="Optimizer steps in all (resumed ones included).")] = None,
     epochs: Annotated[
         int | None, typer.Option(min=1, help="Passes over the samples (default: 1 without --steps).")
@@ -597,7 +560,7 @@ def synth(
     shards: Annotated[int, typer.Option(min=1, help="TFRecord files to spread them over.")] = 1,
     seed: Annotated[int, typer.Option(min=0, help="Seed: the same seed gives the same bytes.")] = 0,
     workers: Workers = None,
-    executor: ExecutorKind = "local",
+    executor: ExecutorKind = Kind.local,
     scheduler: Scheduler = None,
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace the file, or the synth shards already in the folder.")
@@ -655,7 +618,7 @@ def occlude(
     scenes: Annotated[Path, typer.Argument(help="A scenes dataset (occsim convert).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the samples dataset to write.")],
     workers: Workers = None,
-    executor: ExecutorKind = "local",
+    executor: ExecutorKind = Kind.local,
     scheduler: Scheduler = None,
     resume: Resume = False,
     overwrite: Overwrite = False,

@@ -12,14 +12,15 @@ from typing import Any
 
 from occsim.errors import OccsimError
 
+SCHEDULER_TIMEOUT_S = 5
+"""How long a run waits to reach the Dask scheduler at ``--scheduler`` before it gives up."""
+
 
 def _client(executor):
     try:
         from distributed import Client, LocalCluster
     except ImportError:
         raise OccsimError("--executor dask needs Dask: pip install 'dask[distributed]'") from None
-    from occsim.executor import SCHEDULER_TIMEOUT_S
-
     if executor.scheduler:
         try:
             return Client(executor.scheduler, timeout=f"{SCHEDULER_TIMEOUT_S}s"), None

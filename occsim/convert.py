@@ -27,15 +27,14 @@ from occsim.datasets.scenes import (
     check_positions,
     scenes_to_table,
 )
-from occsim.errors import OccsimError, RecordError
-from occsim.executor import Executor, report, run_tasks
+from occsim.errors import OccsimError, OnError, RecordError
+from occsim.executor import Executor, Kind, report, run_tasks
 from occsim.scene import Scene, Undecoded
 from occsim.types import MapKind, ObjectType
 from occsim.womd.scenario import compile_decoder, decode_scenario, describe_bad_record
 from occsim.womd.tfrecord import read_records, scan_records
 from occsim.womd.wire import WireError
 
-ON_ERROR = ("fail", "skip")
 POLYLINE_KINDS = np.array([MapKind.LANE, MapKind.ROAD_LINE, MapKind.ROAD_EDGE])
 
 
@@ -226,8 +225,8 @@ def plan_convert(
         raise OccsimError(f"--shard-size must be at least 1 (got {shard_size})")
     if limit is not None and limit < 1:
         raise OccsimError(f"--limit must be at least 1 (got {limit})")
-    if on_error not in ON_ERROR:
-        raise OccsimError(f"--on-error must be one of {', '.join(ON_ERROR)} (got {on_error!r})")
+    if on_error not in tuple(OnError):
+        raise OccsimError(f"--on-error must be one of {', '.join(OnError)} (got {on_error!r})")
     tasks, described, skipped = [], [], []
     remaining = limit
     for i, path in enumerate(resolve_inputs(inputs)):
@@ -260,12 +259,12 @@ def convert(
     out: str | os.PathLike,
     shard_size: int = STORAGE.scenes_per_shard,
     workers: int | None = None,
-    executor: str = "local",
+    executor: Kind = Kind.local,
     scheduler: str | None = None,
     limit: int | None = None,
     resume: bool = False,
     overwrite: bool = False,
-    on_error: str = "fail",
+    on_error: OnError = OnError.fail,
     progress: bool = True,
 ) -> ConvertSummary:
     """Convert WOMD Scenario TFRecords into a scenes dataset at ``out``.

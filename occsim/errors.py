@@ -3,6 +3,16 @@
 from __future__ import annotations
 
 import errno
+from enum import StrEnum
+
+
+class OnError(StrEnum):
+    """What a stage does at a bad record."""
+
+    fail = "fail"
+    """Stop, naming the file and the record."""
+    skip = "skip"
+    """Count it, list it in the manifest, and go on."""
 
 
 class OccsimError(Exception):

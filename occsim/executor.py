@@ -19,14 +19,23 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any
 
 from tqdm import tqdm
 
+from occsim.cluster import run_on_dask
 from occsim.errors import OccsimError
 
-EXECUTORS = ("local", "dask")
-SCHEDULER_TIMEOUT_S = 5
+
+class Kind(StrEnum):
+    """Where a stage's tasks run."""
+
+    local = "local"
+    """Processes on this machine."""
+    dask = "dask"
+    """A Dask cluster's workers, or a LocalCluster started for the run."""
+
 
 _report: Callable[[int], None] | None = None
 
@@ -82,16 +91,16 @@ class Executor:
             LocalCluster is started for the run.
     """
 
-    kind: str = "local"
+    kind: Kind = Kind.local
     workers: int | None = None
     scheduler: str | None = None
 
     def __post_init__(self) -> None:
-        if self.kind not in EXECUTORS:
-            raise OccsimError(f"--executor must be one of {', '.join(EXECUTORS)} (got {self.kind!r})")
+        if self.kind not in tuple(Kind):
+            raise OccsimError(f"--executor must be one of {', '.join(Kind)} (got {self.kind!r})")
         if self.workers is not None and self.workers < 1:
             raise OccsimError(f"--workers must be at least 1 (got {self.workers})")
-        if self.scheduler and self.kind != "dask":
+        if self.scheduler and self.kind != Kind.dask:
             raise OccsimError("--scheduler needs --executor dask")
 
     @property
@@ -117,9 +126,7 @@ def run_tasks(
     def new_bar():
         return tqdm(total=sum(sizes), desc=desc, unit=unit, disable=not progress, dynamic_ncols=True, smoothing=0.1)
 
-    if executor.kind == "dask":
-        from occsim.cluster import run_on_dask
-
+    if executor.kind == Kind.dask:
         with new_bar() as bar:
             return run_on_dask(fn, tasks, sizes, executor, bar)
     if executor.count <= 1 or len(tasks) <= 1:

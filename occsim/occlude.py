@@ -31,7 +31,7 @@ from occsim.datasets.scenes import (
     iter_shard,
 )
 from occsim.errors import OccsimError
-from occsim.executor import Executor, report, run_tasks
+from occsim.executor import Executor, Kind, report, run_tasks
 from occsim.observability import egos_of, make_samples, times_of
 from occsim.protocol import Interest, OccludeConfig
 from occsim.sample import Sample
@@ -206,7 +206,7 @@ def occlude(
     out: str | os.PathLike,
     config: OccludeConfig | None = None,
     workers: int | None = None,
-    executor: str = "local",
+    executor: Kind = Kind.local,
     scheduler: str | None = None,
     resume: bool = False,
     overwrite: bool = False,
@@ -238,7 +238,7 @@ def occlude(
     plan = {"config": config.as_dict(), "inputs": inputs}
     with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:
         todo = [t for t in tasks if t.shard not in done]
-        if runner.kind == "local" and runner.count == 1:  # one after the other, in this process
+        if runner.kind == Kind.local and runner.count == 1:  # one after the other, in this process
             todo = [replace(t, then=following.scenes) for t, following in zip(todo, todo[1:])] + todo[-1:]
         rows_of = {task.shard: entry["rows"] for task, entry in zip(tasks, inputs)}
         results = run_tasks(

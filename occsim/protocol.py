@@ -79,8 +79,11 @@ class Obs(StrEnum):
     limited = "limited"
 
 
-OCCINF = "occinf"
-"""The paper's training variant "full obs (occ. inf.)": p = 0 with the single occlusion of interest."""
+class Mode(StrEnum):
+    """Named settings of several options at once."""
+
+    occinf = "occinf"
+    """The paper's training variant "full obs (occ. inf.)": p = 0 with the single occlusion of interest."""
 
 LABEL_REACH = 1.5
 """A hidden agent's anchor lies within this many anchor spacings of its centre, or the sample counts it as far."""
@@ -180,6 +183,34 @@ class OccludeConfig:
         if self.cap < 0 or self.count < 0:
             raise OccsimError("--cap and --count must be zero or more")
 
+    @classmethod
+    def from_options(
+        cls,
+        prob: float | None = None,
+        obs: Obs | str | None = None,
+        mode: Mode | str | None = None,
+        times: list[str] | None = None,
+        split: str = "0:1",
+        **options,
+    ) -> OccludeConfig:
+        """The configuration that occlude's options name, as its command line gives them.
+
+        ``prob``, ``obs`` and ``mode`` go through :func:`resolve_prob`, ``times`` through
+        :func:`parse_times` (``--times`` values) and ``split`` through :func:`parse_split`
+        (``LO:HI``); ``options`` are the other fields, by name.
+
+        Raises:
+            OccsimError: for options that contradict each other, or a value out of range.
+        """
+        interest = Interest(options.get("interest", cls.interest))
+        if mode is not None and Mode(mode) == Mode.occinf and interest != Interest.single:
+            raise OccsimError(
+                f"--mode {Mode.occinf} is the single occlusion of interest; it takes no --interest {interest}"
+            )
+        chosen, random_times = parse_times(times)
+        p = resolve_prob(prob, obs, mode)
+        return cls(prob=p, times=chosen, random_times=random_times, split=parse_split(split), **options)
+
     def departures(self) -> list[str]:
         """How this configuration departs from the paper's protocol, one phrase each (none: the paper's)."""
         paper = OccludeConfig()
@@ -202,14 +233,14 @@ class OccludeConfig:
         return out
 
 
-def resolve_prob(prob: float | None = None, obs: Obs | str | None = None, mode: str | None = None) -> float:
+def resolve_prob(prob: float | None = None, obs: Obs | str | None = None, mode: Mode | str | None = None) -> float:
     """The p that ``--prob``, ``--obs`` and ``--mode`` name together (p = 0 when none is given).
 
     Raises:
         OccsimError: when they contradict each other.
     """
-    if mode not in (None, OCCINF):
-        raise OccsimError(f"--mode must be {OCCINF} (got {mode!r})")
+    if mode not in (None, *Mode):
+        raise OccsimError(f"--mode must be one of {', '.join(Mode)} (got {mode!r})")
     obs = None if obs is None else Obs(obs)
     named = {Obs.full: 0.0, Obs.limited: 1.0}
     if obs == Obs.partial and prob is None:
@@ -217,8 +248,8 @@ def resolve_prob(prob: float | None = None, obs: Obs | str | None = None, mode: 
     if obs in named and prob is not None and prob != named[obs]:
         raise OccsimError(f"--obs {obs.value} means --prob {named[obs]:g}, not {prob:g}")
     p = named.get(obs, prob) if obs is not None else prob
-    if mode == OCCINF and p not in (None, 0.0):
-        raise OccsimError(f"--mode {OCCINF} is full observability with one occlusion: it takes no --prob")
+    if mode == Mode.occinf and p not in (None, 0.0):
+        raise OccsimError(f"--mode {Mode.occinf} is full observability with one occlusion: it takes no --prob")
     return 0.0 if p is None else float(p)
 
 
@@ -248,6 +279,15 @@ def parse_times(specs: list[str] | None) -> tuple[tuple[int, ...], int]:
         return tuple(int(w) for w in words), 0
     except ValueError:
         raise OccsimError(f"--times takes steps in {every[0]}..{every[-1]}, all or random:K (got {specs})") from None
+
+
+def parse_split(text: str) -> tuple[float, float]:
+    """``(lo, hi)`` of a ``--split`` value, ``LO:HI``."""
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise OccsimError(f"--split takes LO:HI, two numbers in 0..1 (got {text!r})") from None
+    return lo, hi
 
 
 def scenario_key(scenario_id: str) -> int:

@@ -49,3 +49,56 @@ def test_missing_protos_get_one_message_that_says_how_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "waymo_open_dataset.protos", None)
     with pytest.raises(OccsimError, match="pip install --no-deps waymo-open-dataset-tf-2-12-0==1.6.7"):
         protos.scenario_pb2()
+
+
+def _library_calls():
+    """Each command's callback, and the library callables whose parameters its options stand for."""
+    from occsim import cli, demo, export, info, render, table
+    from occsim import convert as convert_stage
+    from occsim import occlude as occlude_stage
+    from occsim.model import pipeline
+    from occsim.protocol import OccludeConfig
+    from occsim.synth import writer
+
+    return {
+        "convert": [convert_stage.convert],
+        "occlude": [occlude_stage.occlude, OccludeConfig, OccludeConfig.from_options],
+        "train": [pipeline.train_on_samples, OccludeConfig, OccludeConfig.from_options],
+        "eval": [pipeline.evaluate],
+        "render": [render.render_dataset],
+        "table": [table.build_table, table.sample_sets],
+        "synth": [writer.synthesize],
+        "demo": [demo.run_demo],
+        "export": [export.export],
+        "info": [info.dataset_info],
+    }, cli.app
+
+
+def test_every_cli_default_is_the_library_default():
+    import inspect
+
+    from occsim.model.config import TrainConfig
+
+    calls, app = _library_calls()
+    train_fields = {f: getattr(TrainConfig(), f) for f in TrainConfig.__dataclass_fields__}
+    compared = 0
+    for command in app.registered_commands:
+        name = command.name or command.callback.__name__
+        options = inspect.signature(command.callback).parameters
+        library = {}
+        for fn in calls[name]:
+            library |= {
+                p.name: p.default for p in inspect.signature(fn).parameters.values() if p.default is not p.empty
+            }
+        if name in ("train", "table"):
+            library = train_fields | library
+        for option in options.values():
+            if option.default is None or option.name not in library or library[option.name] is None:
+                continue
+            ours, theirs = option.default, library[option.name]
+            ours = str(ours) if isinstance(ours, Path) else ours
+            if isinstance(ours, str) and not isinstance(theirs, str):  # a number the option also takes as a word
+                theirs = f"{theirs:g}"
+            assert ours == theirs, f"occsim {name} --{option.name.replace('_', '-')}: {ours!r}, the library's {theirs!r}"
+            compared += 1
+    assert compared >= 60, f"only {compared} options were compared"

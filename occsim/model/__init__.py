@@ -20,7 +20,8 @@ from typing import Any
 _EXPORTS = {
     "ModelConfig": "config",
     "TrainConfig": "config",
-    "VARIANTS": "config",
+    "Variant": "config",
+    "LEARNED": "config",
     "pad_batch": "batching",
     "prepare_example": "batching",
     "make_dataset": "batching",

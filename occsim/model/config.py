@@ -9,19 +9,31 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any
 
 from occsim.config import TIMING
 from occsim.types import MapKind, RoadLineType
 
-VARIANTS = ("scene-informer", "vanilla", "occ-only")
-"""What a model is trained on.
 
-- ``scene-informer``: occlusion anchors and observed-agent anchors (the paper's model).
-- ``vanilla``: observed-agent anchors only, plain trajectory prediction; at evaluation it is
-  queried at the positions of hidden agents.
-- ``occ-only``: occlusion anchors only, the paper's occlusion-inference adaptation.
-"""
+class Variant(StrEnum):
+    """What ``occsim train`` trains.
+
+    - ``scene-informer``: occlusion anchors and observed-agent anchors (the paper's model).
+    - ``vanilla``: observed-agent anchors only, plain trajectory prediction; at evaluation it is
+      queried at the positions of hidden agents.
+    - ``occ-only``: occlusion anchors only, the paper's occlusion-inference adaptation.
+    - ``prior``: the non-learned occupancy prior (:mod:`occsim.model.prior`), no network.
+    """
+
+    scene_informer = "scene-informer"
+    vanilla = "vanilla"
+    occ_only = "occ-only"
+    prior = "prior"
+
+
+LEARNED = (Variant.scene_informer, Variant.vanilla, Variant.occ_only)
+"""The variants that are a network, which :class:`ModelConfig` describes."""
 
 
 def _tupled(value: Any) -> Any:
@@ -38,7 +50,7 @@ class ModelConfig:
     """
 
     variant: str = "scene-informer"
-    """One of ``VARIANTS``: which anchors the model is trained on."""
+    """One of :data:`LEARNED`: which anchors the model is trained on."""
     d_model: int = 256
     """Width of every token (agents, polylines, anchors)."""
     encoder_layers: int = 4
@@ -85,8 +97,8 @@ class ModelConfig:
     """Longer polylines are split into pieces of this many points that share their end points."""
 
     def __post_init__(self) -> None:
-        if self.variant not in VARIANTS:
-            raise ValueError(f"unknown variant {self.variant!r}; expected one of {', '.join(VARIANTS)}")
+        if self.variant not in LEARNED:
+            raise ValueError(f"unknown variant {self.variant!r}; expected one of {', '.join(LEARNED)}")
         if self.d_model % self.heads:
             raise ValueError(f"d_model ({self.d_model}) must be a multiple of heads ({self.heads})")
         if self.max_points_per_polyline < 2:

@@ -26,15 +26,13 @@ from occsim.datasets.manifest import MANIFEST, Manifest, differences
 from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION, read_samples
 from occsim.errors import OccsimError
 from occsim.model import backend, metrics
-from occsim.model.config import VARIANTS as LEARNED
+from occsim.model.config import Variant
 from occsim.model.draws import SceneDraws
 from occsim.model.prior import OccupancyPrior
 from occsim.protocol import OccludeConfig
 from occsim.sample import Sample
 from occsim.types import ObjectType
 
-VARIANTS = (*LEARNED, "prior")
-"""What ``occsim train`` trains: a learned variant of the model, or the non-learned occupancy prior."""
 TYPES = (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST)
 """The agent types the occluded metrics are broken down by."""
 RUN_INFO = "run.json"
@@ -131,8 +129,8 @@ def train_on_samples(
     samples dataset), or None for :class:`~occsim.model.config.TrainConfig`'s default, the
     paper's; the run's config records the number used.
     """
-    if variant not in VARIANTS:
-        raise OccsimError(f"--variant must be one of {', '.join(VARIANTS)} (got {variant!r})")
+    if variant not in tuple(Variant):
+        raise OccsimError(f"--variant must be one of {', '.join(Variant)} (got {variant!r})")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise OccsimError(f"{out} is a file; --out takes a folder for the run")

@@ -28,7 +28,7 @@ import numpy as np
 
 from occsim.config import TIMING
 from occsim.errors import OccsimError
-from occsim.executor import Executor, report, run_tasks
+from occsim.executor import Executor, Kind, report, run_tasks
 from occsim.synth.layouts import VARIANTS, Layout, layout
 from occsim.synth.traffic import SIGNAL_CAUTION, SIGNAL_GO, SIGNAL_STOP, Traffic, simulate
 from occsim.types import SignalState
@@ -74,7 +74,7 @@ def synthesize(
     seed: int = 0,
     workers: int = 1,
     progress: bool = True,
-    executor: str = "local",
+    executor: Kind = Kind.local,
     scheduler: str | None = None,
     overwrite: bool = False,
 ) -> SynthSummary:
