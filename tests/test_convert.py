@@ -17,8 +17,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from occsim.config import STORAGE
 from occsim.convert import convert
-from occsim.datasets.scenes import read_scenes
+from occsim.datasets.scenes import SCENES_SCHEMA_VERSION, read_scenes
 from occsim.errors import OccsimError, RecordError
 from occsim.executor import start_method
 from occsim.womd.scenario import decode_scenario
@@ -130,7 +131,7 @@ def test_limit_shard_size_and_manifest(inputs, tmp_path):
     summary = convert([str(inputs)], tmp_path / "out", shard_size=2, limit=5, workers=1, progress=False)
     assert summary.tally.scenarios == 5
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
-    assert manifest["kind"] == "scenes" and manifest["schema_version"] == 3
+    assert manifest["kind"] == "scenes" and manifest["schema_version"] == SCENES_SCHEMA_VERSION
     assert [s["rows"] for s in manifest["shards"]] == [2, 2, 1]
     assert manifest["config"]["shard_size"] == 2 and manifest["config"]["limit"] == 5
     # each input's fingerprint: sha256 over its shards' sha256 of the stored record CRCs
@@ -173,15 +174,21 @@ def test_the_documented_duckdb_and_polars_queries_read_the_real_scene(real_tfrec
 def test_a_dataset_in_another_schema_version_is_refused_with_what_to_do(inputs, tmp_path):
     convert([str(inputs / "a.tfrecord")], tmp_path / "out", workers=1, progress=False)
     manifest = tmp_path / "out" / "manifest.json"
-    manifest.write_text(manifest.read_text().replace('"schema_version": 3', '"schema_version": 2'))
-    with pytest.raises(OccsimError, match="schema version 2.*occsim convert"):
+    older = SCENES_SCHEMA_VERSION - 1
+    text = manifest.read_text()
+    assert f'"schema_version": {SCENES_SCHEMA_VERSION}' in text
+    manifest.write_text(text.replace(f'"schema_version": {SCENES_SCHEMA_VERSION}', f'"schema_version": {older}'))
+    with pytest.raises(OccsimError, match=f"schema version {older}.*occsim convert"):
         read_scenes(tmp_path / "out")
 
 
-def test_row_groups_are_small_enough_to_stream(inputs, tmp_path):
-    convert([str(inputs / "a.tfrecord")], tmp_path / "out", workers=1, progress=False)
-    meta = pq.ParquetFile(next((tmp_path / "out").glob("*.parquet"))).metadata
-    assert meta.num_row_groups >= 1 and all(meta.row_group(i).num_rows <= 16 for i in range(meta.num_row_groups))
+def test_row_groups_are_small_enough_to_stream(tmp_path):
+    group = STORAGE.rows_per_group
+    path = write_scenarios(tmp_path / "many.tfrecord", [small_scenario(i) for i in range(2 * group + 3)])
+    convert([str(path)], tmp_path / "out", workers=1, progress=False)
+    (shard,) = (tmp_path / "out").glob("*.parquet")
+    meta = pq.ParquetFile(shard).metadata
+    assert [meta.row_group(i).num_rows for i in range(meta.num_row_groups)] == [group, group, 3]
 
 
 def test_random_access_by_id_and_a_bad_id(inputs, tmp_path):

@@ -99,6 +99,7 @@ def test_every_cli_default_is_the_library_default():
             ours = str(ours) if isinstance(ours, Path) else ours
             if isinstance(ours, str) and not isinstance(theirs, str):  # a number the option also takes as a word
                 theirs = f"{theirs:g}"
-            assert ours == theirs, f"occsim {name} --{option.name.replace('_', '-')}: {ours!r}, the library's {theirs!r}"
+            flag = "--" + option.name.replace("_", "-")
+            assert ours == theirs, f"occsim {name} {flag}: {ours!r}, the library's {theirs!r}"
             compared += 1
     assert compared >= 60, f"only {compared} options were compared"

@@ -160,9 +160,37 @@ def fan_prediction(anchors: np.ndarray, p_occ: np.ndarray, mode_probs: np.ndarra
     return Prediction(anchors, p_occ, mode_probs, traj)
 
 
-def test_compare_grid_and_predictions(scenes, limited_sample, tmp_path):
-    assert render_dataset(scenes, tmp_path / "panel.png", compare=True, dpi=40).exists()
-    assert render_dataset(scenes, tmp_path / "sheet.png", grid=4, dpi=40).exists()
+def panel_shares(image: np.ndarray, color: str, rows: int, columns: int) -> np.ndarray:
+    """(rows, columns): the share of each panel's pixels near a named colour."""
+    near = pixels_near(image, color, 0.02)
+    height, width = near.shape
+    row_edges, column_edges = np.arange(rows + 1) * height // rows, np.arange(columns + 1) * width // columns
+    return np.array(
+        [
+            [near[r0:r1, c0:c1].mean() for c0, c1 in zip(column_edges, column_edges[1:])]
+            for r0, r1 in zip(row_edges, row_edges[1:])
+        ]
+    )
+
+
+def test_compare_draws_the_four_observability_panels(scenes, tmp_path):
+    image = mpimg.imread(render_dataset(scenes, tmp_path / "panel.png", compare=True, dpi=40))
+    height, width = image.shape[:2]
+    assert 3.2 < width / height < 4.8  # four square panels in a row, the legend below
+    shade = panel_shares(image, "shadow", 1, 4)[0]
+    full, partial, limited, occinf = shade
+    assert full == 0 < occinf, shade  # full observability casts no shadow; occ. inf. shows one
+    assert limited > partial and limited > occinf, shade  # every shadow is active at limited
+
+
+def test_grid_draws_a_panel_per_scene(scenes, tmp_path):
+    image = mpimg.imread(render_dataset(scenes, tmp_path / "sheet.png", grid=4, dpi=40))
+    height, width = image.shape[:2]
+    assert 0.7 < width / height < 1.4  # two by two
+    assert (panel_shares(image, "vehicle", 2, 2) > 1e-4).all()  # each scene's vehicles, in its own panel
+
+
+def test_predictions_are_drawn_by_probability(limited_sample, tmp_path):
     n = len(limited_sample.anchors)
     k = 3
     p_occ = np.where(limited_sample.anchor_is_occlusion, 0.9, 0.1)
