@@ -2,12 +2,27 @@
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import numpy as np
 
 from occsim.womd.tfrecord import frame, write_records
 from occsim.womd.wire import LEN, VARINT
+
+
+def run_cli(*args, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``occsim ARGS`` run in this process, as a shell would run it: its exit code, stdout and stderr.
+
+    Anything but a clean exit (a bug's traceback) is raised here, where pytest shows it.
+    """
+    from typer.testing import CliRunner
+
+    from occsim.cli import app
+
+    words = [str(a) for a in args]
+    result = CliRunner().invoke(app, words, prog_name="occsim", env=env, catch_exceptions=False)
+    return subprocess.CompletedProcess(["occsim", *words], result.exit_code, result.stdout, result.stderr)
 
 
 def protos():

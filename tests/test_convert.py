@@ -23,7 +23,7 @@ from occsim.datasets.scenes import SCENES_SCHEMA_VERSION, read_scenes
 from occsim.errors import OccsimError, RecordError
 from occsim.executor import start_method
 from occsim.womd.scenario import decode_scenario
-from tests.factories import framed, protos, small_scenario, tf_example_record, write_scenarios
+from tests.factories import framed, protos, run_cli, small_scenario, tf_example_record, write_scenarios
 from tests.womd_reference import from_scene, reference
 
 OCCSIM = [sys.executable, "-m", "occsim.cli"]
@@ -237,20 +237,14 @@ def test_bad_input_fails_naming_file_and_record(tmp_path, case):
 @pytest.mark.parametrize("case", ["crc", "truncated", "not-tfrecord", "tf-example", "empty"])
 def test_bad_input_exits_non_zero_from_the_command_line(tmp_path, case):
     path, index, message = bad_inputs(tmp_path)[case]
-    run = subprocess.run(
-        [*OCCSIM, "convert", str(path), "--out", str(tmp_path / "out")], capture_output=True, text=True
-    )
+    run = run_cli("convert", path, "--out", tmp_path / "out")
     assert run.returncode != 0
     assert f"{path.name}, record {index}" in run.stderr and message in run.stderr
     assert "Traceback" not in run.stderr
 
 
 def test_missing_path_is_refused(tmp_path):
-    run = subprocess.run(
-        [*OCCSIM, "convert", str(tmp_path / "nope.tfrecord"), "--out", str(tmp_path / "o")],
-        capture_output=True,
-        text=True,
-    )
+    run = run_cli("convert", tmp_path / "nope.tfrecord", "--out", tmp_path / "o")
     assert run.returncode == 1 and "no such file or folder" in run.stderr
 
 
@@ -273,11 +267,7 @@ def test_skip_goes_on_and_counts_what_it_skipped(tmp_path):
         "tf-example.tfrecord": (2, 1, 1),
         "empty.tfrecord": (0, 0, 0),
     }
-    run = subprocess.run(
-        [*OCCSIM, "convert", *paths, "--out", str(tmp_path / "cli"), "--on-error", "skip"],
-        capture_output=True,
-        text=True,
-    )
+    run = run_cli("convert", *paths, "--out", tmp_path / "cli", "--on-error", "skip")
     assert run.returncode == 0 and "skipped       2 records, and the rest of 3 file(s)" in run.stdout
 
 

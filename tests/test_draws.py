@@ -5,8 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -17,11 +15,10 @@ from occsim.errors import OccsimError
 from occsim.model.draws import SceneDraws, draw_seed
 from occsim.occlude import occlude
 from occsim.protocol import OccludeConfig, parse_times
-from tests.factories import write_scenarios
+from tests.factories import run_cli, write_scenarios
 from tests.test_occlude import queue_scenario
 
 pytest.importorskip("tensorflow")
-OCCSIM = [sys.executable, "-m", "occsim.cli"]
 TIMES, RANDOM = parse_times(["random:2"])
 DRAW = OccludeConfig(prob=0.5, times=TIMES, random_times=RANDOM)
 
@@ -105,7 +102,7 @@ def test_training_from_scenes_resumes_as_if_uninterrupted(scenes, tmp_path):
 def test_occsim_train_draws_from_scenes_and_refuses_other_scenes_at_resume(scenes, tmp_path):
     args = ["train", scenes, "--out", tmp_path / "run", "--config", "tiny", "--batch-size", 2,
             "--grad-accumulation", 1, "--prob", 0.5, "--times", "random:2", "--draw-workers", 1]
-    done = subprocess.run([*OCCSIM, *map(str, args), "--steps", "2"], capture_output=True, text=True)
+    done = run_cli(*args, "--steps", "2")
     assert done.returncode == 0, done.stderr[-2000:]
     recorded = json.loads((tmp_path / "run" / "run.json").read_text())["draws"]
     assert recorded["prob"] == 0.5 and len(recorded["scenes_manifest_sha256"]) == 64
@@ -115,7 +112,7 @@ def test_occsim_train_draws_from_scenes_and_refuses_other_scenes_at_resume(scene
     manifest["created"] = "another day"
     (other / "manifest.json").write_text(json.dumps(manifest))
     args[1] = other
-    again = subprocess.run([*OCCSIM, *map(str, args), "--steps", "3", "--resume"], capture_output=True, text=True)
+    again = run_cli(*args, "--steps", "3", "--resume")
     assert again.returncode == 1 and "scenes_manifest_sha256" in again.stderr and "Traceback" not in again.stderr
 
 

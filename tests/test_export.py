@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 from operator import attrgetter
 from pathlib import Path
 
@@ -26,16 +24,14 @@ from occsim.export import export
 from occsim.womd.encode import scene_to_proto
 from occsim.womd.scenario import decode_scenario
 from occsim.womd.tfrecord import read_records
-from tests.factories import box_scene, protos, small_scenario, with_sensor_fields, write_scenarios
+from tests.factories import box_scene, protos, run_cli, small_scenario, with_sensor_fields, write_scenarios
 from tests.womd_reference import as_stored, scenarios
 
-OCCSIM = [sys.executable, "-m", "occsim.cli"]
 ROOT = Path(__file__).resolve().parents[1]
 HALF_MM = 0.5e-3 + 1e-9
 
 
-def occsim(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([*OCCSIM, *map(str, args)], capture_output=True, text=True)
+occsim = run_cli
 
 
 def exported(path) -> list:

@@ -28,13 +28,12 @@ from occsim.occlude import occlude
 from occsim.protocol import OccludeConfig
 from occsim.synth import synthesize
 from occsim.womd.tfrecord import frame, read_records
-from tests.factories import small_scenario
+from tests.factories import run_cli, small_scenario
 
 OCCSIM = [sys.executable, "-m", "occsim.cli"]
 
 
-def cli(*args, **kwargs) -> subprocess.CompletedProcess:
-    return subprocess.run([*OCCSIM, *map(str, args)], capture_output=True, text=True, **kwargs)
+cli = run_cli
 
 
 def refused(run: subprocess.CompletedProcess, *words: str) -> None:

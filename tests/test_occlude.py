@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +18,8 @@ from occsim.errors import OccsimError
 from occsim.occlude import occlude
 from occsim.protocol import OccludeConfig
 from tests import geometry_reference as ref
-from tests.factories import protos, write_scenarios
+from tests.factories import protos, run_cli, write_scenarios
 
-OCCSIM = [sys.executable, "-m", "occsim.cli"]
 REAL_HIDDEN_AT_T = [1587, 1604, 1609, 1610, 1612, 1645, 1650, 1659, 1666, 1668, 1670, 1674, 1677, 2315]
 """Tracks the SDC cannot see at t = 10 when every shadow is active (centre rule, 60 m)."""
 
@@ -188,7 +185,8 @@ def test_samples_hold_what_the_issue_asks(generated_scenes, tmp_path):
         assert not (sample.hidden & sample.observed).any()
         assert (sample.valid == (sample.hidden | sample.observed)).all()
         assert np.allclose(sample.history[0, -1, :3], 0.0, atol=1e-4)  # the ego at the origin at t
-    info = subprocess.run([*OCCSIM, "info", str(tmp_path / "s"), "--json"], capture_output=True, text=True, check=True)
+    info = run_cli("info", tmp_path / "s", "--json")
+    assert info.returncode == 0, info.stderr
     facts = json.loads(info.stdout)
     assert facts["kind"] == "samples" and facts["samples"] == 12
     assert facts["hidden_agents"] > 0 and facts["occupied_anchors"] > 0
@@ -196,11 +194,7 @@ def test_samples_hold_what_the_issue_asks(generated_scenes, tmp_path):
 
 
 def test_the_training_variant_has_one_occlusion(generated_scenes, tmp_path):
-    run = subprocess.run(
-        [*OCCSIM, "occlude", str(generated_scenes), "--out", str(tmp_path / "s"), "--mode", "occinf"],
-        capture_output=True,
-        text=True,
-    )
+    run = run_cli("occlude", generated_scenes, "--out", tmp_path / "s", "--mode", "occinf")
     assert run.returncode == 0, run.stderr
     samples = list(read_samples(tmp_path / "s"))
     assert all(len(s.occluders) == 1 and s.interest_occluder == s.occluders[0] for s in samples)
@@ -240,11 +234,7 @@ def test_bad_arguments_are_refused(generated_scenes, tmp_path):
     occlude(generated_scenes, tmp_path / "s", workers=1, progress=False)
     with pytest.raises(OccsimError, match="reads a scenes dataset"):
         occlude(tmp_path / "s", tmp_path / "t", workers=1, progress=False)
-    run = subprocess.run(
-        [*OCCSIM, "occlude", str(generated_scenes), "--out", str(tmp_path / "x"), "--obs", "partial"],
-        capture_output=True,
-        text=True,
-    )
+    run = run_cli("occlude", generated_scenes, "--out", tmp_path / "x", "--obs", "partial")
     assert run.returncode != 0 and "--obs partial needs --prob" in run.stderr
 
 
@@ -261,8 +251,7 @@ def test_generated_traffic_hides_agents_at_every_level_above_zero(tmp_path):
 
 def test_the_papers_time_and_ego_sampling_from_the_command_line(generated_scenes, tmp_path):
     out = tmp_path / "s"
-    command = [*OCCSIM, "occlude", str(generated_scenes), "--out", str(out), "--prob", "0.5"]
-    run = subprocess.run([*command, "--times", "random:3", "--ego", "all"], capture_output=True, text=True)
+    run = run_cli("occlude", generated_scenes, "--out", out, "--prob", "0.5", "--times", "random:3", "--ego", "all")
     assert run.returncode == 0, run.stderr
     assert "protocol       paper" in run.stdout and "hide an agent in it" in run.stdout
     samples = list(read_samples(out))
@@ -274,21 +263,7 @@ def test_the_papers_time_and_ego_sampling_from_the_command_line(generated_scenes
     counts = manifest["counts"]
     assert 0 < counts["interest_with_hidden"] <= counts["samples"]
     assert counts["labels_unmatched"] == 0
-    refused = subprocess.run(
-        [
-            *OCCSIM,
-            "occlude",
-            str(generated_scenes),
-            "--out",
-            str(tmp_path / "x"),
-            "--mode",
-            "occinf",
-            "--interest",
-            "union",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    refused = run_cli("occlude", generated_scenes, "--out", tmp_path / "x", "--mode", "occinf", "--interest", "union")
     assert refused.returncode != 0 and "single occlusion of interest" in refused.stderr
 
 

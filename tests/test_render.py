@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -19,10 +17,8 @@ from occsim.observability import make_sample
 from occsim.protocol import OccludeConfig
 from occsim.render import COLORS, MODE_CMAP, Prediction, draw_predictions, draw_sample, render, render_dataset
 from occsim.scene import Scene
-from tests.factories import box_scene, write_scenarios
+from tests.factories import box_scene, run_cli, write_scenarios
 from tests.test_occlude import queue_scenario
-
-OCCSIM = [sys.executable, "-m", "occsim.cli"]
 
 
 def pixels_near(image: np.ndarray, color: str, tolerance: float = 0.03) -> np.ndarray:
@@ -140,11 +136,7 @@ def test_svg_parses_and_png_by_suffix(scenes, tmp_path):
 
 
 def test_a_bad_id_says_how_to_find_valid_ones(scenes, tmp_path):
-    run = subprocess.run(
-        [*OCCSIM, "render", str(scenes), "--id", "nope", "--out", str(tmp_path / "x.png")],
-        capture_output=True,
-        text=True,
-    )
+    run = run_cli("render", scenes, "--id", "nope", "--out", tmp_path / "x.png")
     assert run.returncode == 1
     assert "no scenario 'nope'" in run.stderr and "occsim info" in run.stderr and "--ids" in run.stderr
 

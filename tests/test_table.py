@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 
 from occsim.convert import convert
 from occsim.errors import OccsimError
 from occsim.table import ROWS, SWEEP, build_table, sample_sets, sweep_set
+from tests.factories import run_cli
 
 pytest.importorskip("tensorflow")
-OCCSIM = [sys.executable, "-m", "occsim.cli"]
 TINY = dict(config="tiny", steps=2, batch_size=4, grad_accumulation=1, warmup_steps=1, lr=1e-3)
 
 
@@ -82,30 +80,9 @@ def test_a_finished_table_is_not_redone_and_other_options_are_refused(table, sce
 
 
 def test_the_command_line_prints_the_table(table, scenes):
-    run = subprocess.run(
-        [
-            *OCCSIM,
-            "table",
-            str(scenes),
-            "--out",
-            str(table.out),
-            "--config",
-            "tiny",
-            "--steps",
-            "2",
-            "--batch-size",
-            "4",
-            "--grad-accumulation",
-            "1",
-            "--warmup-steps",
-            "1",
-            "--lr",
-            "1e-3",
-            "--workers",
-            "1",
-        ],
-        capture_output=True,
-        text=True,
+    run = run_cli(
+        "table", scenes, "--out", table.out, "--config", "tiny", "--steps", 2, "--batch-size", 4,
+        "--grad-accumulation", 1, "--warmup-steps", 1, "--lr", "1e-3", "--workers", 1,
     )
     assert run.returncode == 0, run.stderr[-2000:]
     assert "Occlusion classification accuracy" in run.stdout and "wrote" in run.stdout

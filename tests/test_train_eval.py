@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,11 +10,10 @@ import pytest
 from occsim.convert import convert
 from occsim.occlude import occlude
 from occsim.protocol import OccludeConfig
-from tests.factories import write_scenarios
+from tests.factories import run_cli, write_scenarios
 from tests.test_occlude import queue_scenario
 
 pytest.importorskip("tensorflow")
-OCCSIM = [sys.executable, "-m", "occsim.cli"]
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +30,7 @@ def sweep(tmp_path_factory):
 
 
 def run(*args):
-    done = subprocess.run([*OCCSIM, *map(str, args)], capture_output=True, text=True)
+    done = run_cli(*args)
     assert done.returncode == 0, done.stderr[-2000:]
     return done.stdout
 
@@ -74,7 +71,7 @@ def test_resume_continues_from_the_last_checkpoint(sweep, tmp_path):
     args = ["train", sweep / "train", "--out", tmp_path / "run", "--config", "tiny", "--batch-size", "2",
             "--grad-accumulation", "1", "--warmup-steps", "1", "--checkpoint-every", "1"]
     run(*args, "--steps", "2")
-    done = subprocess.run([*OCCSIM, *map(str, args), "--steps", "4"], capture_output=True, text=True)
+    done = run_cli(*args, "--steps", "4")
     assert done.returncode != 0 and "--resume" in done.stderr
     assert "4 steps" in run(*args, "--steps", "4", "--resume")
 
@@ -112,8 +109,7 @@ def test_the_occupied_class_is_weighed_as_the_paper_or_from_the_labels(sweep, tm
 
 def test_eval_warns_of_occluded_rows_off_the_papers_protocol(sweep, tmp_path):
     run("train", sweep / "train", "--out", tmp_path / "prior", "--variant", "prior")
-    done = subprocess.run([*OCCSIM, "eval", str(tmp_path / "prior"), str(sweep / "union"), str(sweep / "eval-1.0")],
-                          capture_output=True, text=True)
+    done = run_cli("eval", tmp_path / "prior", sweep / "union", sweep / "eval-1.0")
     assert done.returncode == 0, done.stderr
     assert f"warning: {sweep / 'union'} was made with --interest union" in done.stderr
     assert str(sweep / "eval-1.0") not in done.stderr
