@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # The official WOMD protos, without the package's own pins (see docs/install.md).
 WAYMO := waymo-open-dataset-tf-2-12-0==1.6.7
 
-.PHONY: setup demo test lint docs images
+.PHONY: setup demo test test-fast lint docs images
 
 setup: $(VENV)/.installed
 
@@ -22,6 +22,10 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# Everything but the tests marked slow (TensorFlow, Dask, processes of their own, long reference comparisons).
+test-fast: setup
+	$(BIN)/python -m pytest -q -m "not slow"
 
 lint: setup
 	$(BIN)/ruff check .

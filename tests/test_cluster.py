@@ -18,6 +18,7 @@ from tests.factories import small_scenario, write_scenarios
 from tests.test_occlude import queue_scenario
 
 distributed = pytest.importorskip("distributed")
+pytestmark = pytest.mark.slow
 
 
 def rows(folder):

@@ -108,6 +108,7 @@ def test_two_runs_and_two_worker_counts_give_identical_rows(inputs, tmp_path):
     assert sorted(p.name for p in (tmp_path / "one").iterdir()) == sorted(p.name for p in (tmp_path / "two").iterdir())
 
 
+@pytest.mark.slow
 def test_workers_from_a_fork_server_while_another_thread_runs(inputs, tmp_path):
     # a fresh interpreter runs no other thread (this one may: an earlier test's Dask client)
     code = "from occsim.convert import convert; from occsim.executor import start_method; "
@@ -345,6 +346,7 @@ def test_an_interrupted_run_resumes_to_the_same_rows(inputs, tmp_path, monkeypat
     )
 
 
+@pytest.mark.slow
 def test_a_killed_process_leaves_no_partial_shard_and_resumes(real_tfrecord, tmp_path):
     record = real_tfrecord.read_bytes()
     big = tmp_path / "big.tfrecord"

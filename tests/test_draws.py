@@ -19,6 +19,7 @@ from tests.factories import run_cli, write_scenarios
 from tests.test_occlude import queue_scenario
 
 pytest.importorskip("tensorflow")
+pytestmark = pytest.mark.slow
 TIMES, RANDOM = parse_times(["random:2"])
 DRAW = OccludeConfig(prob=0.5, times=TIMES, random_times=RANDOM)
 

@@ -388,6 +388,7 @@ def alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux's /proc to find the workers")
+@pytest.mark.slow
 def test_workers_end_when_their_parent_is_killed(tmp_path):
     synthesize(tmp_path / "womd", 400, shards=2, seed=1, workers=2, progress=False)
     args = ["convert", tmp_path / "womd", "--out", tmp_path / "scenes", "-w", 2, "--shard-size", 20]
@@ -418,6 +419,7 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
 # 11. runs that make nothing exit non-zero
 
 
+@pytest.mark.slow
 def test_occlude_and_train_that_make_nothing_exit_non_zero(scenes, tmp_path):
     empty = tmp_path / "empty"
     run = cli("occlude", scenes, "--out", empty, "--split", "0:0.000001")
@@ -452,6 +454,7 @@ def test_demo_and_table_never_clear_a_folder_they_did_not_make(scenes, tmp_path)
     assert sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
 
 
+@pytest.mark.slow
 def test_a_refused_training_resume_says_what_differs(scenes, tmp_path):
     occlude(scenes, tmp_path / "samples", OccludeConfig(prob=0.0), workers=1, progress=False)
     base = ["train", tmp_path / "samples", "--out", tmp_path / "run", "--config", "tiny", "--steps", 1]

@@ -252,6 +252,7 @@ def test_shadow_of_a_box_with_an_edge_in_line_with_the_ego_is_valid():
         assert shapely.symmetric_difference(shadow, ref.shadow_polygon(ego, box, 12.0)).area < 0.01
 
 
+@pytest.mark.slow
 @PROPERTY
 @given(
     ego=arrays(float, 2, elements=metres(-5, 5)),
@@ -462,6 +463,7 @@ def test_large_scenes_are_processed_in_chunks_with_the_same_answer(monkeypatch):
 # --- hidden_mask against the reference --------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", RULES)
 @PROPERTY
 @given(case=scenes())
@@ -476,6 +478,7 @@ def test_hidden_mask_matches_the_reference(rule, case):
     assert not got[~valid].any()
 
 
+@pytest.mark.slow
 @PROPERTY
 @given(case=scenes())
 def test_hidden_fraction_matches_the_reference(case):

@@ -41,6 +41,7 @@ from occsim.types import MapKind, ObjectType
 
 H, T, DT = TIMING.history_steps, TIMING.future_steps, TIMING.step_seconds
 TINY = ModelConfig.named("tiny")
+pytestmark = pytest.mark.slow
 
 
 # ---------------------------------------------------------------- synthetic scenes

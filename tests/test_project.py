@@ -13,6 +13,7 @@ from occsim.errors import OccsimError
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_help_never_imports_tensorflow_or_pyarrow():
     # what keeps `occsim --help` quick: the heavy libraries load inside the commands that use them
     code = (
@@ -32,6 +33,7 @@ def test_schemas_and_format_doc_are_generated_from_the_code():
         assert path.read_text() == content, f"{path} is stale: run `make docs`"
 
 
+@pytest.mark.slow
 def test_cli_reference_is_up_to_date():
     typer_cli = Path(sys.executable).with_name("typer")
     if not typer_cli.exists():

@@ -195,6 +195,7 @@ def test_signals_cycle_through_go_caution_and_stop(written):
     assert seen & {SignalState.CAUTION, SignalState.ARROW_CAUTION}
 
 
+@pytest.mark.slow
 def test_no_two_vehicles_or_cyclists_overlap_at_any_step(scenes):
     for s, a in scenes:
         road_users = np.flatnonzero(a.type != ObjectType.PEDESTRIAN)

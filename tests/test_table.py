@@ -12,6 +12,7 @@ from occsim.table import ROWS, SWEEP, build_table, sample_sets, sweep_set
 from tests.factories import run_cli
 
 pytest.importorskip("tensorflow")
+pytestmark = pytest.mark.slow
 TINY = dict(config="tiny", steps=2, batch_size=4, grad_accumulation=1, warmup_steps=1, lr=1e-3)
 
 

@@ -14,6 +14,7 @@ from tests.factories import run_cli, write_scenarios
 from tests.test_occlude import queue_scenario
 
 pytest.importorskip("tensorflow")
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

@@ -168,6 +168,7 @@ def scenes(draw):
     return ego, np.array(boxes, dtype=float).reshape(-1, 5), range_m
 
 
+@pytest.mark.slow
 @PROPERTY
 @given(scenes())
 def test_the_union_is_the_shapely_union_and_agrees_with_the_point_test(scene):

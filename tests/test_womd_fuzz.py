@@ -551,6 +551,7 @@ def real_base(path: Path) -> tuple[bytes, list[Field], dict[str, list[int]]]:
     return data, *layout(data)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.data())
 def test_the_real_scene_mutated_reads_as_protobuf_reads_it(real_tfrecord, data):
@@ -571,6 +572,7 @@ def small_records(draw) -> bytes:
     return _serialized(scenario)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.data())
 def test_small_scenarios_mutated_read_as_protobuf_reads_them(data):
@@ -579,6 +581,7 @@ def test_small_scenarios_mutated_read_as_protobuf_reads_them(data):
     event(read_both(data.draw(mutated(base, fields, by_type)).data))
 
 
+@pytest.mark.slow
 def test_every_case_and_mutation_again_with_numba_checking_every_index():
     """This module's tests once more, in a process where numba checks each index the walk reads or writes: an
     index out of bounds there raises IndexError, which fails them, where here it would read or write astray."""
