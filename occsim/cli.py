@@ -90,14 +90,6 @@ def _run(fn, *args, **kwargs):
         _fail("interrupted; finished shards are kept, and the same command with --resume continues", 130)
 
 
-def _size(n: int) -> str:
-    for unit in ("B", "kB", "MB", "GB", "TB"):
-        if abs(n) < 1000 or unit == "TB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1000
-    return str(n)
-
-
 DRAW_PANEL = "Observability and sampling"
 """Where ``--help`` lists the options of :func:`_draw_options`."""
 
@@ -238,44 +230,8 @@ def convert(
         overwrite=overwrite,
         on_error=on_error,
     )
-    t = summary.tally
-    rate = t.scenarios / summary.seconds if summary.seconds else 0.0
-    lines = [
-        f"wrote {out}: {t.scenarios} scenarios in {summary.shards} shards"
-        + (f" ({summary.shards_resumed} kept from the interrupted run)" if summary.shards_resumed else ""),
-        f"  tracks        {t.tracks} (" + ", ".join(f"{k} {v}" for k, v in t.tracks_by_type.items() if v) + ")",
-        f"  map features  {t.map_features} ("
-        + ", ".join(f"{k} {v}" for k, v in t.map_features_by_kind.items() if v)
-        + ")",
-        f"  bytes         {_size(t.bytes_in)} in, {_size(summary.bytes_out)} out"
-        + (f" ({summary.bytes_out / t.bytes_in:.2f}x)" if t.bytes_in else ""),
-        f"  time          {summary.seconds:.1f} s ({rate:.0f} scenarios/s)",
-    ]
-    odd = {
-        "without map features": t.no_map,
-        "with track gaps": t.track_gaps,
-        "with the SDC invalid at the current step": t.sdc_invalid_at_current,
-    }
-    notes = [f"{v} {k}" for k, v in odd.items() if v]
-    if t.single_point_polylines:
-        notes.append(f"{t.single_point_polylines} single-point polylines")
-    if notes:
-        lines.append("  converted as they are: scenarios " + "; ".join(notes))
-    carrying = [f"{v} with {k.replace('_', ' ')}" for k, v in t.scenarios_with.items() if v]
-    if carrying:
-        lines.append("  kept undecoded, byte for byte: scenarios " + ", ".join(carrying))
-    if t.skipped:
-        rest = sum(bool(s.get("rest_of_file")) for s in t.skipped)
-        lines.append(
-            f"  skipped       {len(t.skipped) - rest} records"
-            + (f", and the rest of {rest} file(s) past the damage named" if rest else "")
-            + ":"
-        )
-        lines += [f"    {s['path']}, record {s['record']}: {s['reason']}" for s in t.skipped[:20]]
-        if len(t.skipped) > 20:
-            lines.append(f"    ... and {len(t.skipped) - 20} more (listed in the manifest)")
-    typer.echo("\n".join(lines))
-    if not t.scenarios:
+    typer.echo(summary.describe())
+    if not summary.tally.scenarios:
         _fail(f"no scenario was converted; {out}/manifest.json lists what was skipped and why")
 
 
@@ -313,8 +269,7 @@ def export(
     """
     from occsim.export import export as run
 
-    summary = _run(run, scenes, out, overwrite=overwrite)
-    typer.echo(f"wrote {out}: {summary.scenarios} scenarios, {_size(summary.bytes)} in {summary.seconds:.1f} s")
+    typer.echo(_run(run, scenes, out, overwrite=overwrite).describe())
 
 
 @app.command()
@@ -439,14 +394,7 @@ def train(
         draw=None if draw == OccludeConfig(seed=seed) else draw,
         draw_workers=draw_workers,
     )
-    if summary.variant == "prior":
-        typer.echo(f"wrote {out}: the occupancy prior, fitted on {summary.samples} samples")
-        return
-    loss = ", ".join(f"{k} {v:.3f}" for k, v in summary.loss.items())
-    typer.echo(
-        f"wrote {out}: {summary.steps} steps, {summary.samples} samples this run "
-        f"({summary.samples_per_second:.1f} samples/s){'; loss ' + loss if loss else ''}"
-    )
+    typer.echo(summary.describe())
 
 
 @app.command("eval")
@@ -549,8 +497,7 @@ def table(
         lr=lr,
         warmup_steps=warmup_steps,
     )
-    typer.echo("\n" + summary.table.read_text())
-    typer.echo(f"wrote {summary.table}, {summary.metrics} and {summary.plot}")
+    typer.echo(summary.describe())
 
 
 @app.command()
@@ -570,25 +517,18 @@ def synth(
     from occsim.executor import default_workers
     from occsim.synth import synthesize
 
-    try:
-        summary = _run(
-            synthesize,
-            out,
-            scenarios,
-            shards=shards,
-            seed=seed,
-            workers=workers or default_workers(),
-            executor=executor,
-            scheduler=scheduler,
-            overwrite=overwrite,
-        )
-    except ValueError as exc:
-        _fail(str(exc))
-    typer.echo(
-        f"wrote {len(summary.files)} file(s) under {out}: {summary.scenarios} scenarios, {summary.tracks} tracks, "
-        f"{_size(summary.bytes)} in {summary.seconds:.1f} s ({summary.scenarios / max(summary.seconds, 1e-9):.0f} "
-        "scenarios/s)"
+    summary = _run(
+        synthesize,
+        out,
+        scenarios,
+        shards=shards,
+        seed=seed,
+        workers=workers or default_workers(),
+        executor=executor,
+        scheduler=scheduler,
+        overwrite=overwrite,
     )
+    typer.echo(summary.describe())
 
 
 @app.command()
@@ -603,13 +543,7 @@ def demo(
     """Run the whole pipeline on generated traffic: synth, convert, the paper's Table I, previews."""
     from occsim.demo import run_demo
 
-    summary = _run(run_demo, out, scenarios=scenarios, steps=steps, workers=workers)
-    typer.echo("\n" + summary.table.read_text())
-    stages = ", ".join(f"{k.split(':')[0]} {v:.0f} s" for k, v in summary.seconds.items())
-    parts = ", ".join(f"{k} {v:.0f} s" for k, v in summary.table_seconds.items())
-    typer.echo(f"time per stage: {stages} (the table's: {parts})")
-    typer.echo("images:  " + "\n         ".join(str(p) for p in summary.images))
-    typer.echo(f"metrics: {summary.table} (table), {summary.metrics} (JSON)")
+    typer.echo(_run(run_demo, out, scenarios=scenarios, steps=steps, workers=workers).describe())
 
 
 @app.command()
@@ -628,7 +562,6 @@ def occlude(
 
     The defaults are the paper's protocol: --prob P is one level of its Table I sweep, --prob 0 its training variant.
     """
-    from occsim.occlude import format_summary
     from occsim.occlude import occlude as run
 
     summary = _run(
@@ -642,7 +575,7 @@ def occlude(
         resume=resume,
         overwrite=overwrite,
     )
-    typer.echo(format_summary(summary, draw))
+    typer.echo(summary.describe())
     if not summary.tally.samples:
         _fail(f"no sample was made; the summary above says why (`occsim info {scenes}` shows what the scenes hold)")
 

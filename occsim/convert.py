@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from occsim import units
 from occsim.config import STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
 from occsim.datasets.output import ShardWriter, Written, claim_output, finish
@@ -119,6 +120,45 @@ class ConvertSummary:
     shards: int
     shards_resumed: int
     seconds: float
+
+    def describe(self) -> str:
+        """What ``occsim convert`` prints when it is done: what was written, and anything odd it met."""
+        t = self.tally
+        lines = [
+            f"wrote {self.out}: {t.scenarios} scenarios in {self.shards} shards"
+            + (f" ({self.shards_resumed} kept from the interrupted run)" if self.shards_resumed else ""),
+            f"  tracks        {t.tracks} (" + ", ".join(f"{k} {v}" for k, v in t.tracks_by_type.items() if v) + ")",
+            f"  map features  {t.map_features} ("
+            + ", ".join(f"{k} {v}" for k, v in t.map_features_by_kind.items() if v)
+            + ")",
+            f"  bytes         {units.size(t.bytes_in)} in, {units.size(self.bytes_out)} out"
+            + (f" ({self.bytes_out / t.bytes_in:.2f}x)" if t.bytes_in else ""),
+            f"  time          {self.seconds:.1f} s ({units.rate(t.scenarios, self.seconds):.0f} scenarios/s)",
+        ]
+        odd = {
+            "without map features": t.no_map,
+            "with track gaps": t.track_gaps,
+            "with the SDC invalid at the current step": t.sdc_invalid_at_current,
+        }
+        notes = [f"{v} {k}" for k, v in odd.items() if v]
+        if t.single_point_polylines:
+            notes.append(f"{t.single_point_polylines} single-point polylines")
+        if notes:
+            lines.append("  converted as they are: scenarios " + "; ".join(notes))
+        carrying = [f"{v} with {k.replace('_', ' ')}" for k, v in t.scenarios_with.items() if v]
+        if carrying:
+            lines.append("  kept undecoded, byte for byte: scenarios " + ", ".join(carrying))
+        if t.skipped:
+            rest = sum(bool(s.get("rest_of_file")) for s in t.skipped)
+            lines.append(
+                f"  skipped       {len(t.skipped) - rest} records"
+                + (f", and the rest of {rest} file(s) past the damage named" if rest else "")
+                + ":"
+            )
+            lines += [f"    {s['path']}, record {s['record']}: {s['reason']}" for s in t.skipped[:20]]
+            if len(t.skipped) > 20:
+                lines.append(f"    ... and {len(t.skipped) - 20} more (listed in the manifest)")
+        return "\n".join(lines)
 
 
 def resolve_inputs(inputs: list[str]) -> list[Path]:

@@ -29,6 +29,19 @@ class DemoSummary:
     table_seconds: dict[str, float] = field(default_factory=dict)
     """Where the table's time went: making the samples sets, training the rows, scoring them."""
 
+    def describe(self) -> str:
+        stages = ", ".join(f"{k.split(':')[0]} {v:.0f} s" for k, v in self.seconds.items())
+        parts = ", ".join(f"{k} {v:.0f} s" for k, v in self.table_seconds.items())
+        return "\n".join(
+            [
+                "",
+                self.table.read_text(),
+                f"time per stage: {stages} (the table's: {parts})",
+                "images:  " + "\n         ".join(str(p) for p in self.images),
+                f"metrics: {self.table} (table), {self.metrics} (JSON)",
+            ]
+        )
+
 
 def _stage(summary: DemoSummary, name: str, number: int, total: int):
     print(f"\n[{number}/{total}] {name}", flush=True)

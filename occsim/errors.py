@@ -19,6 +19,10 @@ class OccsimError(Exception):
     """A problem with the user's input or arguments, reported without a traceback."""
 
 
+class ArgumentError(OccsimError, ValueError):
+    """A bad argument: reported to the user in one line, and a ``ValueError`` to a Python caller."""
+
+
 class RecordError(OccsimError):
     """A record that cannot be read, named by file and record index."""
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from occsim import units
 from occsim.datasets.scenes import SCENES_SCHEMA, iter_shard, read_scenes
 from occsim.errors import OccsimError
 from occsim.scene import Scene
@@ -30,6 +31,9 @@ class ExportSummary:
     scenarios: int
     bytes: int
     seconds: float
+
+    def describe(self) -> str:
+        return f"wrote {self.out}: {self.scenarios} scenarios, {units.size(self.bytes)} in {self.seconds:.1f} s"
 
 
 def _source(scenes: Path) -> tuple[Iterator[Scene], int]:

@@ -104,12 +104,41 @@ class OccludeTask:
 
 @dataclass
 class OccludeSummary:
+    """What ``occlude`` did: the dataset's counts, bytes out, and the configuration it drew with."""
+
     out: str
     tally: SampleTally
     bytes_out: int
     shards: int
     shards_resumed: int
     seconds: float
+    config: OccludeConfig
+
+    def describe(self) -> str:
+        """What ``occsim occlude`` prints when it is done: what was written, and what its labels hold."""
+        t, config = self.tally, self.config
+        lines = [
+            f"wrote {self.out}: {t.samples} samples from {t.scenes} scenes in {self.shards} shards"
+            + (f" ({self.shards_resumed} kept from the interrupted run)" if self.shards_resumed else ""),
+            f"  observability  p = {config.prob}, interest {config.interest}, visibility {config.visibility}",
+            f"  protocol       {config.as_dict()['protocol']}",
+            f"  agents at t    {t.hidden_agents} hidden, {t.observed_agents} observed (the egos left out)",
+            f"  anchors        {t.anchors} ({t.occlusion_anchors} in occlusions, {t.occupied_anchors} occupied)",
+            f"  targets        {t.occluded_targets} hidden agents in the occlusions of interest, one anchor each"
+            + (f"; {t.labels_unmatched} without an anchor" if t.labels_unmatched else "")
+            + (f"; {t.labels_far} with theirs beyond 1.5 spacings" if t.labels_far else "")
+            + f"; the farthest {t.label_reach_m:.2f} m from its anchor",
+        ]
+        if config.interest == Interest.single and t.samples:
+            lines.append(
+                f"  interest       {t.interest_with_hidden / t.samples:.0%} of samples hide an agent in it"
+                f" (the paper aims for half); {t.without_interest_occluder} had no occluder within "
+                f"{GEOMETRY.single_occluder_radius_m:g} m"
+            )
+        lines.append(f"  time           {self.seconds:.1f} s ({t.samples / max(self.seconds, 1e-9):.0f} samples/s)")
+        if t.without_sample:
+            lines.append("  no sample for  " + "; ".join(f"{v} x {k}" for k, v in t.without_sample.items()))
+        return "\n".join(lines)
 
 
 def samples_of(scenes: list[Scene], config: OccludeConfig) -> tuple[list[Sample], dict[str, int]]:
@@ -278,32 +307,5 @@ def occlude(
         )
         finish(out, manifest)
     return OccludeSummary(
-        str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done), time.perf_counter() - started
+        str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done), time.perf_counter() - started, config
     )
-
-
-def format_summary(summary: OccludeSummary, config: OccludeConfig) -> str:
-    """What ``occsim occlude`` prints when it is done: what was written, and what its labels hold."""
-    t = summary.tally
-    lines = [
-        f"wrote {summary.out}: {t.samples} samples from {t.scenes} scenes in {summary.shards} shards"
-        + (f" ({summary.shards_resumed} kept from the interrupted run)" if summary.shards_resumed else ""),
-        f"  observability  p = {config.prob}, interest {config.interest}, visibility {config.visibility}",
-        f"  protocol       {config.as_dict()['protocol']}",
-        f"  agents at t    {t.hidden_agents} hidden, {t.observed_agents} observed (the egos left out)",
-        f"  anchors        {t.anchors} ({t.occlusion_anchors} in occlusions, {t.occupied_anchors} occupied)",
-        f"  targets        {t.occluded_targets} hidden agents in the occlusions of interest, one anchor each"
-        + (f"; {t.labels_unmatched} without an anchor" if t.labels_unmatched else "")
-        + (f"; {t.labels_far} with theirs beyond 1.5 spacings" if t.labels_far else "")
-        + f"; the farthest {t.label_reach_m:.2f} m from its anchor",
-    ]
-    if config.interest == Interest.single and t.samples:
-        lines.append(
-            f"  interest       {t.interest_with_hidden / t.samples:.0%} of samples hide an agent in it"
-            f" (the paper aims for half); {t.without_interest_occluder} had no occluder within "
-            f"{GEOMETRY.single_occluder_radius_m:g} m"
-        )
-    lines.append(f"  time           {summary.seconds:.1f} s ({t.samples / max(summary.seconds, 1e-9):.0f} samples/s)")
-    if t.without_sample:
-        lines.append("  no sample for  " + "; ".join(f"{v} x {k}" for k, v in t.without_sample.items()))
-    return "\n".join(lines)

@@ -127,6 +127,9 @@ class TableSummary:
     results: dict
     seconds: dict[str, float] = field(default_factory=dict)
 
+    def describe(self) -> str:
+        return f"\n{self.table.read_text()}\nwrote {self.table}, {self.metrics} and {self.plot}"
+
 
 def build_table(
     scenes: str | Path,

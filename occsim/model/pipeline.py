@@ -94,6 +94,15 @@ class TrainSummary:
     samples_per_second: float
     loss: dict
 
+    def describe(self) -> str:
+        if self.variant == Variant.prior:
+            return f"wrote {self.out}: the occupancy prior, fitted on {self.samples} samples"
+        loss = ", ".join(f"{k} {v:.3f}" for k, v in self.loss.items())
+        return (
+            f"wrote {self.out}: {self.steps} steps, {self.samples} samples this run "
+            f"({self.samples_per_second:.1f} samples/s){'; loss ' + loss if loss else ''}"
+        )
+
 
 def _occupancy_pos_weight(samples: str | Path) -> float:
     """The weight that balances the occupied class against the free one in a samples dataset's labels:

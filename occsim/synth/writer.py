@@ -26,8 +26,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from occsim import units
 from occsim.config import TIMING
-from occsim.errors import OccsimError
+from occsim.errors import ArgumentError, OccsimError
 from occsim.executor import Executor, Kind, report, run_tasks
 from occsim.synth.layouts import VARIANTS, Layout, layout
 from occsim.synth.traffic import SIGNAL_CAUTION, SIGNAL_GO, SIGNAL_STOP, Traffic, simulate
@@ -58,13 +59,21 @@ _SIGNAL_CODES = {
 
 @dataclass(frozen=True)
 class SynthSummary:
-    """What ``synthesize`` wrote: counts, total size (bytes), wall time (s) and the files."""
+    """What ``synthesize`` wrote: where, counts, total size (bytes), wall time (s) and the files."""
 
+    out: Path
     scenarios: int
     tracks: int
     bytes: int
     seconds: float
     files: tuple[Path, ...]
+
+    def describe(self) -> str:
+        return (
+            f"wrote {len(self.files)} file(s) under {self.out}: {self.scenarios} scenarios, {self.tracks} tracks, "
+            f"{units.size(self.bytes)} in {self.seconds:.1f} s ({units.rate(self.scenarios, self.seconds):.0f} "
+            "scenarios/s)"
+        )
 
 
 def synthesize(
@@ -90,17 +99,17 @@ def synthesize(
     per shard; the bytes are the same whatever runs them.
 
     Raises:
-        ValueError: a count below 1, more shards than scenarios, a negative seed, or a ``.tfrecord``
+        ArgumentError: (a ValueError) a count below 1, more shards than scenarios, a negative seed, or a ``.tfrecord``
             file name given for several shards.
         OccsimError: ``out`` is there already (without ``overwrite``), or holds files synth did not write.
     """
     for name, value in (("scenarios", scenarios), ("shards", shards), ("workers", workers)):
         if int(value) != value or value < 1:
-            raise ValueError(f"{name} must be a whole number of at least 1, got {value!r}")
+            raise ArgumentError(f"{name} must be a whole number of at least 1, got {value!r}")
     if shards > scenarios:
-        raise ValueError(f"shards ({shards}) cannot exceed scenarios ({scenarios}): a shard would be empty")
+        raise ArgumentError(f"shards ({shards}) cannot exceed scenarios ({scenarios}): a shard would be empty")
     if int(seed) != seed or seed < 0:
-        raise ValueError(f"seed must be a whole number of at least 0, got {seed!r}")
+        raise ArgumentError(f"seed must be a whole number of at least 0, got {seed!r}")
     files = _claim(Path(out), shards, overwrite)
     tasks = [(str(path), seed, i * scenarios // shards, (i + 1) * scenarios // shards) for i, path in enumerate(files)]
     start = time.perf_counter()
@@ -114,6 +123,7 @@ def synthesize(
         progress,
     )
     return SynthSummary(
+        out=Path(out),
         scenarios=scenarios,
         tracks=sum(tracks for tracks, _ in results),
         bytes=sum(size for _, size in results),
@@ -136,7 +146,7 @@ def _claim(out: Path, shards: int, overwrite: bool) -> list[Path]:
         out.parent.mkdir(parents=True, exist_ok=True)
         return [out]
     if out.suffix == ".tfrecord":
-        raise ValueError(f"{out} names one file but shards is {shards}; give a folder for several shards")
+        raise ArgumentError(f"{out} names one file but shards is {shards}; give a folder for several shards")
     if out.exists() and not out.is_dir():
         raise OccsimError(f"{out} is a file; --out takes a .tfrecord name or a folder")
     out.mkdir(parents=True, exist_ok=True)
