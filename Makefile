@@ -32,7 +32,7 @@ lint: setup
 
 # Regenerate the files made from the code: schemas/, docs/format.md's tables, docs/cli.md.
 docs: setup
-	$(BIN)/python -m occsim.datasets.schemas
+	$(BIN)/python -m tools.schemas
 	$(BIN)/typer occsim.cli utils docs --name occsim --output docs/cli.md
 
 # The previews in docs/images: the real WOMD scene in ../shared/womd/ and a generated one.

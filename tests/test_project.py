@@ -27,7 +27,7 @@ def test_help_never_imports_tensorflow_or_pyarrow():
 
 
 def test_schemas_and_format_doc_are_generated_from_the_code():
-    from occsim.datasets.schemas import expected_files
+    from tools.schemas import expected_files
 
     for path, content in expected_files().items():
         assert path.read_text() == content, f"{path} is stale: run `make docs`"

@@ -1,0 +1,1 @@
+"""Developer tools that generate files from the code; not part of the installed package."""
