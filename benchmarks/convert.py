@@ -27,7 +27,7 @@ def child(mode: str, paths: list[str], out: str) -> dict:
     """One measurement, in this (fresh) process."""
     if mode == "decode":
         return decode_only(paths)
-    from occsim.convert import convert
+    from occsim.womd.convert import convert
 
     shutil.rmtree(out, ignore_errors=True)
     start = time.perf_counter()

@@ -125,8 +125,8 @@ def child(mode: str, args: list[str]) -> dict:
     if mode == "decode":
         return decode_only(args)
     loading = time.perf_counter()
-    from occsim.occlude import occlude
-    from occsim.protocol import OccludeConfig
+    from occsim.occlusion.config import OccludeConfig
+    from occsim.occlusion.occlude import occlude
 
     scenes, out = args
     shutil.rmtree(out, ignore_errors=True)
@@ -142,8 +142,8 @@ def measure(mode: str, args: list) -> dict:
 
 def scenes_of(paths: list[Path], name: str) -> Path:
     """The corpus converted once to a scenes dataset (again when an older occsim made it)."""
-    from occsim.convert import convert
     from occsim.datasets.scenes import SCENES_SCHEMA_VERSION
+    from occsim.womd.convert import convert
 
     out = WORK / name
     made = out / "manifest.json"

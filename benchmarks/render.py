@@ -28,8 +28,8 @@ def main() -> int:
     if not REAL.exists():
         print(f"skipped: the real WOMD scene is not at {REAL}")
         return 0
-    from occsim.observability import make_sample
-    from occsim.protocol import OccludeConfig
+    from occsim.occlusion.config import OccludeConfig
+    from occsim.occlusion.samples import make_sample
     from occsim.render import draw_sample, draw_scene, observability_panels, render
     from occsim.womd.scenario import decode_scenario
     from occsim.womd.tfrecord import read_records

@@ -22,7 +22,7 @@ RUNS = (("local", 1), ("local", 2), ("dask", 1), ("dask", 2))
 
 
 def child(executor: str, workers: int, paths: list[str]) -> dict:
-    from occsim.convert import convert
+    from occsim.womd.convert import convert
 
     out = WORK / f"scale-{executor}-{workers}"
     shutil.rmtree(out, ignore_errors=True)

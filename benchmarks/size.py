@@ -28,10 +28,10 @@ import pyarrow.parquet as pq
 from corpus import REAL, WORK, make_corpus
 
 from occsim.config import STORAGE
-from occsim.convert import convert
 from occsim.datasets.output import ShardWriter
 from occsim.datasets.scenes import MM_COLUMNS, SCENES_SCHEMA, UNDECODED_COLUMNS
-from occsim.export import export
+from occsim.womd.convert import convert
+from occsim.womd.export import export
 from occsim.womd.protos import official
 from occsim.womd.tfrecord import read_records, write_records
 

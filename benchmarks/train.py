@@ -59,13 +59,13 @@ DRAW_EPOCHS = 4
 
 def make_samples(scenarios: int) -> Path:
     """The samples of ``scenarios`` generated scenarios (occ. inf.), made once for each version of the schemas."""
-    from occsim.convert import convert
     from occsim.datasets.manifest import MANIFEST, Manifest
     from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION
     from occsim.datasets.scenes import SCENES_SCHEMA_VERSION
-    from occsim.occlude import occlude
-    from occsim.protocol import OccludeConfig
+    from occsim.occlusion.config import OccludeConfig
+    from occsim.occlusion.occlude import occlude
     from occsim.synth import synthesize
+    from occsim.womd.convert import convert
 
     folder = WORK / f"train-{scenarios}"
     samples = folder / "samples"
@@ -184,7 +184,7 @@ def measure(name: str, samples: Path, args: argparse.Namespace) -> dict:
 def draw_rates(scenes: Path, workers: tuple[int, ...]) -> dict[int, float]:
     """Samples per second that ``SceneDraws`` makes over ``DRAW_EPOCHS`` epochs of ``scenes``, by worker count."""
     from occsim.model.draws import SceneDraws
-    from occsim.protocol import Ego, OccludeConfig, parse_times
+    from occsim.occlusion.config import Ego, OccludeConfig, parse_times
 
     times, random_times = parse_times(["random:1"])
     config = OccludeConfig(ego=Ego.all, times=times, random_times=random_times)

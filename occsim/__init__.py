@@ -11,12 +11,12 @@ __version__ = "0.1.0"
 _LAZY = {
     "read_scenes": "occsim.datasets.scenes",
     "Scene": "occsim.scene",
-    "convert": "occsim.convert",
-    "export": "occsim.export",
+    "convert": "occsim.womd.convert",
+    "export": "occsim.womd.export",
     "read_samples": "occsim.datasets.samples",
     "Sample": "occsim.sample",
-    "occlude": "occsim.occlude",
-    "OccludeConfig": "occsim.protocol",
+    "occlude": "occsim.occlusion.occlude",
+    "OccludeConfig": "occsim.occlusion.config",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -21,9 +21,8 @@ import typer
 
 from occsim.config import GEOMETRY, STORAGE, TIMING
 from occsim.errors import OnError
-from occsim.executor import Kind
 from occsim.model.config import TrainConfig, Variant
-from occsim.protocol import (
+from occsim.occlusion.config import (
     Ego,
     Interest,
     Label,
@@ -34,6 +33,7 @@ from occsim.protocol import (
     Query,
     Sampler,
 )
+from occsim.running.local import Kind
 
 app = typer.Typer(
     name="occsim",
@@ -215,7 +215,7 @@ def convert(
     ] = OnError.fail,
 ):
     """Convert WOMD Scenario TFRecords into a sharded Parquet scenes dataset, one row per scenario."""
-    from occsim.convert import convert as run
+    from occsim.womd.convert import convert as run
 
     summary = _run(
         run,
@@ -245,7 +245,7 @@ def info(
     ] = False,
 ):
     """Counts, schema version and provenance of a dataset, once its shards are checked against its manifest."""
-    from occsim.info import dataset_info, format_info, scenario_ids
+    from occsim.datasets.info import dataset_info, format_info, scenario_ids
 
     if ids:
         typer.echo("\n".join(_run(scenario_ids, dataset)))
@@ -267,7 +267,7 @@ def export(
 
     Fields come back as convert read them (lidar and camera tokens byte for byte), positions to the millimetre.
     """
-    from occsim.export import export as run
+    from occsim.womd.export import export as run
 
     typer.echo(_run(run, scenes, out, overwrite=overwrite).describe())
 
@@ -477,8 +477,8 @@ def table(
     Scene Informer, trajectory prediction trained on full and on limited observability, occlusion inference only,
     and a non-learned occupancy prior, each scored at p = 0, 0.25, 0.5, 0.75 and 1. Every stage resumes.
     """
-    from occsim.table import TIMES as TABLE_TIMES
-    from occsim.table import build_table
+    from occsim.model.table import TIMES as TABLE_TIMES
+    from occsim.model.table import build_table
 
     summary = _run(
         build_table,
@@ -514,7 +514,7 @@ def synth(
     ] = False,
 ):
     """Generate WOMD-format Scenario TFRecords of synthetic traffic, for demos, tests and benchmarks."""
-    from occsim.executor import default_workers
+    from occsim.running.local import default_workers
     from occsim.synth import synthesize
 
     summary = _run(
@@ -562,7 +562,7 @@ def occlude(
 
     The defaults are the paper's protocol: --prob P is one level of its Table I sweep, --prob 0 its training variant.
     """
-    from occsim.occlude import occlude as run
+    from occsim.occlusion.occlude import occlude as run
 
     summary = _run(
         run,

@@ -83,11 +83,11 @@ def run_demo(
 
     Each scenario gives samples from every ego at ``times`` times drawn in 10..50.
     """
-    from occsim.convert import convert
     from occsim.model.pipeline import evaluate
+    from occsim.model.table import build_table, sweep_set
     from occsim.render import render_dataset
     from occsim.synth import synthesize
-    from occsim.table import build_table, sweep_set
+    from occsim.womd.convert import convert
 
     out = Path(out)
     _claim(out, overwrite)

@@ -427,8 +427,8 @@ PANELS = (
 
 def observability_panels(scene: Scene, seed: int = 0, range_m: float = GEOMETRY.range_m) -> list:
     """The four samples of :data:`PANELS` for a scene's SDC at its current step."""
-    from occsim.observability import make_sample
-    from occsim.protocol import OccludeConfig
+    from occsim.occlusion.config import OccludeConfig
+    from occsim.occlusion.samples import make_sample
 
     panels = []
     for title, options in PANELS:

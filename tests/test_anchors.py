@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from occsim.anchors import (
+from occsim.config import ANCHORS
+from occsim.occlusion.anchors import (
     corridor,
     grid_anchors,
     label_footprint,
@@ -20,7 +21,6 @@ from occsim.anchors import (
     poisson_anchors,
     uniform_anchors,
 )
-from occsim.config import ANCHORS
 from tests import geometry_reference as ref
 
 PROPERTY = settings(max_examples=100, deadline=None)

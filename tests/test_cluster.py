@@ -10,10 +10,10 @@ import time
 import pyarrow.parquet as pq
 import pytest
 
-from occsim.convert import convert
 from occsim.errors import OccsimError
-from occsim.occlude import occlude
-from occsim.protocol import OccludeConfig
+from occsim.occlusion.config import OccludeConfig
+from occsim.occlusion.occlude import occlude
+from occsim.womd.convert import convert
 from tests.factories import small_scenario, write_scenarios
 from tests.test_occlude import queue_scenario
 

@@ -18,10 +18,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from occsim.config import STORAGE
-from occsim.convert import convert
 from occsim.datasets.scenes import SCENES_SCHEMA_VERSION, read_scenes
 from occsim.errors import OccsimError, RecordError
-from occsim.executor import start_method
+from occsim.running.local import start_method
+from occsim.womd.convert import convert
 from occsim.womd.scenario import decode_scenario
 from tests.factories import framed, protos, run_cli, small_scenario, tf_example_record, write_scenarios
 from tests.womd_reference import from_scene, reference
@@ -111,7 +111,7 @@ def test_two_runs_and_two_worker_counts_give_identical_rows(inputs, tmp_path):
 @pytest.mark.slow
 def test_workers_from_a_fork_server_while_another_thread_runs(inputs, tmp_path):
     # a fresh interpreter runs no other thread (this one may: an earlier test's Dask client)
-    code = "from occsim.convert import convert; from occsim.executor import start_method; "
+    code = "from occsim.womd.convert import convert; from occsim.running.local import start_method; "
     code += "print(start_method(convert).get_start_method())"
     fresh = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert fresh.stdout.strip() == "fork"
@@ -313,7 +313,7 @@ def test_a_folder_with_other_files_is_refused(inputs, tmp_path):
 
 
 def test_an_interrupted_run_resumes_to_the_same_rows(inputs, tmp_path, monkeypatch):
-    import occsim.convert as module
+    import occsim.womd.convert as module
 
     convert([str(inputs)], tmp_path / "clean", shard_size=3, workers=1, progress=False)
     calls = {"n": 0}

@@ -11,7 +11,7 @@ import pytest
 
 from occsim.datasets.output import ShardWriter, shard_files
 from occsim.datasets.scenes import _AHEAD, HEIGHT_COLUMNS, SCENES_SCHEMA, iter_shard
-from occsim.occlude import GEOMETRY_COLUMNS
+from occsim.occlusion.occlude import GEOMETRY_COLUMNS
 
 SCHEMA = pa.schema([("scenario_id", pa.string()), ("value", pa.int64())])
 
@@ -51,7 +51,7 @@ def test_a_failed_write_behind_is_raised_and_abort_leaves_nothing(tmp_path):
 @pytest.fixture(scope="module")
 def scenes_dataset(tmp_path_factory) -> list[str]:
     """Three shards of 40 scenes: three row groups each, the last one short."""
-    from occsim.convert import convert
+    from occsim.womd.convert import convert
     from tests.factories import small_scenario, write_scenarios
 
     folder = tmp_path_factory.mktemp("scenes")

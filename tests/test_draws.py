@@ -9,12 +9,12 @@ import shutil
 import numpy as np
 import pytest
 
-from occsim.convert import convert
 from occsim.datasets.samples import read_samples
 from occsim.errors import OccsimError
 from occsim.model.draws import SceneDraws, draw_seed
-from occsim.occlude import occlude
-from occsim.protocol import OccludeConfig, parse_times
+from occsim.occlusion.config import OccludeConfig, parse_times
+from occsim.occlusion.occlude import occlude
+from occsim.womd.convert import convert
 from tests.factories import run_cli, write_scenarios
 from tests.test_occlude import queue_scenario
 

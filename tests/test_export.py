@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 
-from occsim.convert import convert
 from occsim.datasets.scenes import read_scenes
 from occsim.errors import OccsimError
-from occsim.export import export
+from occsim.womd.convert import convert
 from occsim.womd.encode import scene_to_proto
+from occsim.womd.export import export
 from occsim.womd.scenario import decode_scenario
 from occsim.womd.tfrecord import read_records
 from tests.factories import box_scene, protos, run_cli, small_scenario, with_sensor_fields, write_scenarios
@@ -153,7 +153,7 @@ def test_a_scene_made_in_memory_exports_with_every_field_set():
 
 
 def test_a_scene_that_cannot_be_written_stops_export_naming_it_and_leaves_no_file(tmp_path, monkeypatch):
-    import occsim.export
+    import occsim.womd.export
 
     write_scenarios(tmp_path / "in.tfrecord", [small_scenario(i) for i in range(3)])
     convert([str(tmp_path / "in.tfrecord")], tmp_path / "scenes", workers=1, progress=False)
@@ -164,7 +164,7 @@ def test_a_scene_that_cannot_be_written_stops_export_naming_it_and_leaves_no_fil
             raise ValueError("Value out of range: 9")
         return scene_to_proto(scene)
 
-    monkeypatch.setattr(occsim.export, "scene_to_proto", encode)
+    monkeypatch.setattr(occsim.womd.export, "scene_to_proto", encode)
     with pytest.raises(OccsimError, match=rf"scenes, scenario {second}: not a valid Scenario \(Value out of range"):
         export(tmp_path / "scenes", tmp_path / "out.tfrecord", progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.tfrecord", "scenes"]

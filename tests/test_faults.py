@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from occsim.convert import convert
 from occsim.datasets.output import claim_output
 from occsim.errors import OccsimError
-from occsim.occlude import occlude
-from occsim.protocol import OccludeConfig
+from occsim.occlusion.config import OccludeConfig
+from occsim.occlusion.occlude import occlude
 from occsim.synth import synthesize
+from occsim.womd.convert import convert
 from occsim.womd.tfrecord import frame, read_records
 from tests.factories import run_cli, small_scenario
 
@@ -229,7 +229,7 @@ def test_a_worker_that_never_read_the_manifest_still_refuses_a_damaged_shard(cop
     # a fork server's or Dask's worker: the task carries the digest its process never read
     from occsim.datasets import output
     from occsim.model.draws import SceneDraws, _examples_of, _Task
-    from occsim.occlude import OccludeTask, _occlude_shard
+    from occsim.occlusion.occlude import OccludeTask, _occlude_shard
 
     shard = copied_scenes / "scenes-00000-00001.parquet"
     draws = SceneDraws(copied_scenes, OccludeConfig(), workers=0)
@@ -442,7 +442,7 @@ def test_render_refuses_what_it_would_draw_wrongly_or_ignore(scenes, tmp_path):
 
 def test_demo_and_table_never_clear_a_folder_they_did_not_make(scenes, tmp_path):
     from occsim.demo import run_demo
-    from occsim.table import build_table
+    from occsim.model.table import build_table
 
     mine = tmp_path / "mine"
     mine.mkdir()

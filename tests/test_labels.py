@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from occsim.errors import OccsimError
-from occsim.observability import egos_of, make_sample, times_of
-from occsim.protocol import Interest, OccludeConfig, parse_times, resolve_prob
+from occsim.occlusion.config import Interest, OccludeConfig, parse_times, resolve_prob
+from occsim.occlusion.samples import egos_of, make_sample, times_of
 from occsim.types import ObjectType
 from tests.factories import box_scene
 

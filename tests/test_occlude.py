@@ -12,11 +12,11 @@ import pyarrow.parquet as pq
 import pytest
 import shapely
 
-from occsim.convert import convert
 from occsim.datasets.samples import read_samples
 from occsim.errors import OccsimError
-from occsim.occlude import occlude
-from occsim.protocol import OccludeConfig
+from occsim.occlusion.config import OccludeConfig
+from occsim.occlusion.occlude import occlude
+from occsim.womd.convert import convert
 from tests import geometry_reference as ref
 from tests.factories import protos, run_cli, write_scenarios
 
@@ -145,7 +145,7 @@ def test_rows_do_not_depend_on_workers_but_on_the_seed(generated_scenes, tmp_pat
 
 
 def test_a_stopped_run_resumes_to_the_same_rows_and_records_its_inputs(generated_scenes, tmp_path, monkeypatch):
-    import occsim.occlude as module
+    import occsim.occlusion.occlude as module
 
     config = OccludeConfig(prob=0.5, seed=2)
     occlude(generated_scenes, tmp_path / "whole", config, workers=1, progress=False)

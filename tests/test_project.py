@@ -55,16 +55,17 @@ def test_missing_protos_get_one_message_that_says_how_to_install(monkeypatch):
 
 def _library_calls():
     """Each command's callback, and the library callables whose parameters its options stand for."""
-    from occsim import cli, demo, export, info, render, table
-    from occsim import convert as convert_stage
-    from occsim import occlude as occlude_stage
-    from occsim.model import pipeline
-    from occsim.protocol import OccludeConfig
+    from occsim import cli, demo, render
+    from occsim.datasets import info
+    from occsim.model import pipeline, table
+    from occsim.occlusion import occlude
+    from occsim.occlusion.config import OccludeConfig
     from occsim.synth import writer
+    from occsim.womd import convert, export
 
     return {
-        "convert": [convert_stage.convert],
-        "occlude": [occlude_stage.occlude, OccludeConfig, OccludeConfig.from_options],
+        "convert": [convert.convert],
+        "occlude": [occlude.occlude, OccludeConfig, OccludeConfig.from_options],
         "train": [pipeline.train_on_samples, OccludeConfig, OccludeConfig.from_options],
         "eval": [pipeline.evaluate],
         "render": [render.render_dataset],

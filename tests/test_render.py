@@ -11,12 +11,12 @@ from matplotlib import colormaps
 from matplotlib import image as mpimg
 from matplotlib.colors import to_rgb
 
-from occsim.convert import convert
 from occsim.errors import OccsimError
-from occsim.observability import make_sample
-from occsim.protocol import OccludeConfig
+from occsim.occlusion.config import OccludeConfig
+from occsim.occlusion.samples import make_sample
 from occsim.render import COLORS, MODE_CMAP, Prediction, draw_predictions, draw_sample, render, render_dataset
 from occsim.scene import Scene
+from occsim.womd.convert import convert
 from tests.factories import box_scene, run_cli, write_scenarios
 from tests.test_occlude import queue_scenario
 

@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from occsim.convert import convert
 from occsim.errors import OccsimError
-from occsim.table import ROWS, SWEEP, build_table, sample_sets, sweep_set
+from occsim.model.table import ROWS, SWEEP, build_table, sample_sets, sweep_set
+from occsim.womd.convert import convert
 from tests.factories import run_cli
 
 pytest.importorskip("tensorflow")
@@ -66,7 +66,7 @@ def test_the_table_has_every_row_group_scored_on_every_level(table):
 
 def test_a_finished_table_is_not_redone_and_other_options_are_refused(table, scenes, monkeypatch):
     import occsim.model.pipeline as pipeline
-    import occsim.occlude as occlude
+    import occsim.occlusion.occlude as occlude
 
     def redone(*args, **kwargs):
         raise AssertionError("a finished stage ran again")

@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from occsim.convert import convert
-from occsim.occlude import occlude
-from occsim.protocol import OccludeConfig
+from occsim.occlusion.config import OccludeConfig
+from occsim.occlusion.occlude import occlude
+from occsim.womd.convert import convert
 from tests.factories import run_cli, write_scenarios
 from tests.test_occlude import queue_scenario
 

@@ -29,10 +29,10 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from occsim.convert import convert
 from occsim.datasets.scenes import check_positions
 from occsim.errors import RecordError
 from occsim.womd import kernel
+from occsim.womd.convert import convert
 from occsim.womd.scenario import UnknownFieldError, decode_scenario, describe_bad_record
 from occsim.womd.tfrecord import read_records, write_records
 from occsim.womd.wire import FIXED32, FIXED64, LEN, VARINT, WireError, next_field

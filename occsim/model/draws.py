@@ -24,9 +24,9 @@ import numpy as np
 from occsim.datasets.manifest import MANIFEST, Manifest, file_digest
 from occsim.datasets.output import parquet_file, reading, shard_files, verify_shard
 from occsim.datasets.scenes import SCENES_SCHEMA_VERSION, table_to_scenes
-from occsim.executor import default_workers, ordered_map, worker_pool
-from occsim.occlude import GEOMETRY_COLUMNS, samples_of
-from occsim.protocol import OccludeConfig
+from occsim.occlusion.config import OccludeConfig
+from occsim.occlusion.occlude import GEOMETRY_COLUMNS, samples_of
+from occsim.running.local import default_workers, ordered_map, worker_pool
 
 AHEAD_PER_WORKER = 2
 """Row groups each worker may have made and not yet handed to training: the queue's bound."""

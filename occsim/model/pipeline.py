@@ -29,7 +29,7 @@ from occsim.model import backend, metrics
 from occsim.model.config import Variant
 from occsim.model.draws import SceneDraws
 from occsim.model.prior import OccupancyPrior
-from occsim.protocol import OccludeConfig
+from occsim.occlusion.config import OccludeConfig
 from occsim.sample import Sample
 from occsim.types import ObjectType
 

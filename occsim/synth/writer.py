@@ -29,7 +29,7 @@ import numpy as np
 from occsim import units
 from occsim.config import TIMING
 from occsim.errors import ArgumentError, OccsimError
-from occsim.executor import Executor, Kind, report, run_tasks
+from occsim.running.local import Executor, Kind, report, run_tasks
 from occsim.synth.layouts import VARIANTS, Layout, layout
 from occsim.synth.traffic import SIGNAL_CAUTION, SIGNAL_GO, SIGNAL_STOP, Traffic, simulate
 from occsim.types import SignalState

@@ -24,8 +24,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from occsim.cluster import run_on_dask
 from occsim.errors import OccsimError
+from occsim.running.cluster import run_on_dask
 
 
 class Kind(StrEnum):

@@ -29,7 +29,7 @@ from occsim.datasets.scenes import (
     scenes_to_table,
 )
 from occsim.errors import OccsimError, OnError, RecordError
-from occsim.executor import Executor, Kind, report, run_tasks
+from occsim.running.local import Executor, Kind, report, run_tasks
 from occsim.scene import Scene, Undecoded
 from occsim.types import MapKind, ObjectType
 from occsim.womd.scenario import compile_decoder, decode_scenario, describe_bad_record

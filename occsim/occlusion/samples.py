@@ -19,12 +19,19 @@ from functools import cached_property
 import numpy as np
 import shapely
 
-from occsim.anchors import corridor, grid_anchors, label_footprint, label_matched, poisson_anchors, uniform_anchors
 from occsim.config import GEOMETRY, TIMING
 from occsim.geometry import hidden_masks, in_shadow, shadow_polygons, shadow_union
 from occsim.geometry.frames import rotate, to_ego
 from occsim.geometry.polylines import polylines_in_range
-from occsim.protocol import (
+from occsim.occlusion.anchors import (
+    corridor,
+    grid_anchors,
+    label_footprint,
+    label_matched,
+    poisson_anchors,
+    uniform_anchors,
+)
+from occsim.occlusion.config import (
     LABEL_REACH,
     TIME_DRAW,
     Ego,

@@ -31,9 +31,9 @@ from occsim.datasets.scenes import (
     iter_shard,
 )
 from occsim.errors import OccsimError
-from occsim.executor import Executor, Kind, report, run_tasks
-from occsim.observability import egos_of, make_samples, times_of
-from occsim.protocol import Interest, OccludeConfig
+from occsim.occlusion.config import Interest, OccludeConfig
+from occsim.occlusion.samples import egos_of, make_samples, times_of
+from occsim.running.local import Executor, Kind, report, run_tasks
 from occsim.sample import Sample
 from occsim.scene import Scene
 
@@ -243,7 +243,7 @@ def occlude(
 ) -> OccludeSummary:
     """Make a samples dataset at ``out`` from the scenes dataset at ``scenes``.
 
-    ``workers``, ``executor`` and ``scheduler`` say where it runs, as for :func:`occsim.convert.convert`.
+    ``workers``, ``executor`` and ``scheduler`` say where it runs, as for :func:`occsim.womd.convert.convert`.
 
     Raises:
         OccsimError: bad arguments, a damaged scenes dataset, or an output folder that is not safe to write.

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from occsim.datasets.manifest import MANIFEST, Manifest
 from occsim.errors import OccsimError
-from occsim.protocol import Ego, Interest, OccludeConfig, parse_times
+from occsim.occlusion.config import Ego, Interest, OccludeConfig, parse_times
 
 SWEEP = (0.0, 0.25, 0.5, 0.75, 1.0)
 """The paper's observability levels."""
@@ -155,7 +155,7 @@ def build_table(
             stage fails on bad input.
     """
     from occsim.model.pipeline import evaluate, train_on_samples
-    from occsim.occlude import occlude
+    from occsim.occlusion.occlude import occlude
 
     scenes, out = Path(scenes), Path(out)
     if not 0.0 < val_share < 1.0:
