@@ -13,14 +13,8 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from occsim.config import ANCHORS
-from occsim.occlusion.anchors import (
-    corridor,
-    grid_anchors,
-    label_footprint,
-    label_matched,
-    poisson_anchors,
-    uniform_anchors,
-)
+from occsim.occlusion.anchors import corridor, grid_anchors, poisson_anchors, uniform_anchors
+from occsim.occlusion.labels import label_footprint, label_matched
 from tests import geometry_reference as ref
 
 PROPERTY = settings(max_examples=100, deadline=None)

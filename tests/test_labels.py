@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from occsim.errors import OccsimError
 from occsim.occlusion.config import Interest, OccludeConfig, parse_times, resolve_prob
-from occsim.occlusion.samples import egos_of, make_sample, times_of
+from occsim.occlusion.egos import egos_of, times_of
+from occsim.occlusion.samples import make_sample
 from occsim.types import ObjectType
 from tests.factories import box_scene
 

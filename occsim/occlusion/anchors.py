@@ -1,8 +1,8 @@
-"""Anchors, the points a model is asked about, and their occupancy labels.
+"""Occlusion anchors, the points a model is asked about inside an occlusion.
 
-Samplers place occlusion anchors inside a region (the occlusion of interest,
-optionally cut by a query region such as :func:`corridor`); labellers mark which
-anchors hidden agents occupy. Every coordinate is in the region's frame (the
+Samplers place them inside a region (the occlusion of interest, optionally cut by a
+query region such as :func:`corridor`); :mod:`occsim.occlusion.labels` marks which of
+them hidden agents occupy. Every coordinate is in the region's frame (the
 ego frame at t in a sample), in metres. Every random draw comes from the
 ``numpy.random.Generator`` the caller passes, so a sample's anchors depend only
 on its seed. "Inside" a region includes its boundary.
@@ -14,10 +14,8 @@ import math
 
 import numpy as np
 import shapely
-from scipy.optimize import linear_sum_assignment
 
 from occsim.config import ANCHORS
-from occsim.geometry.boxes import in_box
 
 # Grids larger than this are refused rather than let a mistaken spacing or frame exhaust memory.
 _MAX_GRID_POINTS = 10_000_000
@@ -357,73 +355,9 @@ def corridor(path_xy: np.ndarray, width: float = ANCHORS.corridor_width_m) -> sh
     return line.buffer(width / 2.0)
 
 
-def _check_points(name: str, xy: np.ndarray, columns: int) -> np.ndarray:
-    xy = np.asarray(xy, dtype=float)
-    if xy.size == 0:
-        xy = xy.reshape(0, columns)
-    if xy.ndim != 2 or xy.shape[1] != columns:
-        raise ValueError(f"{name} must have shape (N, {columns}), got {xy.shape}")
-    if not np.isfinite(xy).all():
-        raise ValueError(f"{name} holds values that are not finite; pass only valid states")
-    return xy
 
 
-def _free(count: int) -> tuple[np.ndarray, np.ndarray]:
-    return np.zeros(count, dtype=bool), np.full(count, -1, dtype=np.int64)
 
 
-def label_matched(anchors: np.ndarray, hidden_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Occupancy by an optimal one-to-one matching of hidden agents to anchors.
-
-    Each hidden agent owns one anchor of its own: of all matchings, the one with the
-    least total centre-to-anchor distance (the assignment problem, solved by
-    ``scipy.optimize.linear_sum_assignment``). So a crowd whose members share a
-    nearest anchor still gives each member an anchor near it, rather than one label
-    for all. Only with more agents than anchors are some agents left without one.
-
-    Args:
-        anchors: ``(N, 2)`` float, anchor positions (m).
-        hidden_xy: ``(H, 2)`` float, centres of the hidden agents at t (m), same frame.
-
-    Returns:
-        ``occupied`` ``(N,)`` bool and ``owner`` ``(N,)`` int64, the row of
-        ``hidden_xy`` that occupies each anchor, -1 where free.
-    """
-    anchors = _check_points("anchors", anchors, 2)
-    hidden_xy = _check_points("hidden_xy", hidden_xy, 2)
-    occupied, owner = _free(len(anchors))
-    if len(anchors) == 0 or len(hidden_xy) == 0:
-        return occupied, owner
-    gap = hidden_xy[:, None, :] - anchors[None, :, :]
-    agents, chosen = linear_sum_assignment(np.sqrt(np.einsum("hni,hni->hn", gap, gap)))
-    owner[chosen] = agents
-    occupied[chosen] = True
-    return occupied, owner
 
 
-def label_footprint(anchors: np.ndarray, hidden_boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Occupancy by footprint: every anchor inside a hidden agent's box (boundary included).
-
-    An anchor inside several boxes belongs to the agent whose centre is nearest
-    (ties go to the lower index).
-
-    Args:
-        anchors: ``(N, 2)`` float, anchor positions (m).
-        hidden_boxes: ``(H, 5)`` float, ``[x, y, heading, length, width]`` of the hidden
-            agents at t, same frame.
-
-    Returns:
-        ``occupied`` ``(N,)`` bool and ``owner`` ``(N,)`` int64, the row of
-        ``hidden_boxes`` that occupies each anchor, -1 where free.
-    """
-    anchors = _check_points("anchors", anchors, 2)
-    hidden_boxes = _check_points("hidden_boxes", hidden_boxes, 5)
-    occupied, owner = _free(len(anchors))
-    if len(anchors) == 0 or len(hidden_boxes) == 0:
-        return occupied, owner
-    inside = in_box(anchors[None, :, :], hidden_boxes[:, None, :])  # (H, N)
-    gap = anchors[None, :, :] - hidden_boxes[:, None, :2]
-    squared = np.where(inside, np.einsum("hni,hni->hn", gap, gap), np.inf)
-    occupied = inside.any(axis=0)
-    owner[occupied] = np.argmin(squared[:, occupied], axis=0)
-    return occupied, owner

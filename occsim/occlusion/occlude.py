@@ -32,7 +32,8 @@ from occsim.datasets.scenes import (
 )
 from occsim.errors import OccsimError
 from occsim.occlusion.config import Interest, OccludeConfig
-from occsim.occlusion.samples import egos_of, make_samples, times_of
+from occsim.occlusion.egos import egos_of, times_of
+from occsim.occlusion.samples import make_samples
 from occsim.running.local import Executor, Kind, report, run_tasks
 from occsim.sample import Sample
 from occsim.scene import Scene
