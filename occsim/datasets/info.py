@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from occsim.config import TIMING
 from occsim.datasets.arrow import flat_numpy
 from occsim.datasets.manifest import Manifest
 from occsim.datasets.output import parquet_file, reading, shard_files, verify_shard
@@ -109,7 +110,7 @@ def _samples_counts(files: list[Path], single: bool) -> dict:
             counts["occupied_anchors"] += int((occlusion & (agent >= 0)).sum())
             for name in ("hidden", "observed"):
                 values, (agents, _) = flat_numpy(table.column(name), 2)
-                at_t = values.reshape(-1, 11)[:, -1]
+                at_t = values.reshape(-1, TIMING.history_steps)[:, -1]
                 first = np.concatenate([[0], np.cumsum(agents)[:-1]])  # each sample's ego row
                 at_t[first] = False
                 counts[f"{name}_agents"] += int(at_t.sum())

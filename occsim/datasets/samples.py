@@ -14,6 +14,7 @@ import numpy as np
 import pyarrow as pa
 import shapely
 
+from occsim.config import TIMING
 from occsim.datasets.arrow import flat_numpy, list_array, nested_list_array, starts_of
 from occsim.datasets.output import open_shard, reading, shard_files
 from occsim.sample import Sample
@@ -29,6 +30,9 @@ def _field(name: str, type_: pa.DataType, doc: str) -> pa.Field:
 _F32_2 = pa.list_(pa.list_(pa.float32()))
 _BOOL_2 = pa.list_(pa.list_(pa.bool_()))
 _HISTORY = ("x", "y", "heading", "velocity_x", "velocity_y")
+_H, _F = TIMING.history_steps, TIMING.future_steps
+_PAST, _AHEAD = f"t-{_H - 1}..t", f"t+1..t+{_F}"
+"""The history and future windows, in steps and as the schema's notes name them."""
 _LABEL_COUNTS = ("interest_hidden", "labels_unmatched", "labels_far")
 
 SAMPLES_SCHEMA = pa.schema(
@@ -43,15 +47,17 @@ SAMPLES_SCHEMA = pa.schema(
         _field("agent_length", pa.list_(pa.float32()), "(A,) box length (m) at the last valid history step."),
         _field("agent_width", pa.list_(pa.float32()), "(A,) box width (m) at the last valid history step."),
         *[
-            _field(f"history_{n}", _F32_2, f"(A, 11) {n.replace('_', ' ')} over t-10..t, ego frame; 0 where not valid.")
+            _field(
+                f"history_{n}", _F32_2, f"(A, {_H}) {n.replace('_', ' ')} over {_PAST}, ego frame; 0 where not valid."
+            )
             for n in _HISTORY
         ],
-        _field("valid", _BOOL_2, "(A, 11) WOMD has the state."),
-        _field("hidden", _BOOL_2, "(A, 11) valid at that step but inside an active shadow."),
-        _field("observed", _BOOL_2, "(A, 11) valid and not hidden."),
-        _field("future_x", _F32_2, "(A, 40) true x over t+1..t+40, ego frame."),
-        _field("future_y", _F32_2, "(A, 40) true y over t+1..t+40, ego frame."),
-        _field("future_valid", _BOOL_2, "(A, 40) WOMD has the future state."),
+        _field("valid", _BOOL_2, f"(A, {_H}) WOMD has the state."),
+        _field("hidden", _BOOL_2, f"(A, {_H}) valid at that step but inside an active shadow."),
+        _field("observed", _BOOL_2, f"(A, {_H}) valid and not hidden."),
+        _field("future_x", _F32_2, f"(A, {_F}) true x over {_AHEAD}, ego frame."),
+        _field("future_y", _F32_2, f"(A, {_F}) true y over {_AHEAD}, ego frame."),
+        _field("future_valid", _BOOL_2, f"(A, {_F}) WOMD has the future state."),
         _field("map_x", _F32_2, "(M, P) x of the thinned map polylines within range, ego frame."),
         _field("map_y", _F32_2, "(M, P) y of the thinned map polylines within range, ego frame."),
         _field("map_kind", pa.list_(pa.int8()), "(M,) map kind code of each polyline."),
@@ -113,12 +119,12 @@ def samples_to_table(samples: list[Sample]) -> pa.Table:
         "agent_width": list_array(_cat([s.size[:, 1] for s in samples], np.float32), n_agents, pa.float32()),
     }
     for i, name in enumerate(_HISTORY):
-        cols[f"history_{name}"] = per_agent([s.history[..., i] for s in samples], 11, np.float32, pa.float32())
+        cols[f"history_{name}"] = per_agent([s.history[..., i] for s in samples], _H, np.float32, pa.float32())
     for name in ("valid", "hidden", "observed"):
-        cols[name] = per_agent([getattr(s, name) for s in samples], 11, bool, pa.bool_())
-    cols["future_x"] = per_agent([s.future[..., 0] for s in samples], 40, np.float32, pa.float32())
-    cols["future_y"] = per_agent([s.future[..., 1] for s in samples], 40, np.float32, pa.float32())
-    cols["future_valid"] = per_agent([s.future_valid for s in samples], 40, bool, pa.bool_())
+        cols[name] = per_agent([getattr(s, name) for s in samples], _H, bool, pa.bool_())
+    cols["future_x"] = per_agent([s.future[..., 0] for s in samples], _F, np.float32, pa.float32())
+    cols["future_y"] = per_agent([s.future[..., 1] for s in samples], _F, np.float32, pa.float32())
+    cols["future_valid"] = per_agent([s.future_valid for s in samples], _F, bool, pa.bool_())
     point_lengths = _cat([s.map_points.lengths() for s in samples], np.int64)
     for i, axis in enumerate("xy"):
         cols[f"map_{axis}"] = nested_list_array(
@@ -173,7 +179,7 @@ def table_to_samples(table: pa.Table) -> list[Sample]:
         "future_y",
         "future_valid",
     ]:
-        per_agent[name] = (split(name, 2)[0], 40 if name.startswith("future") else 11)
+        per_agent[name] = (split(name, 2)[0], _F if name.startswith("future") else _H)
     simple = {
         name: split(name)
         for name in (

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from occsim.config import TIMING
 from occsim.datasets.manifest import MANIFEST, Manifest, differences
 from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION, read_samples
 from occsim.errors import OccsimError
@@ -333,7 +334,7 @@ def write_predictions(path: Path, samples: list[Sample], examples: list[dict], o
         else np.zeros((0, 2), np.float32),
         p_occ=joined("p_occ", (0,)),
         mode_probs=joined("mode_probs", (0, k)),
-        trajectories=joined("trajectories", (0, k, 40, 5)),
+        trajectories=joined("trajectories", (0, k, TIMING.future_steps, 5)),
     )
 
 
