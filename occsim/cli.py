@@ -19,7 +19,7 @@ from typing import Annotated
 
 import typer
 
-from occsim.config import GEOMETRY, STORAGE, TIMING
+from occsim.config import GEOMETRY, RUNS, STORAGE, TIMING
 from occsim.errors import OnError
 from occsim.model.config import TrainConfig, Variant
 from occsim.occlusion.config import (
@@ -288,7 +288,7 @@ def render(
     range_m: Annotated[
         float, typer.Option("--range", min=1.0, help="Half the width of the view (m).")
     ] = GEOMETRY.range_m,
-    dpi: Annotated[int, typer.Option(min=10, help="Resolution of a PNG.")] = 150,
+    dpi: Annotated[int, typer.Option(min=10, help="Resolution of a PNG.")] = RUNS.dpi,
 ):
     """Draw a bird's-eye preview of a scene, a sample, its predictions, or a contact sheet."""
     from occsim.render import render_dataset
@@ -408,7 +408,7 @@ def evaluate(
     save_predictions: Annotated[
         Path | None, typer.Option(help="Folder to write each dataset's predictions to (DATASET.npz), for render.")
     ] = None,
-    batch_size: Annotated[int, typer.Option(min=1, help="Samples per forward pass.")] = 16,
+    batch_size: Annotated[int, typer.Option(min=1, help="Samples per forward pass.")] = RUNS.predict_batch_size,
 ):
     """Report ACC_OCC, ACC_FREE, minADE and minFDE (and more) on each observability level, as in Table I."""
     from occsim.model.pipeline import evaluate as run_eval
@@ -451,7 +451,7 @@ def table(
     seed: Annotated[
         int, typer.Option(help="Seed of every draw and of training: the same seed gives the same table.")
     ] = 0,
-    val_share: Annotated[float, typer.Option(help="Share of the scenarios held out to score on.")] = 0.2,
+    val_share: Annotated[float, typer.Option(help="Share of the scenarios held out to score on.")] = RUNS.val_share,
     ego: Annotated[
         Ego, typer.Option(help="Whose view each scenario gives samples from: sdc, predict or all (the paper's).")
     ] = Ego.all,
@@ -536,8 +536,10 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for everything the demo makes.")] = Path("demo"),
     scenarios: Annotated[
         int, typer.Option(min=10, help="Generated scenarios, a fifth of them held out to score on.")
-    ] = 300,
-    steps: Annotated[int, typer.Option(min=1, help="Training steps of each of the table's tiny models.")] = 600,
+    ] = RUNS.demo_scenarios,
+    steps: Annotated[
+        int, typer.Option(min=1, help="Training steps of each of the table's tiny models.")
+    ] = RUNS.demo_steps,
     workers: Workers = None,
 ):
     """Run the whole pipeline on generated traffic: synth, convert, the paper's Table I, previews."""

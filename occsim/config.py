@@ -72,7 +72,24 @@ class Storage:
     """World positions are stored as integer millimetres (kept to within 0.5 mm)."""
 
 
+@dataclass(frozen=True)
+class Runs:
+    """What the commands make and use when not told otherwise."""
+
+    predict_batch_size: int = 16
+    """Samples per forward pass of ``eval`` and of prediction."""
+    val_share: float = 0.2
+    """The share of scenarios ``table`` holds out to score on."""
+    dpi: int = 150
+    """Resolution of a PNG preview."""
+    demo_scenarios: int = 300
+    """Generated scenarios of the demo, a fifth of them held out."""
+    demo_steps: int = 600
+    """Training steps of each of the demo's tiny models."""
+
+
 TIMING = Timing()
 GEOMETRY = Geometry()
 ANCHORS = Anchors()
 STORAGE = Storage()
+RUNS = Runs()

@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from occsim.config import RUNS
 from occsim.errors import OccsimError
 
 
@@ -72,8 +73,8 @@ def _claim(out: Path, overwrite: bool) -> None:
 
 def run_demo(
     out: str | Path = "demo",
-    scenarios: int = 300,
-    steps: int = 600,
+    scenarios: int = RUNS.demo_scenarios,
+    steps: int = RUNS.demo_steps,
     times: int = 2,
     workers: int | None = None,
     overwrite: bool = True,

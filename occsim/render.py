@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import shapely
 
-from occsim.config import GEOMETRY, TIMING
+from occsim.config import GEOMETRY, RUNS, TIMING
 from occsim.errors import OccsimError
 from occsim.geometry.frames import to_ego
 from occsim.sample import Sample
@@ -385,7 +385,7 @@ def _colorbar(fig, axes) -> None:
 
 
 def render(
-    panels: list, out: str | Path, dpi: int = 150, columns: int | None = None, range_m: float = GEOMETRY.range_m
+    panels: list, out: str | Path, dpi: int = RUNS.dpi, columns: int | None = None, range_m: float = GEOMETRY.range_m
 ) -> Path:
     """Draw panels side by side and write them to ``out`` (``.png`` or ``.svg``).
 
@@ -474,7 +474,7 @@ def render_dataset(
     grid: int | None = None,
     predictions: str | Path | None = None,
     range_m: float = GEOMETRY.range_m,
-    dpi: int = 150,
+    dpi: int = RUNS.dpi,
 ) -> Path:
     """Preview a scenes or samples dataset (``occsim render``)."""
     from occsim.datasets.manifest import Manifest

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from occsim.config import TIMING
+from occsim.config import RUNS, TIMING
 from occsim.datasets.manifest import MANIFEST, Manifest, differences
 from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION, read_samples
 from occsim.errors import OccsimError
@@ -243,7 +243,7 @@ def evaluate(
     run: str | Path,
     datasets: list[str | Path],
     save_predictions: str | Path | None = None,
-    batch_size: int = 16,
+    batch_size: int = RUNS.predict_batch_size,
     progress: bool = True,
 ) -> dict:
     """The metrics of a run on each samples dataset, keyed by the dataset's path.

@@ -25,14 +25,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from occsim.config import RUNS
 from occsim.datasets.manifest import MANIFEST, Manifest
 from occsim.errors import OccsimError
 from occsim.occlusion.config import Ego, Interest, OccludeConfig, parse_times
 
 SWEEP = (0.0, 0.25, 0.5, 0.75, 1.0)
 """The paper's observability levels."""
-VAL_SHARE = 0.2
-"""The share of scenarios held out for validation."""
 TABLE_FILE = "table.json"
 """The options a table folder was built with: a rerun with others is refused."""
 FINISHED = "finished"
@@ -73,7 +72,7 @@ def sweep_set(p: float) -> str:
 
 
 def sample_sets(
-    seed: int, val_share: float = VAL_SHARE, ego: Ego = Ego.all, times: tuple[str, ...] = TIMES
+    seed: int, val_share: float = RUNS.val_share, ego: Ego = Ego.all, times: tuple[str, ...] = TIMES
 ) -> dict[str, OccludeConfig]:
     """Every samples set of a table, by name: the training sets and the validation sweep.
 
@@ -137,7 +136,7 @@ def build_table(
     config: str = "default",
     steps: int | None = None,
     seed: int = 0,
-    val_share: float = VAL_SHARE,
+    val_share: float = RUNS.val_share,
     ego: Ego = Ego.all,
     times: tuple[str, ...] = TIMES,
     workers: int | None = None,

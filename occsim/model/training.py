@@ -23,6 +23,7 @@ from typing import Any
 import keras
 import numpy as np
 
+from occsim.config import RUNS
 from occsim.datasets.manifest import differences
 from occsim.model.batching import make_dataset, make_epoch_dataset, pad_batch, prepare_example, tensor_specs
 from occsim.model.config import ModelConfig, TrainConfig
@@ -451,7 +452,7 @@ def _chunks(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
 def predict(
     model: SceneInformer,
     example_iterable: Iterable[dict[str, Any]],
-    batch_size: int = 16,
+    batch_size: int = RUNS.predict_batch_size,
 ) -> Iterator[dict[str, np.ndarray]]:
     """Predictions for each example, in order, unpadded.
 
