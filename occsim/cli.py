@@ -412,7 +412,7 @@ def evaluate(
 ):
     """Report ACC_OCC, ACC_FREE, minADE and minFDE (and more) on each observability level, as in Table I."""
     from occsim.model.pipeline import evaluate as run_eval
-    from occsim.model.pipeline import markdown_table, non_paper_occlusions, write_report
+    from occsim.model.pipeline import markdown_table, non_paper_occlusions, variant_of, write_report
 
     results = _run(
         run_eval, run, samples, save_predictions=save_predictions, batch_size=batch_size, progress=not as_json
@@ -424,7 +424,7 @@ def evaluate(
             fg=typer.colors.YELLOW,
             err=True,
         )
-    name = json.loads((run / "run.json").read_text())["variant"]
+    name = variant_of(run)
     paths = write_report(results, out or run / "eval", name)
     if as_json:
         typer.echo(json.dumps(results, indent=2))

@@ -239,6 +239,18 @@ def _scored_example(sample: Sample, variant: str) -> dict:
     return {**sample.to_example(), "anchor_agent": sample.anchor_agent}
 
 
+def variant_of(run: str | Path) -> str:
+    """The variant a run folder holds, from its run file.
+
+    Raises:
+        OccsimError: ``run`` is not a run folder.
+    """
+    info = Path(run) / RUN_INFO
+    if not info.exists():
+        raise OccsimError(f"{run} is not an occsim run folder (occsim train writes one)")
+    return json.loads(info.read_text())["variant"]
+
+
 def evaluate(
     run: str | Path,
     datasets: list[str | Path],
@@ -256,9 +268,7 @@ def evaluate(
     from tqdm import tqdm
 
     run = Path(run)
-    if not (run / RUN_INFO).exists():
-        raise OccsimError(f"{run} is not an occsim run folder (occsim train writes one)")
-    variant = json.loads((run / RUN_INFO).read_text())["variant"]
+    variant = variant_of(run)
     opened = [_samples(path) for path in datasets]
     scores = [_Scores(variant) for _ in opened]
     saved: list[list[tuple]] = [[] for _ in opened]
