@@ -75,6 +75,10 @@ class Tracks:
         return len(self.id)
 
 
+STATE_FLOATS = ("length", "width", "height", "heading", "velocity_x", "velocity_y")
+"""The float32 arrays of :class:`Tracks`, in field order (an ObjectState's fields 5-10)."""
+
+
 @dataclass
 class LaneLinks:
     """A lane's boundary segments (``BoundarySegment``), one row each.

@@ -28,7 +28,18 @@ from occsim.config import STORAGE
 from occsim.datasets.arrow import flat, flat_numpy, items, list_array, nested_list_array, numpy_of, starts_of
 from occsim.datasets.output import open_shard, parquet_file, reading, shard_files, verify_shard
 from occsim.errors import OccsimError
-from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Presence, Ragged, Scene, Signals, Tracks, Undecoded
+from occsim.scene import (
+    STATE_FLOATS,
+    LaneLinks,
+    LaneNeighbors,
+    MapFeatures,
+    Presence,
+    Ragged,
+    Scene,
+    Signals,
+    Tracks,
+    Undecoded,
+)
 
 SCENES_SCHEMA_VERSION = 3
 
@@ -65,7 +76,6 @@ LANE_NEIGHBOR_TYPE = pa.struct(
     ]
 )
 
-_STATE_FLOATS = ("length", "width", "height", "heading", "velocity_x", "velocity_y")
 _STATES = " Track by track (item a*T + s)."
 
 SCENES_SCHEMA = pa.schema(
@@ -173,8 +183,10 @@ SCENES_SCHEMA = pa.schema(
 MM_COLUMNS = [f.name for f in SCENES_SCHEMA if f.name.endswith("_mm")]
 """Columns stored with Parquet's byte-stream-split encoding."""
 
-_STATE_COLUMNS = [f"{axis}_mm" for axis in "xyz"] + [*_STATE_FLOATS, "valid"]
+_STATE_COLUMNS = [f"{axis}_mm" for axis in "xyz"] + [*STATE_FLOATS, "valid"]
 _POINT_COLUMNS = [f"map_{axis}_mm" for axis in "xyz"]
+_LANE_LISTS = {"lane_entry_lanes": "entry_lanes", "lane_exit_lanes": "exit_lanes", "stop_sign_lanes": "stop_sign_lanes"}
+"""The lanes' lists of ids (and the stop signs'), by column: the :class:`MapFeatures` field of each."""
 _FLAT_LISTS = [f.name for f in SCENES_SCHEMA if pa.types.is_list(f.type) and pa.types.is_primitive(f.type.value_type)]
 """Columns of one list per scene of plain values."""
 
@@ -240,93 +252,104 @@ def _from_mm(values: np.ndarray) -> np.ndarray:
     return np.divide(values, STORAGE.position_scale, dtype=np.float64)
 
 
+def _cat(arrays: list, dtype) -> np.ndarray:
+    """The arrays, each flattened, one after another, as ``dtype``."""
+    return np.concatenate([np.asarray(a, dtype).ravel() for a in arrays]) if arrays else np.zeros(0, dtype)
+
+
+def _list_column(arrays: list, dtype, type_: pa.DataType, lengths: np.ndarray | None = None) -> pa.Array:
+    """One list per row: row i holds ``arrays[i]``, flattened (``lengths[i]`` items, by default its length)."""
+    lengths = np.array([len(a) for a in arrays]) if lengths is None else lengths
+    return list_array(_cat(arrays, dtype), lengths, type_)
+
+
+def _ragged_column(rows: list[Ragged], dtype, type_: pa.DataType) -> pa.Array:
+    """list<list<type_>>: row i holds the lists of ``rows[i]``."""
+    return nested_list_array(
+        _cat([r.values for r in rows], dtype),
+        _cat([r.lengths() for r in rows], np.int64),
+        np.array([len(r) for r in rows]),
+        type_,
+    )
+
+
+def _struct_values(rows: list, fields_: list[pa.Field]) -> list[pa.Array]:
+    """Each field's values of every row (dataclasses with arrays of those names), one row after another."""
+    return [pa.array(_cat([getattr(x, f.name) for x in rows], f.type.to_pandas_dtype()), f.type) for f in fields_]
+
+
 def scenes_to_table(scenes: list[Scene]) -> pa.Table:
     """One row per scene, in :data:`SCENES_SCHEMA`, built from whole arrays."""
-    tracks = [s.tracks for s in scenes]
     maps = [s.map for s in scenes]
-    sig = [s.signals for s in scenes]
-    num_tracks = np.array([len(t) for t in tracks])
-    num_steps = np.array([len(s.timestamps) for s in scenes])
-    num_features = np.array([len(m) for m in maps])
-    num_points = np.array([len(m.points.values) for m in maps])
-    points = np.concatenate([m.points.values for m in maps]) if scenes else np.zeros((0, 3))
-    point_lengths = np.concatenate([m.points.lengths() for m in maps]) if scenes else np.zeros(0, int)
-    signal_points = np.concatenate([g.stop_point for g in sig]) if scenes else np.zeros((0, 3))
-    signal_lengths = np.concatenate([g.lane.lengths() for g in sig]) if scenes else np.zeros(0, int)
-    signal_steps = np.array([len(g.lane) for g in sig])
-
-    def cat(arrays, dtype):
-        return np.concatenate([np.asarray(a, dtype).ravel() for a in arrays]) if arrays else np.zeros(0, dtype)
-
-    def state(name, dtype, type_, transform=None):
-        values = cat([getattr(t, name) for t in tracks], dtype)
-        return list_array(values if transform is None else transform(values), num_tracks * num_steps, type_)
-
-    def ragged(name, dtype, type_, source=maps):
-        rows = [getattr(m, name) for m in source]
-        return nested_list_array(
-            cat([r.values for r in rows], dtype),
-            cat([r.lengths() for r in rows], np.int64),
-            np.array([len(r) for r in rows]),
-            type_,
-        )
-
-    def per_scene(values, lengths, type_):
-        return list_array(values, lengths, type_)
-
     columns = {
+        **_scenario_columns(scenes),
+        **_track_columns([s.tracks for s in scenes], np.array([len(s.timestamps) for s in scenes])),
+        **_map_columns(maps),
+        **_lane_link_columns(maps),
+        **_signal_columns([s.signals for s in scenes]),
+        **_undecoded_columns(scenes),
+    }
+    return pa.Table.from_pydict(columns, schema=SCENES_SCHEMA)
+
+
+def _scenario_columns(scenes: list[Scene]) -> dict[str, pa.Array]:
+    """The columns of what a scenario holds once: its id, clock, SDC, and the tracks it names."""
+    predicted = np.array([len(s.predict_index) for s in scenes])
+    return {
         "scenario_id": pa.array([s.scenario_id for s in scenes], pa.string()),
-        "timestamps": per_scene(cat([s.timestamps for s in scenes], np.float64), num_steps, pa.float64()),
+        "timestamps": _list_column([s.timestamps for s in scenes], np.float64, pa.float64()),
         "current_time_index": pa.array([s.current_time_index for s in scenes], pa.int32()),
         "sdc_index": pa.array([s.sdc_index for s in scenes], pa.int32()),
-        "predict_index": per_scene(
-            cat([s.predict_index for s in scenes], np.int32),
-            np.array([len(s.predict_index) for s in scenes]),
-            pa.int32(),
-        ),
-        "predict_difficulty": per_scene(
-            cat([s.predict_difficulty for s in scenes], np.int8),
-            np.array([len(s.predict_index) for s in scenes]),
-            pa.int8(),
-        ),
-        "objects_of_interest": per_scene(
-            cat([s.objects_of_interest for s in scenes], np.int64),
-            np.array([len(s.objects_of_interest) for s in scenes]),
-            pa.int64(),
-        ),
-        "track_id": per_scene(cat([t.id for t in tracks], np.int64), num_tracks, pa.int64()),
-        "track_type": per_scene(cat([t.type for t in tracks], np.int8), num_tracks, pa.int8()),
+        "predict_index": _list_column([s.predict_index for s in scenes], np.int32, pa.int32(), predicted),
+        "predict_difficulty": _list_column([s.predict_difficulty for s in scenes], np.int8, pa.int8(), predicted),
+        "objects_of_interest": _list_column([s.objects_of_interest for s in scenes], np.int64, pa.int64()),
+    }
+
+
+def _track_columns(tracks: list[Tracks], num_steps: np.ndarray) -> dict[str, pa.Array]:
+    """The tracks' columns: ids and types, and every state, track by track."""
+    num_tracks = np.array([len(t) for t in tracks])
+    states = num_tracks * num_steps
+    columns = {
+        "track_id": _list_column([t.id for t in tracks], np.int64, pa.int64()),
+        "track_type": _list_column([t.type for t in tracks], np.int8, pa.int8()),
     }
     for axis in "xyz":
-        columns[f"{axis}_mm"] = state(axis, np.float64, pa.int32(), _to_mm)
-    for name in _STATE_FLOATS:
-        columns[name] = state(name, np.float32, pa.float32())
-    columns["valid"] = state("valid", bool, pa.bool_())
-    columns["map_id"] = per_scene(cat([m.id for m in maps], np.int64), num_features, pa.int64())
-    columns["map_kind"] = per_scene(cat([m.kind for m in maps], np.int8), num_features, pa.int8())
-    columns["map_subtype"] = per_scene(cat([m.subtype for m in maps], np.int8), num_features, pa.int8())
-    columns["map_point_count"] = per_scene(point_lengths.astype(np.int32), num_features, pa.int32())
+        columns[f"{axis}_mm"] = list_array(
+            _to_mm(_cat([getattr(t, axis) for t in tracks], np.float64)), states, pa.int32()
+        )
+    for name in STATE_FLOATS:
+        columns[name] = _list_column([getattr(t, name) for t in tracks], np.float32, pa.float32(), states)
+    columns["valid"] = _list_column([t.valid for t in tracks], bool, pa.bool_(), states)
+    return columns
+
+
+def _map_columns(maps: list[MapFeatures]) -> dict[str, pa.Array]:
+    """The map features' columns: ids, kinds, points, and the lanes' own fields and lists."""
+    num_features = np.array([len(m) for m in maps])
+    points = np.concatenate([m.points.values for m in maps]) if maps else np.zeros((0, 3))
+    point_lengths = np.concatenate([m.points.lengths() for m in maps]) if maps else np.zeros(0, int)
+    num_points = np.array([len(m.points.values) for m in maps])
+    columns = {
+        "map_id": _list_column([m.id for m in maps], np.int64, pa.int64(), num_features),
+        "map_kind": _list_column([m.kind for m in maps], np.int8, pa.int8(), num_features),
+        "map_subtype": _list_column([m.subtype for m in maps], np.int8, pa.int8(), num_features),
+        "map_point_count": list_array(point_lengths.astype(np.int32), num_features, pa.int32()),
+    }
     for i, axis in enumerate("xyz"):
-        columns[f"map_{axis}_mm"] = per_scene(_to_mm(points[:, i]), num_points, pa.int32())
-    columns["lane_speed_limit_mph"] = per_scene(
-        cat([m.speed_limit_mph for m in maps], np.float64), num_features, pa.float64()
+        columns[f"map_{axis}_mm"] = list_array(_to_mm(points[:, i]), num_points, pa.int32())
+    columns["lane_speed_limit_mph"] = _list_column(
+        [m.speed_limit_mph for m in maps], np.float64, pa.float64(), num_features
     )
-    columns["lane_interpolating"] = per_scene(cat([m.interpolating for m in maps], bool), num_features, pa.bool_())
-    columns["lane_entry_lanes"] = ragged("entry_lanes", np.int64, pa.int64())
-    columns["lane_exit_lanes"] = ragged("exit_lanes", np.int64, pa.int64())
-    columns["stop_sign_lanes"] = ragged("stop_sign_lanes", np.int64, pa.int64())
+    columns["lane_interpolating"] = _list_column([m.interpolating for m in maps], bool, pa.bool_(), num_features)
+    for name, attribute in _LANE_LISTS.items():
+        columns[name] = _ragged_column([getattr(m, attribute) for m in maps], np.int64, pa.int64())
+    return columns
+
+
+def _lane_link_columns(maps: list[MapFeatures]) -> dict[str, pa.Array]:
+    """The lanes' boundaries and neighbours (the neighbours with the boundaries between them)."""
     b = [m.boundaries for m in maps]
-    columns["lane_boundaries"] = per_scene(
-        pa.StructArray.from_arrays(
-            [
-                pa.array(cat([getattr(x, f.name) for x in b], f.type.to_pandas_dtype()), f.type)
-                for f in LANE_BOUNDARY_TYPE
-            ],
-            fields=list(LANE_BOUNDARY_TYPE),
-        ),
-        np.array([len(x.feature) for x in b]),
-        None,
-    )
     n = [m.neighbors for m in maps]
     nb_rows = np.concatenate([x.boundaries.values for x in n]) if n else np.zeros((0, 4), np.int64)
     nb_struct = pa.StructArray.from_arrays(
@@ -334,36 +357,45 @@ def scenes_to_table(scenes: list[Scene]) -> pa.Table:
         fields=list(BOUNDARY_TYPE),
     )
     neighbor_fields = list(LANE_NEIGHBOR_TYPE)
-    columns["lane_neighbors"] = per_scene(
-        pa.StructArray.from_arrays(
-            [
-                pa.array(cat([getattr(x, f.name) for x in n], f.type.to_pandas_dtype()), f.type)
-                for f in neighbor_fields[:-1]
-            ]
-            + [list_array(nb_struct, cat([x.boundaries.lengths() for x in n], np.int64))],
-            fields=neighbor_fields,
+    neighbor_values = [
+        *_struct_values(n, neighbor_fields[:-1]),
+        list_array(nb_struct, _cat([x.boundaries.lengths() for x in n], np.int64)),
+    ]
+    return {
+        "lane_boundaries": list_array(
+            pa.StructArray.from_arrays(_struct_values(b, list(LANE_BOUNDARY_TYPE)), fields=list(LANE_BOUNDARY_TYPE)),
+            np.array([len(x.feature) for x in b]),
         ),
-        np.array([len(x.feature) for x in n]),
-        None,
-    )
-    columns["signal_lane"] = nested_list_array(
-        cat([g.lane.values for g in sig], np.int64), signal_lengths, signal_steps, pa.int64()
-    )
-    columns["signal_state"] = nested_list_array(
-        cat([g.state for g in sig], np.int8), signal_lengths, signal_steps, pa.int8()
-    )
+        "lane_neighbors": list_array(
+            pa.StructArray.from_arrays(neighbor_values, fields=neighbor_fields), np.array([len(x.feature) for x in n])
+        ),
+    }
+
+
+def _signal_columns(sig: list[Signals]) -> dict[str, pa.Array]:
+    """The signal states of every step: lanes, states and stop points."""
+    points = np.concatenate([g.stop_point for g in sig]) if sig else np.zeros((0, 3))
+    lengths = np.concatenate([g.lane.lengths() for g in sig]) if sig else np.zeros(0, int)
+    steps = np.array([len(g.lane) for g in sig])
+    columns = {
+        "signal_lane": nested_list_array(_cat([g.lane.values for g in sig], np.int64), lengths, steps, pa.int64()),
+        "signal_state": nested_list_array(_cat([g.state for g in sig], np.int8), lengths, steps, pa.int8()),
+    }
     for i, axis in enumerate("xyz"):
-        columns[f"signal_stop_{axis}_mm"] = nested_list_array(
-            _to_mm(signal_points[:, i]), signal_lengths, signal_steps, pa.int32()
-        )
+        columns[f"signal_stop_{axis}_mm"] = nested_list_array(_to_mm(points[:, i]), lengths, steps, pa.int32())
+    return columns
+
+
+def _undecoded_columns(scenes: list[Scene]) -> dict[str, pa.Array]:
+    """What only giving the Scenario back needs: which fields were set, and the fields occsim does not decode."""
     masks = [_presence_values(s.presence) for s in scenes]
-    columns["fields_set"] = per_scene(cat(masks, np.uint16), np.array([len(m) for m in masks]), pa.uint16())
     undecoded = [_undecoded_of(s) for s in scenes]
+    columns = {"fields_set": _list_column(masks, np.uint16, pa.uint16())}
     for name, type_ in (("lidar", pa.large_binary()), ("camera_tokens", pa.binary())):
         rows = [getattr(u, name) for u in undecoded]
         columns[name] = list_array(pa.array([m for row in rows for m in row], type_), np.array([len(r) for r in rows]))
     columns["unknown_fields"] = pa.array([u.unknown_fields for u in undecoded], pa.binary())
-    return pa.Table.from_pydict(columns, schema=SCENES_SCHEMA)
+    return columns
 
 
 def _presence_values(presence: Presence | None) -> np.ndarray:
@@ -414,6 +446,37 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
         if name not in col:  # left out by the reader: no links, no signal steps
             col[name] = pa.array([[]] * rows, SCENES_SCHEMA.field(name).type)
     ids = col["scenario_id"].to_pylist()
+    lists = _flat_lists(col)
+    tracks = _tracks_of(lists, _state_counts(lists, ids))
+    maps = _maps_of(col, lists)
+    signals = _signals_of(col)
+    undecoded = _undecoded_rows(col, rows)
+    current = col["current_time_index"].to_numpy()
+    sdc = col["sdc_index"].to_numpy()
+    scenes = []
+    for r in range(rows):
+        scene = Scene(
+            scenario_id=ids[r],
+            timestamps=_row(lists, "timestamps", r),
+            current_time_index=int(current[r]),
+            sdc_index=int(sdc[r]),
+            predict_index=_row(lists, "predict_index", r),
+            predict_difficulty=_row(lists, "predict_difficulty", r),
+            objects_of_interest=_row(lists, "objects_of_interest", r),
+            tracks=tracks[r],
+            map=maps[r],
+            signals=signals[r],
+            undecoded=undecoded[r],
+        )
+        if scene.undecoded is not None and len(masks := _row(lists, "fields_set", r)):
+            scene.presence = _presence_from(masks, scene)
+        scenes.append(scene)
+    return scenes
+
+
+def _flat_lists(col: dict[str, pa.ChunkedArray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``(values, starts)`` of each plain list column read, in the dtype of a :class:`Scene`; NaN heights for
+    those the reader left out."""
     lists = {}
     for name in _FLAT_LISTS:
         if name in col:
@@ -426,10 +489,25 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
         if name not in col:  # left out by the reader: heights unknown
             values, starts = lists[like]
             lists[name] = np.full(len(values), np.nan, np.float32), starts
+    return lists
+
+
+def _row(lists: dict[str, tuple[np.ndarray, np.ndarray]], name: str, r: int) -> np.ndarray:
+    """Row ``r`` of a plain list column."""
+    values, starts = lists[name]
+    return values[starts[r] : starts[r + 1]]
+
+
+def _state_counts(lists: dict[str, tuple[np.ndarray, np.ndarray]], ids: list[str]) -> np.ndarray:
+    """Each row's number of track states, once every column of states, features or points is checked to hold
+    one item per state, feature or point.
+
+    Raises:
+        OccsimError: a column that does not, naming the first scenario where it does not.
+    """
     step_of, track_of = lists["timestamps"][1], lists["track_id"][1]
-    feature_of, point_of = lists["map_id"][1], lists["map_x_mm"][1]
-    point_counts = lists["map_point_count"][0].astype(np.int64)
-    point_sums = starts_of(point_counts)
+    feature_of = lists["map_id"][1]
+    point_sums = starts_of(lists["map_point_count"][0].astype(np.int64))
     expected = {
         "state": np.diff(step_of) * np.diff(track_of),
         "feature": np.diff(feature_of),
@@ -440,97 +518,97 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
             if name in lists and not np.array_equal(np.diff(lists[name][1]), expected[unit]):
                 bad = int(np.flatnonzero(np.diff(lists[name][1]) != expected[unit])[0])
                 raise OccsimError(f"scenario {ids[bad]}: column {name} does not hold one item per {unit}")
+    return expected["state"]
 
-    def per_row(name, r):
-        values, offsets = lists[name]
-        return values[offsets[r] : offsets[r + 1]]
 
-    track_values = {name: lists[f"{name}_mm"][0] for name in "xyz"}
-    for name in track_values:
-        track_values[name] = _from_mm(track_values[name])
-    for name in (*_STATE_FLOATS, "valid"):
-        track_values[name] = lists[name][0]
-    state_offsets = starts_of(expected["state"])
-    points_all = _from_mm(np.stack([lists[f"map_{a}_mm"][0] for a in "xyz"], axis=1))
-    ragged_cols = {}
-    for name in ("lane_entry_lanes", "lane_exit_lanes", "stop_sign_lanes"):
+def _tracks_of(lists: dict[str, tuple[np.ndarray, np.ndarray]], states: np.ndarray) -> list[Tracks]:
+    """Each row's :class:`Tracks`, of ``states[r]`` states."""
+    step_of, track_of = lists["timestamps"][1], lists["track_id"][1]
+    values = {name: _from_mm(lists[f"{name}_mm"][0]) for name in "xyz"}
+    values.update({name: lists[name][0] for name in (*STATE_FLOATS, "valid")})
+    offsets = starts_of(states)
+    tracks = []
+    for r in range(len(states)):
+        shape = (int(track_of[r + 1] - track_of[r]), int(step_of[r + 1] - step_of[r]))
+        at = slice(offsets[r], offsets[r + 1])
+        tracks.append(
+            Tracks(
+                id=_row(lists, "track_id", r),
+                type=_row(lists, "track_type", r),
+                **{name: v[at].reshape(shape) for name, v in values.items()},
+            )
+        )
+    return tracks
+
+
+def _ragged_row(values: np.ndarray, offsets: np.ndarray, first: int, last: int) -> Ragged:
+    """Lists ``first .. last - 1`` of flat ``values`` (list i at ``offsets[i] : offsets[i + 1]``) as a
+    :class:`Ragged`."""
+    return Ragged(values[offsets[first] : offsets[last]], offsets[first : last + 1] - offsets[first])
+
+
+def _maps_of(col: dict[str, pa.ChunkedArray], lists: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[MapFeatures]:
+    """Each row's :class:`MapFeatures`."""
+    feature_of, point_of = lists["map_id"][1], lists["map_x_mm"][1]
+    point_counts = lists["map_point_count"][0].astype(np.int64)
+    points = _from_mm(np.stack([lists[f"map_{a}_mm"][0] for a in "xyz"], axis=1))
+    nested = {}
+    for name in _LANE_LISTS:
         values, (outer, inner) = flat_numpy(col[name], 2)
-        ragged_cols[name] = (values.astype(np.int64, copy=False), starts_of(outer), starts_of(inner))
-    sig_lane, (sig_steps, sig_lengths) = flat_numpy(col["signal_lane"], 2)
-    sig_lane = sig_lane.astype(np.int64)
-    sig_state = flat_numpy(col["signal_state"], 2)[0].astype(np.int8, copy=False)
-    sig_points = np.stack([_from_mm(flat_numpy(col[f"signal_stop_{a}_mm"], 2)[0]) for a in "xyz"], axis=1)
-    sig_step_offsets = starts_of(sig_steps)
-    sig_offsets = starts_of(sig_lengths)
+        nested[name] = (values.astype(np.int64, copy=False), starts_of(outer), starts_of(inner))
     boundaries = _StructRows(col["lane_boundaries"])
     neighbors = _StructRows(col["lane_neighbors"])
-    current = col["current_time_index"].to_numpy()
-    sdc = col["sdc_index"].to_numpy()
-    kept = all(name in col for name in UNDECODED_COLUMNS)
-    if kept:
-        lidar, lidar_of = items(col["lidar"])
-        camera, camera_of = items(col["camera_tokens"])
-        unknown = col["unknown_fields"].to_pylist()
+    maps = []
+    for r in range(len(feature_of) - 1):
+        lanes = {
+            attribute: _ragged_row(values, inner, outer[r], outer[r + 1])
+            for (values, outer, inner), attribute in zip(nested.values(), _LANE_LISTS.values())
+        }
+        maps.append(
+            MapFeatures(
+                id=_row(lists, "map_id", r),
+                kind=_row(lists, "map_kind", r),
+                subtype=_row(lists, "map_subtype", r),
+                points=Ragged.from_lengths(
+                    points[point_of[r] : point_of[r + 1]], point_counts[feature_of[r] : feature_of[r + 1]]
+                ),
+                speed_limit_mph=_row(lists, "lane_speed_limit_mph", r),
+                interpolating=_row(lists, "lane_interpolating", r),
+                boundaries=LaneLinks(**boundaries.row(r)),
+                neighbors=LaneNeighbors(**neighbors.row(r)),
+                **lanes,
+            )
+        )
+    return maps
 
-    def binaries(values, starts, r):
+
+def _signals_of(col: dict[str, pa.ChunkedArray]) -> list[Signals]:
+    """Each row's :class:`Signals`."""
+    lane, (steps, lengths) = flat_numpy(col["signal_lane"], 2)
+    lane = lane.astype(np.int64)
+    state = flat_numpy(col["signal_state"], 2)[0].astype(np.int8, copy=False)
+    points = np.stack([_from_mm(flat_numpy(col[f"signal_stop_{a}_mm"], 2)[0]) for a in "xyz"], axis=1)
+    step_offsets, offsets = starts_of(steps), starts_of(lengths)
+    signals = []
+    for r in range(len(steps)):
+        g0, g1 = step_offsets[r], step_offsets[r + 1]
+        at = slice(offsets[g0], offsets[g1])
+        signals.append(Signals(lane=_ragged_row(lane, offsets, g0, g1), state=state[at], stop_point=points[at]))
+    return signals
+
+
+def _undecoded_rows(col: dict[str, pa.ChunkedArray], rows: int) -> list[Undecoded | None]:
+    """Each row's :class:`Undecoded`; ``None`` for every row when the reader left their columns out."""
+    if not all(name in col for name in UNDECODED_COLUMNS):
+        return [None] * rows
+    lidar, lidar_of = items(col["lidar"])
+    camera, camera_of = items(col["camera_tokens"])
+    unknown = col["unknown_fields"].to_pylist()
+
+    def binaries(values: pa.Array, starts: np.ndarray, r: int) -> list[bytes]:
         return values.slice(starts[r], starts[r + 1] - starts[r]).to_pylist()
 
-    def ragged(values, offsets, first, last):
-        return Ragged(values[offsets[first] : offsets[last]], offsets[first : last + 1] - offsets[first])
-
-    scenes = []
-    for r in range(rows):
-        shape = (int(track_of[r + 1] - track_of[r]), int(step_of[r + 1] - step_of[r]))
-        states = slice(state_offsets[r], state_offsets[r + 1])
-        tracks = Tracks(
-            id=per_row("track_id", r),
-            type=per_row("track_type", r),
-            **{name: values[states].reshape(shape) for name, values in track_values.items()},
-        )
-        raggeds = {}
-        for name, (values, outer, inner) in ragged_cols.items():
-            raggeds[name] = ragged(values, inner, outer[r], outer[r + 1])
-        map_features = MapFeatures(
-            id=per_row("map_id", r),
-            kind=per_row("map_kind", r),
-            subtype=per_row("map_subtype", r),
-            points=Ragged.from_lengths(
-                points_all[point_of[r] : point_of[r + 1]], point_counts[feature_of[r] : feature_of[r + 1]]
-            ),
-            speed_limit_mph=per_row("lane_speed_limit_mph", r),
-            interpolating=per_row("lane_interpolating", r),
-            entry_lanes=raggeds["lane_entry_lanes"],
-            exit_lanes=raggeds["lane_exit_lanes"],
-            stop_sign_lanes=raggeds["stop_sign_lanes"],
-            boundaries=LaneLinks(**boundaries.row(r)),
-            neighbors=LaneNeighbors(**neighbors.row(r)),
-        )
-        g0, g1 = sig_step_offsets[r], sig_step_offsets[r + 1]
-        signal_items = slice(sig_offsets[g0], sig_offsets[g1])
-        signals = Signals(
-            lane=ragged(sig_lane, sig_offsets, g0, g1),
-            state=sig_state[signal_items],
-            stop_point=sig_points[signal_items],
-        )
-        scene = Scene(
-            scenario_id=ids[r],
-            timestamps=per_row("timestamps", r),
-            current_time_index=int(current[r]),
-            sdc_index=int(sdc[r]),
-            predict_index=per_row("predict_index", r),
-            predict_difficulty=per_row("predict_difficulty", r),
-            objects_of_interest=per_row("objects_of_interest", r),
-            tracks=tracks,
-            map=map_features,
-            signals=signals,
-            undecoded=Undecoded(binaries(lidar, lidar_of, r), binaries(camera, camera_of, r), unknown[r])
-            if kept
-            else None,
-        )
-        if kept and len(masks := per_row("fields_set", r)):
-            scene.presence = _presence_from(masks, scene)
-        scenes.append(scene)
-    return scenes
+    return [Undecoded(binaries(lidar, lidar_of, r), binaries(camera, camera_of, r), unknown[r]) for r in range(rows)]
 
 
 class _StructRows:

@@ -11,11 +11,20 @@ import sys
 
 import numpy as np
 
-from occsim.scene import LaneLinks, LaneNeighbors, MapFeatures, Presence, Ragged, Scene, Signals, Tracks, Undecoded
+from occsim.scene import (
+    STATE_FLOATS,
+    LaneLinks,
+    LaneNeighbors,
+    MapFeatures,
+    Presence,
+    Ragged,
+    Scene,
+    Signals,
+    Tracks,
+    Undecoded,
+)
 from occsim.womd import kernel as k
 from occsim.womd.wire import LEN, WireError, next_field
-
-_STATE_FLOATS = ("length", "width", "height", "heading", "velocity_x", "velocity_y")
 
 
 def _arrays(n: np.ndarray) -> k.Arrays:
@@ -174,7 +183,7 @@ def decode_scenario(buf: bytes) -> Scene:
         x=t.xyz[:, 0].reshape(shape),
         y=t.xyz[:, 1].reshape(shape),
         z=t.xyz[:, 2].reshape(shape),
-        **{name: t.f32[:, i].reshape(shape) for i, name in enumerate(_STATE_FLOATS)},
+        **{name: t.f32[:, i].reshape(shape) for i, name in enumerate(STATE_FLOATS)},
         valid=t.valid.astype(bool).reshape(shape),
     )
     num_features = len(m.feat_i)
