@@ -260,6 +260,14 @@ def convert(
     on_error: Annotated[
         OnError, typer.Option(help="At a bad record: stop (fail) or count it and go on (skip).")
     ] = OnError.fail,
+    exact_positions: Annotated[
+        bool,
+        typer.Option(
+            "--exact-positions",
+            help="Keep world positions exactly, not only to the millimetre: for export's round trip. "
+            "WOMD's full-precision positions make a shard about 2.7 times as large.",
+        ),
+    ] = False,
 ):
     """Convert WOMD Scenario TFRecords into a sharded Parquet scenes dataset, one row per scenario."""
     from occsim.convert import convert as run
@@ -276,6 +284,7 @@ def convert(
         resume=resume,
         overwrite=overwrite,
         on_error=on_error.value,
+        exact_positions=exact_positions,
     )
     t = summary.tally
     rate = t.scenarios / summary.seconds if summary.seconds else 0.0

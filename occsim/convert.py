@@ -21,9 +21,9 @@ from occsim.config import STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
 from occsim.datasets.output import ShardWriter, Written, claim_output, finish
 from occsim.datasets.scenes import (
-    MM_COLUMNS,
     SCENES_SCHEMA,
     SCENES_SCHEMA_VERSION,
+    SPLIT_COLUMNS,
     check_positions,
     scenes_to_table,
 )
@@ -98,6 +98,7 @@ class ShardTask:
     shard: str
     out: str
     on_error: str
+    exact_positions: bool
 
 
 @dataclass
@@ -161,13 +162,13 @@ def resolve_inputs(inputs: list[str]) -> list[Path]:
 def _convert_shard(task: ShardTask) -> ShardResult:
     """Decode one shard's records and write them; the unit of work of ``convert``."""
     tally = Tally()
-    writer = ShardWriter(Path(task.out) / task.shard, SCENES_SCHEMA, MM_COLUMNS)
+    writer = ShardWriter(Path(task.out) / task.shard, SCENES_SCHEMA, SPLIT_COLUMNS)
     batch: list[Scene] = []
     crcs = hashlib.sha256()
 
     def flush():
         nonlocal batch
-        writer.write(scenes_to_table(batch))
+        writer.write(scenes_to_table(batch, task.exact_positions))
         report(len(batch))
         batch = []
 
@@ -214,7 +215,7 @@ def _convert_shard(task: ShardTask) -> ShardResult:
 
 
 def plan_convert(
-    inputs: list[str], out: Path, shard_size: int, limit: int | None, on_error: str
+    inputs: list[str], out: Path, shard_size: int, limit: int | None, on_error: str, exact_positions: bool = False
 ) -> tuple[list[ShardTask], list[dict], list[dict]]:
     """Split the inputs into shard tasks: ``(tasks, inputs, skipped)``.
 
@@ -251,7 +252,8 @@ def plan_convert(
         described.append({"path": str(path), "bytes": path.stat().st_size, "records": records, "taken": take})
         for part, start in enumerate(range(0, take, shard_size)):
             stop = min(start + shard_size, take)
-            tasks.append(ShardTask(str(path), start, stop, f"scenes-{i:05d}-{part:05d}.parquet", str(out), on_error))
+            shard = f"scenes-{i:05d}-{part:05d}.parquet"
+            tasks.append(ShardTask(str(path), start, stop, shard, str(out), on_error, exact_positions))
     return tasks, described, skipped
 
 
@@ -266,6 +268,7 @@ def convert(
     resume: bool = False,
     overwrite: bool = False,
     on_error: str = "fail",
+    exact_positions: bool = False,
     progress: bool = True,
 ) -> ConvertSummary:
     """Convert WOMD Scenario TFRecords into a scenes dataset at ``out``.
@@ -281,6 +284,8 @@ def convert(
         resume: keep the shards an interrupted run with the same inputs and options finished.
         overwrite: replace the dataset already at ``out``.
         on_error: ``"fail"`` stops at the first bad record; ``"skip"`` counts it and goes on.
+        exact_positions: store what the whole millimetres leave out of each world position too, so that the
+            dataset gives back every position exactly (see ``docs/format.md``).
 
     Raises:
         RecordError: a bad record under ``on_error="fail"``, naming its file and index.
@@ -291,7 +296,7 @@ def convert(
     started = time.perf_counter()
     out = Path(out)
     runner = Executor(executor, workers, scheduler)
-    tasks, described, skipped = plan_convert(inputs, out, shard_size, limit, on_error)
+    tasks, described, skipped = plan_convert(inputs, out, shard_size, limit, on_error, exact_positions)
     config = {
         "shard_size": shard_size,
         "limit": limit,
@@ -299,6 +304,7 @@ def convert(
         "rows_per_group": STORAGE.rows_per_group,
         "compression": STORAGE.compression,
         "position_scale": STORAGE.position_scale,
+        "exact_positions": exact_positions,
     }
     plan = {"config": config, "inputs": described}
     with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:

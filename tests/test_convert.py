@@ -130,9 +130,10 @@ def test_limit_shard_size_and_manifest(inputs, tmp_path):
     summary = convert([str(inputs)], tmp_path / "out", shard_size=2, limit=5, workers=1, progress=False)
     assert summary.tally.scenarios == 5
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
-    assert manifest["kind"] == "scenes" and manifest["schema_version"] == 3
+    assert manifest["kind"] == "scenes" and manifest["schema_version"] == 4
     assert [s["rows"] for s in manifest["shards"]] == [2, 2, 1]
     assert manifest["config"]["shard_size"] == 2 and manifest["config"]["limit"] == 5
+    assert manifest["config"]["exact_positions"] is False
     # each input's fingerprint: sha256 over its shards' sha256 of the stored record CRCs
     first = manifest["inputs"][0]
     raw = Path(first["path"]).read_bytes()
@@ -173,8 +174,8 @@ def test_the_documented_duckdb_and_polars_queries_read_the_real_scene(real_tfrec
 def test_a_dataset_in_another_schema_version_is_refused_with_what_to_do(inputs, tmp_path):
     convert([str(inputs / "a.tfrecord")], tmp_path / "out", workers=1, progress=False)
     manifest = tmp_path / "out" / "manifest.json"
-    manifest.write_text(manifest.read_text().replace('"schema_version": 3', '"schema_version": 2'))
-    with pytest.raises(OccsimError, match="schema version 2.*occsim convert"):
+    manifest.write_text(manifest.read_text().replace('"schema_version": 4', '"schema_version": 3'))
+    with pytest.raises(OccsimError, match="schema version 3.*occsim convert"):
         read_scenes(tmp_path / "out")
 
 

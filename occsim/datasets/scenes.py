@@ -2,7 +2,9 @@
 
 World positions are stored as integer millimetres (``*_mm`` columns), which
 keeps them to within 0.5 mm; Parquet's byte-stream-split encoding and zstd then
-shrink them well below the TFRecords' size. The per-step track states and the
+shrink them well below the TFRecords' size. With ``occsim convert
+--exact-positions``, what the millimetres round away is stored too (``*_residual``
+columns), and positions read back exactly. The per-step track states and the
 map points are stored flat, one list per scenario (track by track, feature by
 feature), which is cheaper to write and to read than a list per track or per
 feature. Everything else is stored as WOMD holds it, down to which optional
@@ -41,7 +43,7 @@ from occsim.scene import (
     Undecoded,
 )
 
-SCENES_SCHEMA_VERSION = 3
+SCENES_SCHEMA_VERSION = 4
 
 
 def _field(name: str, type_: pa.DataType, doc: str) -> pa.Field:
@@ -77,6 +79,14 @@ LANE_NEIGHBOR_TYPE = pa.struct(
 )
 
 _STATES = " Track by track (item a*T + s)."
+_POSITIONS = {
+    **{f"{axis}_mm": "(A*T,)" for axis in "xyz"},
+    **{f"map_{axis}_mm": "(P,)" for axis in "xyz"},
+    **{f"signal_stop_{axis}_mm": "(S,) per signal lane state, step by step:" for axis in "xyz"},
+}
+"""The position columns, and the shape of a row's positions in each."""
+RESIDUAL_COLUMNS = {name: name.removesuffix("_mm") + "_residual" for name in _POSITIONS}
+"""The residual column of each position column: what its whole millimetres leave out of the exact values."""
 
 SCENES_SCHEMA = pa.schema(
     [
@@ -176,11 +186,22 @@ SCENES_SCHEMA = pa.schema(
             "The record's fields whose numbers scenario.proto does not define, in the protobuf wire format "
             "(each its key, then its value), in record order; empty when there are none.",
         ),
+        *[
+            _field(
+                RESIDUAL_COLUMNS[name],
+                pa.list_(pa.int64()),
+                f"{shape} what {name} rounds away: an exact value's float64 bits are those of {name} / 1000 XOR "
+                "this (int64). Empty in a row that needs none, and without convert --exact-positions.",
+            )
+            for name, shape in _POSITIONS.items()
+        ],
     ],
     metadata={"occsim.kind": "scenes", "occsim.schema_version": str(SCENES_SCHEMA_VERSION)},
 )
 
 MM_COLUMNS = [f.name for f in SCENES_SCHEMA if f.name.endswith("_mm")]
+"""The world positions, in whole millimetres."""
+SPLIT_COLUMNS = [*MM_COLUMNS, *RESIDUAL_COLUMNS.values()]
 """Columns stored with Parquet's byte-stream-split encoding."""
 
 _STATE_COLUMNS = [f"{axis}_mm" for axis in "xyz"] + [*STATE_FLOATS, "valid"]
@@ -204,12 +225,15 @@ _SCENE_DTYPES = {
 }
 """The dtype of each plain list column in a :class:`Scene`, where it differs from the stored one."""
 
-LINK_COLUMNS = ["lane_boundaries", "lane_neighbors"] + [f.name for f in SCENES_SCHEMA if f.name.startswith("signal_")]
+LINK_COLUMNS = ["lane_boundaries", "lane_neighbors"] + [
+    f.name for f in SCENES_SCHEMA if f.name.startswith("signal_") and f.name not in RESIDUAL_COLUMNS.values()
+]
 """Lane links and signal states: the columns a reader may leave out (see :class:`ScenesDataset`)."""
 
-UNDECODED_COLUMNS = ["fields_set", "lidar", "camera_tokens", "unknown_fields"]
+_KEPT_COLUMNS = ["fields_set", "lidar", "camera_tokens", "unknown_fields"]
+UNDECODED_COLUMNS = [*_KEPT_COLUMNS, *RESIDUAL_COLUMNS.values()]
 """What only giving the Scenario back needs: columns a reader may leave out with the links. Its scenes then have
-no presence and no undecoded fields (both ``None``)."""
+no presence and no undecoded fields (both ``None``), and positions in whole millimetres."""
 
 HEIGHT_COLUMNS = {"z_mm": "x_mm", "height": "x_mm", "map_z_mm": "map_x_mm"}
 """Heights, which work in plan view may leave out: the scenes then hold NaN there (as the column named)."""
@@ -278,15 +302,29 @@ def _struct_values(rows: list, fields_: list[pa.Field]) -> list[pa.Array]:
     return [pa.array(_cat([getattr(x, f.name) for x in rows], f.type.to_pandas_dtype()), f.type) for f in fields_]
 
 
-def scenes_to_table(scenes: list[Scene]) -> pa.Table:
-    """One row per scene, in :data:`SCENES_SCHEMA`, built from whole arrays."""
+def _positions(values: np.ndarray, lengths: np.ndarray, exact: bool) -> tuple[np.ndarray, pa.Array]:
+    """Whole millimetres of flat positions (metres; row i holds ``lengths[i]`` of them), and their residual
+    column: with ``exact``, the residuals of each row that needs them (see :data:`RESIDUAL_COLUMNS`); else none."""
+    mm = _to_mm(values)
+    if not exact:
+        return mm, list_array(np.zeros(0, np.int64), np.zeros(len(lengths), np.int64), pa.int64())
+    residual = np.asarray(values, np.float64).view(np.int64) ^ _from_mm(mm).view(np.int64)
+    needed = np.zeros(len(lengths), bool)
+    needed[np.searchsorted(starts_of(lengths), np.flatnonzero(residual), side="right") - 1] = True
+    return mm, list_array(residual[np.repeat(needed, lengths)], np.where(needed, lengths, 0), pa.int64())
+
+
+def scenes_to_table(scenes: list[Scene], exact_positions: bool = False) -> pa.Table:
+    """One row per scene, in :data:`SCENES_SCHEMA`, built from whole arrays; with ``exact_positions``, the
+    positions' residuals too, so that reading gives back every position exactly."""
     maps = [s.map for s in scenes]
+    num_steps = np.array([len(s.timestamps) for s in scenes])
     columns = {
         **_scenario_columns(scenes),
-        **_track_columns([s.tracks for s in scenes], np.array([len(s.timestamps) for s in scenes])),
-        **_map_columns(maps),
+        **_track_columns([s.tracks for s in scenes], num_steps, exact_positions),
+        **_map_columns(maps, exact_positions),
         **_lane_link_columns(maps),
-        **_signal_columns([s.signals for s in scenes]),
+        **_signal_columns([s.signals for s in scenes], exact_positions),
         **_undecoded_columns(scenes),
     }
     return pa.Table.from_pydict(columns, schema=SCENES_SCHEMA)
@@ -306,7 +344,7 @@ def _scenario_columns(scenes: list[Scene]) -> dict[str, pa.Array]:
     }
 
 
-def _track_columns(tracks: list[Tracks], num_steps: np.ndarray) -> dict[str, pa.Array]:
+def _track_columns(tracks: list[Tracks], num_steps: np.ndarray, exact: bool) -> dict[str, pa.Array]:
     """The tracks' columns: ids and types, and every state, track by track."""
     num_tracks = np.array([len(t) for t in tracks])
     states = num_tracks * num_steps
@@ -315,16 +353,17 @@ def _track_columns(tracks: list[Tracks], num_steps: np.ndarray) -> dict[str, pa.
         "track_type": _list_column([t.type for t in tracks], np.int8, pa.int8()),
     }
     for axis in "xyz":
-        columns[f"{axis}_mm"] = list_array(
-            _to_mm(_cat([getattr(t, axis) for t in tracks], np.float64)), states, pa.int32()
+        mm, columns[RESIDUAL_COLUMNS[f"{axis}_mm"]] = _positions(
+            _cat([getattr(t, axis) for t in tracks], np.float64), states, exact
         )
+        columns[f"{axis}_mm"] = list_array(mm, states, pa.int32())
     for name in STATE_FLOATS:
         columns[name] = _list_column([getattr(t, name) for t in tracks], np.float32, pa.float32(), states)
     columns["valid"] = _list_column([t.valid for t in tracks], bool, pa.bool_(), states)
     return columns
 
 
-def _map_columns(maps: list[MapFeatures]) -> dict[str, pa.Array]:
+def _map_columns(maps: list[MapFeatures], exact: bool) -> dict[str, pa.Array]:
     """The map features' columns: ids, kinds, points, and the lanes' own fields and lists."""
     num_features = np.array([len(m) for m in maps])
     points = np.concatenate([m.points.values for m in maps]) if maps else np.zeros((0, 3))
@@ -337,7 +376,8 @@ def _map_columns(maps: list[MapFeatures]) -> dict[str, pa.Array]:
         "map_point_count": list_array(point_lengths.astype(np.int32), num_features, pa.int32()),
     }
     for i, axis in enumerate("xyz"):
-        columns[f"map_{axis}_mm"] = list_array(_to_mm(points[:, i]), num_points, pa.int32())
+        mm, columns[RESIDUAL_COLUMNS[f"map_{axis}_mm"]] = _positions(points[:, i], num_points, exact)
+        columns[f"map_{axis}_mm"] = list_array(mm, num_points, pa.int32())
     columns["lane_speed_limit_mph"] = _list_column(
         [m.speed_limit_mph for m in maps], np.float64, pa.float64(), num_features
     )
@@ -372,7 +412,7 @@ def _lane_link_columns(maps: list[MapFeatures]) -> dict[str, pa.Array]:
     }
 
 
-def _signal_columns(sig: list[Signals]) -> dict[str, pa.Array]:
+def _signal_columns(sig: list[Signals], exact: bool) -> dict[str, pa.Array]:
     """The signal states of every step: lanes, states and stop points."""
     points = np.concatenate([g.stop_point for g in sig]) if sig else np.zeros((0, 3))
     lengths = np.concatenate([g.lane.lengths() for g in sig]) if sig else np.zeros(0, int)
@@ -381,8 +421,10 @@ def _signal_columns(sig: list[Signals]) -> dict[str, pa.Array]:
         "signal_lane": nested_list_array(_cat([g.lane.values for g in sig], np.int64), lengths, steps, pa.int64()),
         "signal_state": nested_list_array(_cat([g.state for g in sig], np.int8), lengths, steps, pa.int8()),
     }
+    num_states = np.array([len(g.state) for g in sig])
     for i, axis in enumerate("xyz"):
-        columns[f"signal_stop_{axis}_mm"] = nested_list_array(_to_mm(points[:, i]), lengths, steps, pa.int32())
+        mm, columns[RESIDUAL_COLUMNS[f"signal_stop_{axis}_mm"]] = _positions(points[:, i], num_states, exact)
+        columns[f"signal_stop_{axis}_mm"] = nested_list_array(mm, lengths, steps, pa.int32())
     return columns
 
 
@@ -447,9 +489,9 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
             col[name] = pa.array([[]] * rows, SCENES_SCHEMA.field(name).type)
     ids = col["scenario_id"].to_pylist()
     lists = _flat_lists(col)
-    tracks = _tracks_of(lists, _state_counts(lists, ids))
-    maps = _maps_of(col, lists)
-    signals = _signals_of(col)
+    tracks = _tracks_of(lists, _state_counts(lists, ids), ids)
+    maps = _maps_of(col, lists, ids)
+    signals = _signals_of(col, lists, ids)
     undecoded = _undecoded_rows(col, rows)
     current = col["current_time_index"].to_numpy()
     sdc = col["sdc_index"].to_numpy()
@@ -486,10 +528,35 @@ def _flat_lists(col: dict[str, pa.ChunkedArray]) -> dict[str, tuple[np.ndarray, 
                 values = values.astype(_SCENE_DTYPES[name], copy=False)
             lists[name] = values, starts
     for name, like in HEIGHT_COLUMNS.items():
-        if name not in col:  # left out by the reader: heights unknown
+        if name not in col:  # left out by the reader: heights unknown, and their residuals of no use
             values, starts = lists[like]
             lists[name] = np.full(len(values), np.nan, np.float32), starts
+            lists.pop(RESIDUAL_COLUMNS.get(name), None)
     return lists
+
+
+def _metres(
+    mm: np.ndarray, name: str, starts: np.ndarray, lists: dict[str, tuple[np.ndarray, np.ndarray]], ids: list[str]
+) -> np.ndarray:
+    """Metres of the flat millimetres ``mm`` of position column ``name`` (row r from ``starts[r]``), exact in the
+    rows that hold its residuals.
+
+    Raises:
+        OccsimError: a row of the residual column that holds neither nothing nor one residual per position.
+    """
+    metres = _from_mm(mm)
+    if RESIDUAL_COLUMNS[name] not in lists:
+        return metres
+    residuals, held_at = lists[RESIDUAL_COLUMNS[name]]
+    lengths, held = np.diff(starts), np.diff(held_at)
+    wrong = (held != 0) & (held != lengths)
+    if wrong.any():
+        raise OccsimError(
+            f"scenario {ids[int(np.flatnonzero(wrong)[0])]}: column {RESIDUAL_COLUMNS[name]} holds neither "
+            f"nothing nor one item per position of {name}"
+        )
+    metres.view(np.int64)[np.repeat(held != 0, lengths)] ^= residuals
+    return metres
 
 
 def _row(lists: dict[str, tuple[np.ndarray, np.ndarray]], name: str, r: int) -> np.ndarray:
@@ -521,12 +588,12 @@ def _state_counts(lists: dict[str, tuple[np.ndarray, np.ndarray]], ids: list[str
     return expected["state"]
 
 
-def _tracks_of(lists: dict[str, tuple[np.ndarray, np.ndarray]], states: np.ndarray) -> list[Tracks]:
+def _tracks_of(lists: dict[str, tuple[np.ndarray, np.ndarray]], states: np.ndarray, ids: list[str]) -> list[Tracks]:
     """Each row's :class:`Tracks`, of ``states[r]`` states."""
     step_of, track_of = lists["timestamps"][1], lists["track_id"][1]
-    values = {name: _from_mm(lists[f"{name}_mm"][0]) for name in "xyz"}
-    values.update({name: lists[name][0] for name in (*STATE_FLOATS, "valid")})
     offsets = starts_of(states)
+    values = {name: _metres(lists[f"{name}_mm"][0], f"{name}_mm", offsets, lists, ids) for name in "xyz"}
+    values.update({name: lists[name][0] for name in (*STATE_FLOATS, "valid")})
     tracks = []
     for r in range(len(states)):
         shape = (int(track_of[r + 1] - track_of[r]), int(step_of[r + 1] - step_of[r]))
@@ -547,11 +614,13 @@ def _ragged_row(values: np.ndarray, offsets: np.ndarray, first: int, last: int) 
     return Ragged(values[offsets[first] : offsets[last]], offsets[first : last + 1] - offsets[first])
 
 
-def _maps_of(col: dict[str, pa.ChunkedArray], lists: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[MapFeatures]:
+def _maps_of(
+    col: dict[str, pa.ChunkedArray], lists: dict[str, tuple[np.ndarray, np.ndarray]], ids: list[str]
+) -> list[MapFeatures]:
     """Each row's :class:`MapFeatures`."""
     feature_of, point_of = lists["map_id"][1], lists["map_x_mm"][1]
     point_counts = lists["map_point_count"][0].astype(np.int64)
-    points = _from_mm(np.stack([lists[f"map_{a}_mm"][0] for a in "xyz"], axis=1))
+    points = np.stack([_metres(lists[f"map_{a}_mm"][0], f"map_{a}_mm", point_of, lists, ids) for a in "xyz"], axis=1)
     nested = {}
     for name in _LANE_LISTS:
         values, (outer, inner) = flat_numpy(col[name], 2)
@@ -582,13 +651,21 @@ def _maps_of(col: dict[str, pa.ChunkedArray], lists: dict[str, tuple[np.ndarray,
     return maps
 
 
-def _signals_of(col: dict[str, pa.ChunkedArray]) -> list[Signals]:
+def _signals_of(
+    col: dict[str, pa.ChunkedArray], lists: dict[str, tuple[np.ndarray, np.ndarray]], ids: list[str]
+) -> list[Signals]:
     """Each row's :class:`Signals`."""
     lane, (steps, lengths) = flat_numpy(col["signal_lane"], 2)
     lane = lane.astype(np.int64)
     state = flat_numpy(col["signal_state"], 2)[0].astype(np.int8, copy=False)
-    points = np.stack([_from_mm(flat_numpy(col[f"signal_stop_{a}_mm"], 2)[0]) for a in "xyz"], axis=1)
     step_offsets, offsets = starts_of(steps), starts_of(lengths)
+    points = np.stack(
+        [
+            _metres(flat_numpy(col[name], 2)[0], name, offsets[step_offsets], lists, ids)
+            for name in (f"signal_stop_{a}_mm" for a in "xyz")
+        ],
+        axis=1,
+    )
     signals = []
     for r in range(len(steps)):
         g0, g1 = step_offsets[r], step_offsets[r + 1]
@@ -599,7 +676,7 @@ def _signals_of(col: dict[str, pa.ChunkedArray]) -> list[Signals]:
 
 def _undecoded_rows(col: dict[str, pa.ChunkedArray], rows: int) -> list[Undecoded | None]:
     """Each row's :class:`Undecoded`; ``None`` for every row when the reader left their columns out."""
-    if not all(name in col for name in UNDECODED_COLUMNS):
+    if not all(name in col for name in _KEPT_COLUMNS):
         return [None] * rows
     lidar, lidar_of = items(col["lidar"])
     camera, camera_of = items(col["camera_tokens"])
