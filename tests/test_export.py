@@ -2,7 +2,8 @@
 
 What comes back is equal, field by field (``==`` of the official messages, which also compares which optional
 fields are set and the unknown fields), to what convert read; through a scenes dataset, world positions are the
-whole millimetres it stores (``as_stored``).
+whole millimetres it stores (``as_stored``), unless it was converted with ``--exact-positions``: then they are
+the record's, bit for bit.
 """
 
 from __future__ import annotations
@@ -16,13 +17,16 @@ from pathlib import Path
 
 import duckdb
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from hypothesis import HealthCheck, given, settings
 
 from occsim.convert import convert
-from occsim.datasets.scenes import read_scenes
+from occsim.datasets.scenes import RESIDUAL_COLUMNS, read_scenes, scenes_to_table, table_to_scenes
 from occsim.errors import OccsimError
 from occsim.export import export
+from occsim.occlude import GEOMETRY_COLUMNS
 from occsim.womd.encode import scene_to_proto
 from occsim.womd.scenario import decode_scenario
 from occsim.womd.tfrecord import read_records
@@ -65,6 +69,79 @@ def test_the_real_scene_comes_back_from_a_dataset_equal_but_for_positions_in_who
     for got, want in zip(back.tracks, original.tracks):
         x = np.array([[s.center_x, s.center_y, s.center_z] for s in got.states])
         assert np.abs(x - [[s.center_x, s.center_y, s.center_z] for s in want.states]).max() <= HALF_MM
+
+
+def positions(scene) -> list[bytes]:
+    """Every world position of a scene, as the bits of its float64s."""
+    t = scene.tracks
+    return [a.tobytes() for a in (t.x, t.y, t.z, scene.map.points.values, scene.signals.stop_point)]
+
+
+def test_the_real_scene_converted_with_exact_positions_comes_back_equal_to_its_record(real_tfrecord, tmp_path):
+    convert([str(real_tfrecord)], tmp_path / "scenes", workers=1, exact_positions=True, progress=False)
+    export(tmp_path / "scenes", tmp_path / "back.tfrecord", progress=False)
+    record = next(read_records(real_tfrecord))[1]
+    original = protos().Scenario.FromString(record)
+    (back,) = exported(tmp_path / "back.tfrecord")
+    assert as_stored(original) != original  # whole millimetres would not do: WOMD's positions are doubles
+    assert back == original
+    assert back.SerializeToString() == record
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenarios())
+def test_random_scenarios_come_back_from_an_exact_scenes_table_equal_and_positions_bit_for_bit(proto):
+    # -0.0, subnormals, values a hair from a whole millimetre: each comes back as it was
+    data = proto.SerializeToString()
+    scene = decode_scenario(data)
+    (back,) = table_to_scenes(scenes_to_table([scene], exact_positions=True))
+    assert positions(back) == positions(scene)
+    assert scene_to_proto(back) == protos().Scenario.FromString(data)
+
+
+def test_scenarios_with_lidar_and_camera_tokens_come_back_equal_with_exact_positions(tmp_path):
+    made = [with_sensor_fields(small_scenario(i, steps=91, tracks=3)) for i in range(3)] + [
+        as_stored(small_scenario(3))
+    ]
+    states = made[0].tracks[0].states
+    states[0].center_x, states[1].center_x, states[2].center_y = -0.0, -0.0004, 2.0**-1074
+    write_scenarios(tmp_path / "sensors.tfrecord", made)
+    run = occsim("convert", tmp_path / "sensors.tfrecord", "--out", tmp_path / "scenes", "--exact-positions")
+    assert run.returncode == 0, run.stderr
+    assert "kept undecoded, byte for byte: scenarios 3 with lidar, 3 with camera tokens" in run.stdout
+    assert json.loads(occsim("info", tmp_path / "scenes", "--json").stdout)["config"]["exact_positions"] is True
+    back = tmp_path / "back.tfrecord"
+    run = occsim("export", tmp_path / "scenes", "--out", back)
+    assert run.returncode == 0, run.stderr
+    assert exported(back) == made
+    assert [s.SerializeToString() for s in exported(back)] == [s.SerializeToString() for s in made]
+    # a row holds residuals only where a position needs one: none for the scenario in whole millimetres
+    table = pq.read_table(next((tmp_path / "scenes").glob("*.parquet")))
+    assert [len(row) for row in table.column("x_residual").to_pylist()] == [3 * 91] * 3 + [0]
+    assert all(table.column(name)[3].as_py() == [] for name in RESIDUAL_COLUMNS.values())
+
+
+def test_the_geometry_is_read_in_whole_millimetres_whichever_way_the_scenes_were_converted(tmp_path):
+    write_scenarios(tmp_path / "in.tfrecord", [small_scenario(i) for i in range(2)])
+    for exact in (False, True):
+        convert(
+            [str(tmp_path / "in.tfrecord")], tmp_path / str(exact), workers=1, exact_positions=exact, progress=False
+        )
+    plain, exact = (list(read_scenes(tmp_path / str(e), links=False)) for e in (False, True))
+    assert [positions(s) for s in plain] == [positions(s) for s in exact]
+    assert not set(RESIDUAL_COLUMNS.values()) & set(GEOMETRY_COLUMNS)  # occlude's and the draws' columns
+    decoded = [decode_scenario(data) for _, data in read_records(tmp_path / "in.tfrecord")]
+    assert [positions(s) for s in read_scenes(tmp_path / "True")] == [positions(s) for s in decoded]
+    assert [positions(s) for s in read_scenes(tmp_path / "False")] != [positions(s) for s in decoded]
+
+
+def test_a_residual_row_that_is_not_one_per_position_is_refused_naming_the_scenario():
+    scene = decode_scenario(small_scenario(0).SerializeToString())
+    table = scenes_to_table([scene], exact_positions=True)
+    at = table.schema.get_field_index("map_y_residual")
+    table = table.set_column(at, table.schema.field(at), pa.array([[1, 2, 3]], pa.list_(pa.int64())))
+    with pytest.raises(OccsimError, match=r"scenario 0000000000000000: column map_y_residual holds neither nothing "):
+        table_to_scenes(table)
 
 
 def test_scenarios_with_lidar_and_camera_tokens_convert_are_counted_and_export_back_equal(tmp_path):
