@@ -11,8 +11,11 @@
    converted, against the real scene alone. The range images are made up (ground, walls, 2 cm noise, 8 %
    without a return, sparse second returns), so the lidar's own size is only indicative; what occsim adds on
    top of it is the figure that counts.
+3. Exact positions: the shard ``convert --exact-positions`` writes, against the default one, for the corpus,
+   the real scene, the real scene with the lidar of 2., and ``--synth`` scenarios of ``occsim synth``
+   (seed 3); and what the residual columns cost the default shard, where they are empty.
 
-    python benchmarks/size.py [--scenarios 500]
+    python benchmarks/size.py [--scenarios 500] [--synth 20]
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ from corpus import REAL, WORK, make_corpus
 from occsim.config import STORAGE
 from occsim.convert import convert
 from occsim.datasets.output import ShardWriter
-from occsim.datasets.scenes import MM_COLUMNS, SCENES_SCHEMA, UNDECODED_COLUMNS
+from occsim.datasets.scenes import MM_COLUMNS, RESIDUAL_COLUMNS, SCENES_SCHEMA, SPLIT_COLUMNS
 from occsim.export import export
+from occsim.synth import synthesize
 from occsim.womd.protos import official
 from occsim.womd.tfrecord import read_records, write_records
 
@@ -48,10 +52,10 @@ POSE_PRECISION = [0.0001] * 3 + [0.001] * 3
 def write_without(table: pa.Table, drop: list[str], path: Path) -> int:
     """Write ``table`` less the columns ``drop`` as convert writes a shard; its size in bytes."""
     schema = pa.schema([f for f in SCENES_SCHEMA if f.name not in drop], metadata=SCENES_SCHEMA.metadata)
-    writer = ShardWriter(path, schema, [c for c in MM_COLUMNS if c not in drop])
+    writer = ShardWriter(path, schema, [c for c in SPLIT_COLUMNS if c not in drop])
     for start in range(0, table.num_rows, STORAGE.rows_per_group):
         writer.write(table.slice(start, STORAGE.rows_per_group).select(schema.names))
-    return writer.close()
+    return writer.close().bytes
 
 
 def empty_fields(paths: list[Path], out: Path, what: str) -> None:
@@ -60,16 +64,18 @@ def empty_fields(paths: list[Path], out: Path, what: str) -> None:
     (shard,) = sorted(out.glob("*.parquet"))
     table = pq.read_table(shard)
     groups = pq.ParquetFile(shard).num_row_groups
-    full = write_without(table, [], out / "full.parquet.tmp")
-    undecoded = [c for c in UNDECODED_COLUMNS if c != "fields_set"]
-    columns = {", ".join(undecoded): undecoded, "fields_set": ["fields_set"]}
+    rewritten = out.parent / f"{out.name}-full.parquet"  # beside the dataset, which holds only what convert wrote
+    full = write_without(table, [], rewritten)
+    undecoded = ["lidar", "camera_tokens", "unknown_fields"]
+    residuals = list(RESIDUAL_COLUMNS.values())
+    columns = {", ".join(undecoded): undecoded, "fields_set": ["fields_set"], "the (empty) residuals": residuals}
     rows = summary.tally.scenarios
     print(f"fields empty, {what}: a shard of {rows} scenarios in {groups} row groups, {full:,} bytes")
     for name, drop in columns.items():
-        cost = full - write_without(table, drop, out / "less.parquet.tmp")
+        cost = full - write_without(table, drop, out.parent / f"{out.name}-less.parquet")
         print(
             f"  {name:<37} {cost:>8,} bytes ({cost / full:.3%} of the shard, {cost / rows:.0f} bytes a scenario; "
-            f"{column_bytes(out / 'full.parquet.tmp', drop):,} in the columns' pages, the rest Parquet metadata)"
+            f"{column_bytes(rewritten, drop):,} in the columns' pages, the rest Parquet metadata)"
         )
 
 
@@ -126,7 +132,8 @@ def lidar_frame(rng: np.random.Generator, step: int):
     return frame
 
 
-def lidar_present() -> None:
+def lidar_present() -> Path:
+    """Measure 2.; the TFRecord of the real scene with lidar."""
     scenario_pb2 = official("scenario_pb2")
     plain = next(read_records(REAL))[1]
     scenario = scenario_pb2.Scenario.FromString(plain)
@@ -156,18 +163,55 @@ def lidar_present() -> None:
     print(f"  cost          {cost / lidar:.4f} bytes stored per byte of lidar (+{cost - lidar:,} bytes on top of it)")
     print(f"  shard / TFRecord with lidar: {pq_with / tf_with:.3f}; without: {pq_without / tf_without:.3f}")
     print(f"  convert       {s_without:.2f} s without, {s_with:.2f} s with (wall time, one worker)")
+    return folder / "with.tfrecord"
+
+
+def exact_positions(paths: list[Path], out: Path, what: str) -> None:
+    """The bytes ``--exact-positions`` adds to the shards convert writes, and its residual columns' pages."""
+    sizes = {}
+    for exact in (False, True):
+        folder = out / ("exact" if exact else "default")
+        sizes[exact] = convert(
+            [str(p) for p in paths],
+            folder,
+            shard_size=10**6,
+            workers=1,
+            overwrite=True,
+            exact_positions=exact,
+            progress=False,
+        ).bytes_out
+    (shard,) = sorted((out / "exact").glob("*.parquet"))
+    residuals = column_bytes(shard, list(RESIDUAL_COLUMNS.values()))
+    millimetres = column_bytes(shard, MM_COLUMNS)
+    cost = sizes[True] - sizes[False]
+    print(
+        f"exact positions, {what}: {sizes[False]:,} bytes by default, {sizes[True]:,} with --exact-positions: "
+        f"+{cost:,} bytes (+{cost / sizes[False]:.1%}); the residuals' pages {residuals:,} bytes, the "
+        f"millimetres' {millimetres:,}"
+    )
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenarios", type=int, default=500, help="scenarios in the shard of the first measurement")
+    parser.add_argument("--synth", type=int, default=20, help="synth scenarios of the exact positions' measurement")
     args = parser.parse_args()
     if not REAL.exists():
         print(f"skipped: the real WOMD scene is not at {REAL}")
         return 0
-    empty_fields(make_corpus(args.scenarios, 1), WORK / "size-corpus", "the corpus")
+    corpus = make_corpus(args.scenarios, 1)
+    empty_fields(corpus, WORK / "size-corpus", "the corpus")
     empty_fields([REAL], WORK / "size-real", "the real scene")
-    lidar_present()
+    with_lidar = lidar_present()
+    synth = WORK / "size-synth.tfrecord"
+    synthesize(synth, args.synth, seed=3, progress=False, overwrite=True)
+    for paths, name, what in (
+        (corpus, "corpus", "the corpus"),
+        ([REAL], "real", "the real scene"),
+        ([with_lidar], "lidar", "the real scene with lidar"),
+        ([synth], "synth", f"{args.synth} synth scenarios"),
+    ):
+        exact_positions(paths, WORK / f"size-exact-{name}", what)
     return 0
 
 
