@@ -357,7 +357,8 @@ def export(
 ):
     """Write scenes back as WOMD Scenario TFRecords, one record per scene, for any WOMD tool.
 
-    Fields come back as convert read them (lidar and camera tokens byte for byte), positions to the millimetre.
+    Fields come back as convert read them (lidar and camera tokens byte for byte), positions to the millimetre,
+    or exactly from a dataset that convert --exact-positions made.
     """
     from occsim.export import export as run
 

@@ -69,7 +69,7 @@ class Storage:
     compression_level: int = 1
     """zstd level 1: a few percent larger than 3, and a quarter less time writing."""
     position_scale: float = 1000.0
-    """World positions are stored as integer millimetres (kept to within 0.5 mm)."""
+    """World positions are stored as integer millimetres (kept to within 0.5 mm; exactly with their residuals)."""
 
 
 TIMING = Timing()

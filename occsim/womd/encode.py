@@ -4,7 +4,8 @@ Every field is set only where the record set it (``Scene.presence``; every field
 repeated fields keep their order, and the fields occsim keeps undecoded (lidar, camera tokens, fields
 ``scenario.proto`` does not define) are parsed back in by the official parser from the bytes the record held.
 So for a scene that ``decode_scenario`` made, the Scenario is equal to the record's, field by field; for one
-read from a scenes dataset, world positions are the millimetres the dataset stores (see ``docs/format.md``).
+read from a scenes dataset, too, when ``convert --exact-positions`` made it; otherwise world positions are the
+whole millimetres the dataset stores (see ``docs/format.md``).
 
 The field names come from the official descriptors, by the field numbers ``occsim.womd.kernel`` reads, so the
 two cannot drift apart.
