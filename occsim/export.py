@@ -15,7 +15,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from occsim.datasets.scenes import SCENES_SCHEMA, iter_shard, read_scenes
+from occsim.datasets.scenes import SCENES_SCHEMA, SCENES_SCHEMA_VERSION, iter_shard, read_scenes
 from occsim.errors import OccsimError
 from occsim.scene import Scene
 from occsim.womd.encode import scene_to_proto
@@ -43,6 +43,12 @@ def _source(scenes: Path) -> tuple[Iterator[Scene], int]:
         parquet = pq.ParquetFile(scenes)
     except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
         raise OccsimError(f"{scenes} is neither a scenes dataset (a folder) nor a Parquet file ({exc})") from None
+    version = (parquet.schema_arrow.metadata or {}).get(b"occsim.schema_version")  # a shard's; DuckDB writes none
+    if version is not None and int(version) != SCENES_SCHEMA_VERSION:
+        raise OccsimError(
+            f"{scenes} holds scenes in schema version {int(version)}; this occsim reads version "
+            f"{SCENES_SCHEMA_VERSION}: make it again with occsim convert"
+        )
     missing = [name for name in SCENES_SCHEMA.names if name not in parquet.schema_arrow.names]
     if missing:
         shown = ", ".join(missing[:4]) + (", ..." if len(missing) > 4 else "")

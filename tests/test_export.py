@@ -213,6 +213,17 @@ def test_export_refuses_what_is_not_a_scenes_dataset_naming_it(tmp_path):
     assert not (tmp_path / "out.tfrecord").exists()
 
 
+def test_a_shard_of_another_schema_version_is_refused_with_what_to_do(tmp_path):
+    write_scenarios(tmp_path / "in.tfrecord", [small_scenario(0)])
+    convert([str(tmp_path / "in.tfrecord")], tmp_path / "scenes", workers=1, progress=False)
+    table = pq.read_table(next((tmp_path / "scenes").glob("*.parquet")))
+    older = table.drop_columns(list(RESIDUAL_COLUMNS.values()))
+    pq.write_table(older.replace_schema_metadata({"occsim.schema_version": "3"}), tmp_path / "older.parquet")
+    with pytest.raises(OccsimError, match=r"older\.parquet holds scenes in schema version 3; this occsim reads "):
+        export(tmp_path / "older.parquet", tmp_path / "out.tfrecord", progress=False)
+    assert not (tmp_path / "out.tfrecord").exists()
+
+
 def test_a_scene_read_without_its_undecoded_fields_is_refused_rather_than_exported_short(tmp_path):
     write_scenarios(tmp_path / "in.tfrecord", [with_sensor_fields(small_scenario(0))])
     convert([str(tmp_path / "in.tfrecord")], tmp_path / "scenes", workers=1, progress=False)
