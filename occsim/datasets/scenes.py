@@ -545,9 +545,9 @@ def _metres(
         OccsimError: a row of the residual column that holds neither nothing nor one residual per position.
     """
     metres = _from_mm(mm)
-    if RESIDUAL_COLUMNS[name] not in lists:
+    residuals, held_at = lists.get(RESIDUAL_COLUMNS[name], (None, None))
+    if residuals is None or not len(residuals):  # not read, or none needed
         return metres
-    residuals, held_at = lists[RESIDUAL_COLUMNS[name]]
     lengths, held = np.diff(starts), np.diff(held_at)
     wrong = (held != 0) & (held != lengths)
     if wrong.any():
