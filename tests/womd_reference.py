@@ -305,9 +305,10 @@ def _millimetres(message, names) -> None:
 
 
 def as_stored(proto):
-    """A copy of a Scenario as a scenes dataset gives it back: each world position (an ObjectState's centre, a
-    MapPoint of the map or of a signal's stop point) rounded to the whole millimetre convert stores, nothing else
-    changed. A position of -0.4 mm comes back as 0.0, not -0.0: the millimetres are integers."""
+    """A copy of a Scenario as a scenes dataset converted without --exact-positions gives it back: each world
+    position (an ObjectState's centre, a MapPoint of the map or of a signal's stop point) rounded to the whole
+    millimetre convert stores, nothing else changed. A position of -0.4 mm comes back as 0.0, not -0.0: the
+    millimetres are integers."""
     stored = type(proto)()
     stored.CopyFrom(proto)
     for track in stored.tracks:
