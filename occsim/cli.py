@@ -213,6 +213,14 @@ def convert(
     on_error: Annotated[
         OnError, typer.Option(help="At a bad record: stop (fail) or count it and go on (skip).")
     ] = OnError.fail,
+    exact_positions: Annotated[
+        bool,
+        typer.Option(
+            "--exact-positions",
+            help="Keep world positions exactly, not only to the millimetre: for export's round trip. "
+            "WOMD's full-precision positions make a shard about 2.7 times as large.",
+        ),
+    ] = False,
 ):
     """Convert WOMD Scenario TFRecords into a sharded Parquet scenes dataset, one row per scenario."""
     from occsim.womd.convert import convert as run
@@ -229,6 +237,7 @@ def convert(
         resume=resume,
         overwrite=overwrite,
         on_error=on_error,
+        exact_positions=exact_positions,
     )
     typer.echo(summary.describe())
     if not summary.tally.scenarios:
@@ -265,7 +274,8 @@ def export(
 ):
     """Write scenes back as WOMD Scenario TFRecords, one record per scene, for any WOMD tool.
 
-    Fields come back as convert read them (lidar and camera tokens byte for byte), positions to the millimetre.
+    Fields come back as convert read them (lidar and camera tokens byte for byte), positions to the millimetre,
+    or exactly from a dataset that convert --exact-positions made.
     """
     from occsim.womd.export import export as run
 

@@ -135,6 +135,7 @@ def test_limit_shard_size_and_manifest(inputs, tmp_path):
     assert manifest["kind"] == "scenes" and manifest["schema_version"] == SCENES_SCHEMA_VERSION
     assert [s["rows"] for s in manifest["shards"]] == [2, 2, 1]
     assert manifest["config"]["shard_size"] == 2 and manifest["config"]["limit"] == 5
+    assert manifest["config"]["exact_positions"] is False
     # each input's fingerprint: sha256 over its shards' sha256 of the stored record CRCs
     first = manifest["inputs"][0]
     raw = Path(first["path"]).read_bytes()
