@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from occsim.config import TIMING
-from occsim.synth.layouts import PATH_STEP_M, STEP_M, Control, Layout, Movement
+from occsim.synth.layouts import PATH_STEP_M, STEP_M, Control, Layout, Movement, Routes
 from occsim.types import Difficulty, ObjectType
 
 WARMUP_STEPS = 30
@@ -379,6 +379,357 @@ def _gather(ptr: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return owner, np.arange(len(owner)) + np.repeat(start - (np.cumsum(size) - size), size)
 
 
+_GROUPS = 4
+"""Signal groups per scene in the flat signal plans; a scene's unused ones stay green."""
+
+
+@dataclass(frozen=True)
+class _Tables:
+    """Lookup tables of all scenes, flat: the route tables ``follow`` and ``vmax`` and the paths'
+    crosswalk positions ``path_q`` of the distinct layouts, and every scene's signal plan
+    (``state``, ``left``: ``_GROUPS`` groups of ``total`` steps). ``cw_count`` keys the crosswalks."""
+
+    follow: np.ndarray
+    vmax: np.ndarray
+    path_q: np.ndarray
+    state: np.ndarray
+    left: np.ndarray
+    cw_count: int
+
+
+@dataclass(frozen=True)
+class _Vehicles:
+    """What stays fixed of the vehicles and cyclists of all scenes: ``(A,)`` each, ``(A, 2)`` per
+    crosswalk slot (``cross_*``, ``inf`` or ``-inf`` where none); ``*_base`` index the tables."""
+
+    route_len: np.ndarray
+    stop_s: np.ndarray
+    sig_base: np.ndarray
+    vmax_base: np.ndarray
+    kmax: np.ndarray
+    is_signal: np.ndarray
+    is_stop: np.ndarray
+    controlled: np.ndarray
+    cross_s0: np.ndarray
+    cross_s1: np.ndarray
+    cross_q: np.ndarray
+    cw_key: np.ndarray
+    has_cw: np.ndarray
+    arrive: np.ndarray
+    length: np.ndarray
+    half: np.ndarray
+    half_w: np.ndarray
+    v0: np.ndarray
+    gap_t: np.ndarray
+    accel: np.ndarray
+    decel: np.ndarray
+    s0: np.ndarray
+    idm_2sqrt: np.ndarray
+    index: np.ndarray
+
+    @classmethod
+    def of(cls, col: dict[str, np.ndarray]) -> _Vehicles:
+        """From the concatenated columns of ``_fleet_columns``."""
+        is_signal, is_stop = col["control"] == Control.SIGNAL, col["control"] == Control.STOP
+        return cls(
+            route_len=col["route_len"],
+            stop_s=col["stop_s"],
+            sig_base=col["sig_base"],
+            vmax_base=col["vmax_base"],
+            kmax=col["kmax"],
+            is_signal=is_signal,
+            is_stop=is_stop,
+            controlled=is_signal | is_stop,
+            cross_s0=col["cross_s0"],
+            cross_s1=col["cross_s1"],
+            cross_q=col["cross_q"],
+            cw_key=col["cw_key"],
+            has_cw=col["cw_key"] >= 0,
+            arrive=col["arrive"],
+            length=col["length"],
+            half=col["length"] / 2,
+            half_w=col["width"] / 2,
+            v0=col["v0"],
+            gap_t=col["gap_t"],
+            accel=col["accel"],
+            decel=col["decel"],
+            s0=col["s0"],
+            idm_2sqrt=2 * np.sqrt(col["accel"] * col["decel"]),
+            index=np.arange(len(col["s"])),
+        )
+
+
+@dataclass(frozen=True)
+class _Walkers:
+    """What stays fixed of the pedestrians of all scenes, ``(M,)`` each: path tables' base, the
+    crosswalk's stretch ``c0..c1`` (m), its key (-1 for none), and the walk signal's base."""
+
+    base: np.ndarray
+    kmax: np.ndarray
+    c0: np.ndarray
+    c1: np.ndarray
+    direction: np.ndarray
+    length: np.ndarray
+    key: np.ndarray
+    walk_base: np.ndarray
+    walk_signalised: np.ndarray
+    arrive: np.ndarray
+    v_want: np.ndarray
+    needs: np.ndarray
+
+    @classmethod
+    def of(cls, col: dict[str, np.ndarray]) -> _Walkers:
+        """From the concatenated columns of ``_crowd_columns``."""
+        c0, c1, v_want = col["p_c0"], col["p_c1"], col["v_want"]
+        # Crossing time with a margin: a pedestrian starts only if the walk signal lasts that long.
+        span = np.where(np.isfinite(c0), c1 - np.where(np.isfinite(c0), c0, 0.0), 0.0)
+        return cls(
+            base=col["p_base"],
+            kmax=col["p_kmax"],
+            c0=c0,
+            c1=c1,
+            direction=col["p_dir"],
+            length=col["p_len"],
+            key=col["p_key"],
+            walk_base=col["walk_base"],
+            walk_signalised=col["walk_signalised"],
+            arrive=col["p_arrive"],
+            v_want=v_want,
+            needs=span / v_want + 2.0,
+        )
+
+
+@dataclass(frozen=True)
+class _Pairs:
+    """Pairs that can interact, within each scene: vehicles on related routes (``f_``, with their
+    table's base in ``follow``), on conflicting or yielding paths (``c_``, CSR by the first),
+    entering by the same lane (``e_``, CSR); pedestrians and the vehicle slots crossing their
+    crosswalk (``x_``, CSR by pedestrian); pedestrians on the same path (``pp_``)."""
+
+    f_i: np.ndarray
+    f_j: np.ndarray
+    f_base: np.ndarray
+    f_half: np.ndarray
+    c_ptr: np.ndarray
+    c_j: np.ndarray
+    c_conflict: np.ndarray
+    c_yields: np.ndarray
+    c_clear: np.ndarray
+    e_ptr: np.ndarray
+    e_j: np.ndarray
+    x_ptr: np.ndarray
+    x_v: np.ndarray
+    x_slot: np.ndarray
+    pp_i: np.ndarray
+    pp_j: np.ndarray
+
+    @classmethod
+    def of(cls, col: dict[str, np.ndarray], half: np.ndarray, count_p: int) -> _Pairs:
+        """From the concatenated columns of ``_fleet_pairs`` and ``_crowd_pairs``, for vehicles of
+        half lengths ``half`` and ``count_p`` pedestrians."""
+        count_a = len(half)
+        c_ptr, c_j = _csr(col["c_i"], col["c_j"], count_a)
+        e_ptr, e_j = _csr(col["e_i"], col["e_j"], count_a)
+        x_ptr, x_v = _csr(col["x_p"], col["x_v"], count_p)
+        return cls(
+            f_i=col["f_i"],
+            f_j=col["f_j"],
+            f_base=col["f_base"],
+            f_half=half[col["f_i"]] + half[col["f_j"]],
+            c_ptr=c_ptr,
+            c_j=c_j,
+            c_conflict=col["c_conflict"],
+            c_yields=col["c_yields"],
+            c_clear=col["c_clear"],
+            e_ptr=e_ptr,
+            e_j=e_j,
+            x_ptr=x_ptr,
+            x_v=x_v,
+            x_slot=col["x_slot"],
+            pp_i=col["pp_i"],
+            pp_j=col["pp_j"],
+        )
+
+
+@dataclass
+class _State:
+    """What changes from step to step: vehicles' arc length, speed, status (as ``_Fleet``),
+    whether granted the intersection, and step of arrival at a stop line; pedestrians' likewise."""
+
+    s: np.ndarray
+    v: np.ndarray
+    status: np.ndarray
+    granted: np.ndarray
+    arrival: np.ndarray
+    ps: np.ndarray
+    pv: np.ndarray
+    pstatus: np.ndarray
+
+
+def _route_tables(scenes: list[tuple]) -> tuple[dict[int, tuple[int, int, int]], tuple[np.ndarray, ...]]:
+    """The route and path tables of the distinct layouts, concatenated: each layout's offsets into
+    them (by ``id``), and ``(follow, vmax, q)``."""
+    offsets: dict[int, tuple[int, int, int]] = {}
+    follow_parts, vmax_parts, q_parts = [], [], []
+    for layout, *_ in scenes:
+        if id(layout) not in offsets:
+            offsets[id(layout)] = (
+                sum(map(len, follow_parts)),
+                sum(map(len, vmax_parts)),
+                sum(map(len, q_parts)),
+            )
+            follow_parts.append(layout.routes.follow)
+            vmax_parts.append(layout.routes.vmax.reshape(-1))
+            q_parts.append(layout.paths.q.reshape(-1))
+    return offsets, (np.concatenate(follow_parts), np.concatenate(vmax_parts), np.concatenate(q_parts))
+
+
+def _fleet_columns(
+    layout: Layout, fleet: _Fleet, b: int, v_off: int, total: int, cw_slots: int
+) -> dict[str, np.ndarray]:
+    """The vehicles of scene ``b``, whose layout's ``vmax`` starts at ``v_off``: their routes'
+    stops, signals and crosswalks, and their own state and parameters."""
+    routes, r = layout.routes, fleet.route
+    n = len(r)
+    return dict(
+        route_len=routes.length[r],
+        stop_s=routes.stop_s[r],
+        sig_base=(b * _GROUPS + np.maximum(routes.group[r], 0)) * total,
+        vmax_base=v_off + r * routes.samples,
+        kmax=np.full(n, routes.samples - 2),
+        control=np.full(n, int(layout.control)),
+        cross_s0=np.nan_to_num(routes.cross_s0[r], nan=np.inf),
+        cross_s1=np.nan_to_num(routes.cross_s1[r], nan=-np.inf),
+        cross_q=np.nan_to_num(routes.cross_q[r], nan=0.0),
+        cw_key=np.where(routes.cross_cw[r] >= 0, b * cw_slots + routes.cross_cw[r], -1),
+        s=fleet.s,
+        v=fleet.v,
+        status=fleet.status,
+        granted=fleet.granted,
+        arrive=fleet.arrive,
+        length=fleet.length,
+        width=fleet.width,
+        v0=fleet.v0,
+        gap_t=fleet.gap_t,
+        accel=fleet.accel,
+        decel=fleet.decel,
+        s0=fleet.s0,
+    )
+
+
+def _fleet_pairs(routes: Routes, r: np.ndarray, a_off: int, f_off: int) -> dict[str, np.ndarray]:
+    """The pairs of vehicles on routes ``r`` of one scene, whose first is vehicle ``a_off`` and
+    whose layout's ``follow`` starts at ``f_off``; see ``_Pairs``."""
+    eye = np.eye(len(r), dtype=bool)
+    i, j = np.nonzero(routes.related[r[:, None], r[None, :]] & ~eye)
+    out = dict(f_i=i + a_off, f_j=j + a_off, f_base=f_off + (r[i] * routes.count + r[j]) * routes.samples)
+    relation = routes.conflict[r[:, None], r[None, :]] | routes.yields[r[:, None], r[None, :]]
+    i, j = np.nonzero(relation)
+    out.update(
+        c_i=i + a_off,
+        c_j=j + a_off,
+        c_conflict=routes.conflict[r[i], r[j]],
+        c_yields=routes.yields[r[i], r[j]],
+        c_clear=routes.clear[r[j], r[i]],
+    )
+    i, j = np.nonzero((routes.entry[r][:, None] == routes.entry[r][None, :]) & ~eye)
+    out.update(e_i=i + a_off, e_j=j + a_off)
+    return out
+
+
+def _crowd_columns(
+    layout: Layout, crowd: _Crowd, b: int, q_off: int, total: int, cw_slots: int
+) -> dict[str, np.ndarray]:
+    """The pedestrians of scene ``b``, whose layout's path ``q`` starts at ``q_off``: their paths'
+    crosswalks and walk signals, and their own state and parameters."""
+    paths, p = layout.paths, crowd.path
+    m = len(p)
+    walk = np.r_[layout.walk_group, -1][paths.cw[p]]
+    return dict(
+        p_base=q_off + p * paths.samples,
+        p_kmax=np.full(m, paths.samples - 2),
+        p_c0=paths.c0[p],
+        p_c1=paths.c1[p],
+        p_dir=paths.direction[p],
+        p_len=paths.length[p],
+        p_key=np.where(paths.cw[p] >= 0, b * cw_slots + paths.cw[p], -1),
+        walk_base=(b * _GROUPS + np.maximum(walk, 0)) * total,
+        walk_signalised=walk >= 0,
+        ps=crowd.s,
+        pv=crowd.v,
+        pstatus=crowd.status,
+        p_arrive=crowd.arrive,
+        v_want=crowd.v_want,
+    )
+
+
+def _crowd_pairs(layout: Layout, r: np.ndarray, p: np.ndarray, a_off: int, p_off: int) -> dict[str, np.ndarray]:
+    """The pairs of one scene, whose first vehicle is ``a_off`` and first pedestrian ``p_off``, of a
+    pedestrian on path ``p`` and a vehicle slot on route ``r`` crossing its crosswalk, and of two
+    pedestrians on the same path; see ``_Pairs``."""
+    cw = layout.routes.cross_cw[r]
+    pi, vi, slot = np.nonzero((layout.paths.cw[p][:, None, None] == cw[None, :, :]) & (cw[None, :, :] >= 0))
+    i, j = np.nonzero((p[:, None] == p[None, :]) & ~np.eye(len(p), dtype=bool))
+    return dict(x_p=pi + p_off, x_v=vi + a_off, x_slot=slot, pp_i=i + p_off, pp_j=j + p_off)
+
+
+def _padded_signals(signals: tuple[np.ndarray, np.ndarray], total: int) -> tuple[np.ndarray, np.ndarray]:
+    """A scene's signal plan ``(state, left)`` over ``_GROUPS`` groups, the unused ones green."""
+    state, left = signals
+    state_b = np.full((_GROUPS, total), SIGNAL_GO, dtype=np.int64)
+    left_b = np.full((_GROUPS, total), np.inf)
+    state_b[: len(state)], left_b[: len(left)] = state, left
+    return state_b, left_b
+
+
+def _concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Each column of ``parts`` (one dict per scene), concatenated."""
+    return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
+
+
+def _flatten(scenes: list[tuple], total: int) -> tuple[_Tables, _Vehicles, _Walkers, _Pairs, _State]:
+    """The vehicles, pedestrians and interacting pairs of all scenes in flat arrays, scene after
+    scene; pairs and crosswalk keys stay within each scene."""
+    cw_slots = max(1, max(len(layout.crosswalks) for layout, *_ in scenes))
+    offsets, (follow, vmax, path_q) = _route_tables(scenes)
+    agents, peds, pairs, states, lefts = [], [], [], [], []
+    a_off = p_off = 0
+    for b, (layout, _, signals, fleet, crowd) in enumerate(scenes):
+        f_off, v_off, q_off = offsets[id(layout)]
+        agents.append(_fleet_columns(layout, fleet, b, v_off, total, cw_slots))
+        peds.append(_crowd_columns(layout, crowd, b, q_off, total, cw_slots))
+        pairs.append(
+            _fleet_pairs(layout.routes, fleet.route, a_off, f_off)
+            | _crowd_pairs(layout, fleet.route, crowd.path, a_off, p_off)
+        )
+        state, left = _padded_signals(signals, total)
+        states.append(state)
+        lefts.append(left)
+        a_off += len(fleet.route)
+        p_off += len(crowd.path)
+    ag, pd = _concat(agents), _concat(peds)
+    tables = _Tables(
+        follow=follow,
+        vmax=vmax,
+        path_q=path_q,
+        state=np.concatenate(states).reshape(-1),
+        left=np.concatenate(lefts).reshape(-1),
+        cw_count=len(scenes) * cw_slots,
+    )
+    vehicles = _Vehicles.of(ag)
+    state = _State(
+        s=ag["s"],
+        v=ag["v"],
+        status=ag["status"],
+        granted=ag["granted"],
+        arrival=np.full(a_off, _BIG, dtype=np.int64),
+        ps=pd["ps"],
+        pv=pd["pv"],
+        pstatus=pd["pstatus"],
+    )
+    return tables, vehicles, _Walkers.of(pd), _Pairs.of(_concat(pairs), vehicles.half, p_off), state
+
+
 def _run(scenes: list[tuple], total: int) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
     """Advance the vehicles and pedestrians of all scenes ``total`` steps.
 
@@ -389,150 +740,37 @@ def _run(scenes: list[tuple], total: int) -> tuple[tuple[np.ndarray, ...], tuple
     """
     dt = TIMING.step_seconds
     inv_step = 1.0 / STEP_M
-    groups = 4
-    cw_slots = max(1, max(len(layout.crosswalks) for layout, *_ in scenes))
+    tables, fl, cr, pr, st0 = _flatten(scenes, total)
+    follow, vmax_flat, p_q, state_flat, left_flat = tables.follow, tables.vmax, tables.path_q, tables.state, tables.left
+    count_a, count_p = len(st0.s), len(st0.ps)
 
-    # Route and path tables of the distinct layouts, concatenated.
-    tables: dict[int, tuple[int, int, int]] = {}
-    follow_parts, vmax_parts, q_parts = [], [], []
-    for layout, *_ in scenes:
-        if id(layout) not in tables:
-            tables[id(layout)] = (
-                sum(map(len, follow_parts)),
-                sum(map(len, vmax_parts)),
-                sum(map(len, q_parts)),
-            )
-            follow_parts.append(layout.routes.follow)
-            vmax_parts.append(layout.routes.vmax.reshape(-1))
-            q_parts.append(layout.paths.q.reshape(-1))
-    follow = np.concatenate(follow_parts)
-    vmax_flat = np.concatenate(vmax_parts)
-    p_q = np.concatenate(q_parts)
+    route_len, stop_s = fl.route_len, fl.stop_s
+    sig_base, vmax_base, kmax = fl.sig_base, fl.vmax_base, fl.kmax
+    is_signal, is_stop = fl.is_signal, fl.is_stop
+    controlled = fl.controlled
+    cross_s0, cross_s1, cross_q, cw_key = fl.cross_s0, fl.cross_s1, fl.cross_q, fl.cw_key
+    s, v, status, granted, arrive = st0.s, st0.v, st0.status, st0.granted, fl.arrive
+    length, half_w = fl.length, fl.half_w
+    v0, gap_t, accel, decel, s0 = fl.v0, fl.gap_t, fl.accel, fl.decel, fl.s0
+    half = fl.half
+    idm_2sqrt = fl.idm_2sqrt
+    arrival = st0.arrival
+    index = fl.index
+    f_i, f_j, f_base = pr.f_i, pr.f_j, pr.f_base
+    f_half = pr.f_half
+    c_ptr, c_j = pr.c_ptr, pr.c_j
+    c_conflict, c_yields, c_clear = pr.c_conflict, pr.c_yields, pr.c_clear
+    e_ptr, e_j = pr.e_ptr, pr.e_j
+    x_ptr, x_v, x_slot = pr.x_ptr, pr.x_v, pr.x_slot
+    pp_i, pp_j = pr.pp_i, pr.pp_j
+    has_cw = fl.has_cw
+    cw_count = tables.cw_count
 
-    per_agent: dict[str, list] = {}
-    per_ped: dict[str, list] = {}
-    pairs: dict[str, list] = {}
-
-    def add(store: dict, **values) -> None:
-        for key, value in values.items():
-            store.setdefault(key, []).append(value)
-
-    states, lefts = [], []
-    a_off = p_off = 0
-    for b, (layout, _, (state, left), fleet, crowd) in enumerate(scenes):
-        routes, paths = layout.routes, layout.paths
-        f_off, v_off, q_off = tables[id(layout)]
-        r, p = fleet.route, crowd.path
-        n, m = len(r), len(p)
-        control = np.full(n, int(layout.control))
-        add(
-            per_agent,
-            route_len=routes.length[r],
-            stop_s=routes.stop_s[r],
-            sig_base=(b * groups + np.maximum(routes.group[r], 0)) * total,
-            vmax_base=v_off + r * routes.samples,
-            kmax=np.full(n, routes.samples - 2),
-            control=control,
-            cross_s0=np.nan_to_num(routes.cross_s0[r], nan=np.inf),
-            cross_s1=np.nan_to_num(routes.cross_s1[r], nan=-np.inf),
-            cross_q=np.nan_to_num(routes.cross_q[r], nan=0.0),
-            cw_key=np.where(routes.cross_cw[r] >= 0, b * cw_slots + routes.cross_cw[r], -1),
-            s=fleet.s,
-            v=fleet.v,
-            status=fleet.status,
-            granted=fleet.granted,
-            arrive=fleet.arrive,
-            length=fleet.length,
-            width=fleet.width,
-            v0=fleet.v0,
-            gap_t=fleet.gap_t,
-            accel=fleet.accel,
-            decel=fleet.decel,
-            s0=fleet.s0,
-        )
-        eye = np.eye(n, dtype=bool)
-        i, j = np.nonzero(routes.related[r[:, None], r[None, :]] & ~eye)
-        add(pairs, f_i=i + a_off, f_j=j + a_off, f_base=f_off + (r[i] * routes.count + r[j]) * routes.samples)
-        relation = routes.conflict[r[:, None], r[None, :]] | routes.yields[r[:, None], r[None, :]]
-        i, j = np.nonzero(relation)
-        add(
-            pairs,
-            c_i=i + a_off,
-            c_j=j + a_off,
-            c_conflict=routes.conflict[r[i], r[j]],
-            c_yields=routes.yields[r[i], r[j]],
-            c_clear=routes.clear[r[j], r[i]],
-        )
-        i, j = np.nonzero((routes.entry[r][:, None] == routes.entry[r][None, :]) & ~eye)
-        add(pairs, e_i=i + a_off, e_j=j + a_off)
-        # Pedestrians, and the vehicle slots that cross their crosswalk.
-        walk = np.r_[layout.walk_group, -1][paths.cw[p]]
-        add(
-            per_ped,
-            p_base=q_off + p * paths.samples,
-            p_kmax=np.full(m, paths.samples - 2),
-            p_c0=paths.c0[p],
-            p_c1=paths.c1[p],
-            p_dir=paths.direction[p],
-            p_len=paths.length[p],
-            p_key=np.where(paths.cw[p] >= 0, b * cw_slots + paths.cw[p], -1),
-            walk_base=(b * groups + np.maximum(walk, 0)) * total,
-            walk_signalised=walk >= 0,
-            ps=crowd.s,
-            pv=crowd.v,
-            pstatus=crowd.status,
-            p_arrive=crowd.arrive,
-            v_want=crowd.v_want,
-        )
-        cw = routes.cross_cw[r]
-        pi, vi, slot = np.nonzero((paths.cw[p][:, None, None] == cw[None, :, :]) & (cw[None, :, :] >= 0))
-        add(pairs, x_p=pi + p_off, x_v=vi + a_off, x_slot=slot)
-        i, j = np.nonzero((p[:, None] == p[None, :]) & ~np.eye(m, dtype=bool))
-        add(pairs, pp_i=i + p_off, pp_j=j + p_off)
-        state_b = np.full((groups, total), SIGNAL_GO, dtype=np.int64)
-        left_b = np.full((groups, total), np.inf)
-        state_b[: len(state)], left_b[: len(left)] = state, left
-        states.append(state_b)
-        lefts.append(left_b)
-        a_off += n
-        p_off += m
-
-    ag = {key: np.concatenate(value) for key, value in per_agent.items()}
-    pd = {key: np.concatenate(value) for key, value in per_ped.items()}
-    pr = {key: np.concatenate(value) for key, value in pairs.items()}
-    count_a, count_p = a_off, p_off
-    state_flat = np.concatenate(states).reshape(-1)
-    left_flat = np.concatenate(lefts).reshape(-1)
-
-    route_len, stop_s = ag["route_len"], ag["stop_s"]
-    sig_base, vmax_base, kmax = ag["sig_base"], ag["vmax_base"], ag["kmax"]
-    is_signal, is_stop = ag["control"] == Control.SIGNAL, ag["control"] == Control.STOP
-    controlled = is_signal | is_stop
-    cross_s0, cross_s1, cross_q, cw_key = ag["cross_s0"], ag["cross_s1"], ag["cross_q"], ag["cw_key"]
-    s, v, status, granted, arrive = ag["s"], ag["v"], ag["status"], ag["granted"], ag["arrive"]
-    length, half_w = ag["length"], ag["width"] / 2
-    v0, gap_t, accel, decel, s0 = ag["v0"], ag["gap_t"], ag["accel"], ag["decel"], ag["s0"]
-    half = length / 2
-    idm_2sqrt = 2 * np.sqrt(accel * decel)
-    arrival = np.full(count_a, _BIG, dtype=np.int64)
-    index = np.arange(count_a)
-    f_i, f_j, f_base = pr["f_i"], pr["f_j"], pr["f_base"]
-    f_half = half[f_i] + half[f_j]
-    c_ptr, c_j = _csr(pr["c_i"], pr["c_j"], count_a)
-    c_conflict, c_yields, c_clear = pr["c_conflict"], pr["c_yields"], pr["c_clear"]
-    e_ptr, e_j = _csr(pr["e_i"], pr["e_j"], count_a)
-    x_ptr, x_v, x_slot = *_csr(pr["x_p"], pr["x_v"], count_p), pr["x_slot"]
-    pp_i, pp_j = pr["pp_i"], pr["pp_j"]
-    has_cw = cw_key >= 0
-    cw_count = len(scenes) * cw_slots
-
-    p_base, p_kmax, p_c0, p_c1 = pd["p_base"], pd["p_kmax"], pd["p_c0"], pd["p_c1"]
-    p_dir, p_len, p_key = pd["p_dir"], pd["p_len"], pd["p_key"]
-    walk_base, walk_signalised = pd["walk_base"], pd["walk_signalised"]
-    ps, pv, pstatus, p_arrive, v_want = pd["ps"], pd["pv"], pd["pstatus"], pd["p_arrive"], pd["v_want"]
-    # Crossing time with a margin: a pedestrian starts only if the walk signal lasts that long.
-    span = np.where(np.isfinite(p_c0), p_c1 - np.where(np.isfinite(p_c0), p_c0, 0.0), 0.0)
-    p_needs = span / v_want + 2.0
+    p_base, p_kmax, p_c0, p_c1 = cr.base, cr.kmax, cr.c0, cr.c1
+    p_dir, p_len, p_key = cr.direction, cr.length, cr.key
+    walk_base, walk_signalised = cr.walk_base, cr.walk_signalised
+    ps, pv, pstatus, p_arrive, v_want = st0.ps, st0.pv, st0.pstatus, cr.arrive, cr.v_want
+    p_needs = cr.needs
 
     s_log, v_log = np.zeros((count_a, total)), np.zeros((count_a, total))
     on_log = np.zeros((count_a, total), dtype=bool)
