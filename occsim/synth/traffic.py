@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -730,6 +731,20 @@ def _flatten(scenes: list[tuple], total: int) -> tuple[_Tables, _Vehicles, _Walk
     return tables, vehicles, _Walkers.of(pd), _Pairs.of(_concat(pairs), vehicles.half, p_off), state
 
 
+_INV_STEP = 1.0 / STEP_M
+
+
+class _Crossings(NamedTuple):
+    """Pairs of a pedestrian committed to crossing and a vehicle slot crossing its crosswalk:
+    ``ped``, ``veh``, ``slot``, and ``rel``, where the vehicle crosses relative to the pedestrian
+    along the crosswalk (m, in the pedestrian's direction)."""
+
+    ped: np.ndarray
+    veh: np.ndarray
+    slot: np.ndarray
+    rel: np.ndarray
+
+
 def _run(scenes: list[tuple], total: int) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
     """Advance the vehicles and pedestrians of all scenes ``total`` steps.
 
@@ -738,173 +753,232 @@ def _run(scenes: list[tuple], total: int) -> tuple[tuple[np.ndarray, ...], tuple
     once, within each scene. Returns the logs ``(s, v, on)`` of vehicles ``(A, total)`` and of
     pedestrians ``(M, total)``, scene after scene: arc length (m), speed (m/s), on the map.
     """
-    dt = TIMING.step_seconds
-    inv_step = 1.0 / STEP_M
-    tables, fl, cr, pr, st0 = _flatten(scenes, total)
-    follow, vmax_flat, p_q, state_flat, left_flat = tables.follow, tables.vmax, tables.path_q, tables.state, tables.left
-    count_a, count_p = len(st0.s), len(st0.ps)
-
-    route_len, stop_s = fl.route_len, fl.stop_s
-    sig_base, vmax_base, kmax = fl.sig_base, fl.vmax_base, fl.kmax
-    is_signal, is_stop = fl.is_signal, fl.is_stop
-    controlled = fl.controlled
-    cross_s0, cross_s1, cross_q, cw_key = fl.cross_s0, fl.cross_s1, fl.cross_q, fl.cw_key
-    s, v, status, granted, arrive = st0.s, st0.v, st0.status, st0.granted, fl.arrive
-    length, half_w = fl.length, fl.half_w
-    v0, gap_t, accel, decel, s0 = fl.v0, fl.gap_t, fl.accel, fl.decel, fl.s0
-    half = fl.half
-    idm_2sqrt = fl.idm_2sqrt
-    arrival = st0.arrival
-    index = fl.index
-    f_i, f_j, f_base = pr.f_i, pr.f_j, pr.f_base
-    f_half = pr.f_half
-    c_ptr, c_j = pr.c_ptr, pr.c_j
-    c_conflict, c_yields, c_clear = pr.c_conflict, pr.c_yields, pr.c_clear
-    e_ptr, e_j = pr.e_ptr, pr.e_j
-    x_ptr, x_v, x_slot = pr.x_ptr, pr.x_v, pr.x_slot
-    pp_i, pp_j = pr.pp_i, pr.pp_j
-    has_cw = fl.has_cw
-    cw_count = tables.cw_count
-
-    p_base, p_kmax, p_c0, p_c1 = cr.base, cr.kmax, cr.c0, cr.c1
-    p_dir, p_len, p_key = cr.direction, cr.length, cr.key
-    walk_base, walk_signalised = cr.walk_base, cr.walk_signalised
-    ps, pv, pstatus, p_arrive, v_want = st0.ps, st0.pv, st0.pstatus, cr.arrive, cr.v_want
-    p_needs = cr.needs
-
+    tables, fleet, crowd, pairs, st = _flatten(scenes, total)
+    count_a, count_p = len(st.s), len(st.ps)
     s_log, v_log = np.zeros((count_a, total)), np.zeros((count_a, total))
     on_log = np.zeros((count_a, total), dtype=bool)
     ps_log, pv_log = np.zeros((count_p, total)), np.zeros((count_p, total))
     pon_log = np.zeros((count_p, total), dtype=bool)
-
     for t in range(total):
-        act = status == 1
-        k = np.minimum((s * inv_step).astype(np.intp), kmax)
-        rem = s - k * STEP_M
-        front, rear = s + half, s - half
-
-        # Pedestrians: where they are on their crosswalk (q, m), and who is committed to crossing.
-        pact = pstatus == 1
-        pk = np.minimum((ps * (1.0 / PATH_STEP_M)).astype(np.intp), p_kmax)
-        prem = (ps - pk * PATH_STEP_M) * (1.0 / PATH_STEP_M)
-        q = p_q[p_base + pk] * (1 - prem) + p_q[p_base + pk + 1] * prem
-        committed = np.flatnonzero(pact & (ps >= p_c0 - 0.6) & (ps <= p_c1 + 0.3))
-        owner, pos = _gather(x_ptr, committed)
-        ped, veh, slot = committed[owner], x_v[pos], x_slot[pos]
-        rel = (cross_q[veh, slot] - q[ped]) * p_dir[ped]
-
-        # Drivers yield to pedestrians about to walk across their path.
-        yield_slot = np.zeros((count_a, 2), dtype=bool)
-        hit = act[veh] & (rel > -(half_w[veh] + 1.5)) & (rel < 14.0) & (front[veh] < cross_s0[veh, slot])
-        yield_slot[veh[hit], slot[hit]] = True
-
-        # Right of way at the intersection.
-        to_line = stop_s - front
-        waiting = act & ~granted & controlled
-        st = state_flat[sig_base + t]
-        near = (to_line > -3.0) & (to_line < v * v / (2 * decel) + 3.0)
-        go_signal = near & ((st == SIGNAL_GO) | ((st == SIGNAL_CAUTION) & (to_line < v * v / 8.0)))
-        arrival = np.where(waiting & is_stop & (to_line < 1.5) & (v < 0.3) & (arrival == _BIG), t, arrival)
-        candidate = waiting & np.where(is_signal, go_signal, arrival <= t - STOP_WAIT_STEPS)
-        wanting = np.flatnonzero(candidate)
-        if len(wanting):
-            priority = np.where(is_stop, arrival, 0) * count_a + index
-            committed_v = act & granted
-            oncoming = waiting & (v > 1.0) & (to_line < 4.0 * v + 5.0)
-            owner, pos = _gather(c_ptr, wanting)
-            other = c_j[pos]
-            # A granted vehicle holds a conflicting path until its rear has cleared it; a
-            # permissive left turn waits for a gap; everyone waits for pedestrians ahead.
-            holding = committed_v[other] & (rear[other] < c_clear[pos])
-            stopper = (c_conflict[pos] & holding) | (c_yields[pos] & oncoming[other])
-            # The first in line goes where two conflict; one waiting for pedestrians is not in line.
-            in_line = np.zeros(count_a, dtype=bool)
-            in_line[wanting[~yield_slot[wanting, 0]]] = True
-            stopper |= c_conflict[pos] & in_line[other] & (priority[other] < priority[wanting[owner]])
-            blocked = yield_slot[wanting, 0]
-            blocked[owner[stopper]] = True
-            granted[wanting[~blocked]] = True
-
-        # Leaders: every agent ahead on a coincident route; the most constraining one counts.
-        live = np.flatnonzero(act[f_i] & act[f_j])
-        i, j = f_i[live], f_j[live]
-        along = follow[f_base[live] + k[j]] + rem[j]
-        ahead = np.flatnonzero(along > s[i])
-        i, j, gap = i[ahead], j[ahead], (along - s[i] - f_half[live])[ahead]
-        vi = v[i]
-        want = s0[i] + np.maximum(0.0, vi * gap_t[i] + vi * (vi - v[j]) / idm_2sqrt[i])
-        ratio = want / np.maximum(gap, 0.1)
-        lead = np.zeros(count_a)
-        np.maximum.at(lead, i, ratio * ratio)
-
-        # Standing obstacles: a stop line not yet granted, a crosswalk to yield at.
-        obstacle = np.where(yield_slot, cross_s0 - 0.5 - front[:, None], np.inf).min(axis=1)
-        obstacle = np.minimum(obstacle, np.where(granted, np.inf, stop_s + s0 - 0.3 - front))
-
-        # Intelligent Driver Model; powers as products, which are exact whatever the array size.
-        want_o = s0 + v * gap_t + v * v / idm_2sqrt
-        ratio_o = want_o / np.maximum(obstacle, 0.1)
-        ratio_v = v / np.minimum(v0, vmax_flat[vmax_base + k])
-        ratio_v *= ratio_v
-        acc = accel * (1.0 - ratio_v * ratio_v - np.maximum(lead, ratio_o * ratio_o))
-        acc = np.minimum(np.maximum(acc, -MAX_DECEL), accel)
-        v_new = v + acc * dt
-        moved = np.where(v_new < 0, v * v / (2 * np.maximum(-acc, 1e-9)), (v + v_new) * (0.5 * dt))
-        s = np.where(act, s + moved, s)
-        v = np.where(act, np.maximum(v_new, 0.0), v)
-        status = np.where(act & (s + half >= route_len), 2, status).astype(np.int8)
-
-        # Arrivals enter, one per entry at a time, when the first metres of their lane are clear.
-        pending = np.flatnonzero((status == 0) & (arrive <= t))
-        if len(pending):
-            act = status == 1
-            owner, pos = _gather(e_ptr, pending)
-            other = e_j[pos]
-            queued = np.zeros(len(pending), dtype=bool)
-            queued[owner[(status[other] == 0) & (arrive[other] <= t) & (other < pending[owner])]] = True
-            rear_other = np.where(act[other], s[other] - half[other], np.inf)
-            last = np.full(len(pending), np.inf)
-            np.minimum.at(last, owner, rear_other)
-            lead_in = np.full(len(pending), np.inf)
-            np.minimum.at(lead_in, owner, np.where(rear_other == last[owner], v[other], np.inf))
-            room = last - length[pending]
-            go = ~queued & (room > s0[pending] + 2.0)
-            lead_in = np.where(np.isfinite(lead_in), lead_in, v0[pending])
-            v_in = np.minimum(v0[pending], _calm_speed(room, lead_in, s0[pending], gap_t[pending], idm_2sqrt[pending]))
-            status[pending[go]] = 1
-            v[pending[go]] = v_in[go]
-
-        # Pedestrians: wait at the curb for a walk signal and a gap, stop for a vehicle in the way.
-        approaching = (
-            (front[:, None] > cross_s0 - (v * v / 4.0 + 6.0)[:, None])
-            & (front[:, None] <= cross_s0)
-            & (v[:, None] > 1.0)
-        )
-        on_slot = (front[:, None] > cross_s0) & (rear[:, None] < cross_s1)
-        threat = (approaching | on_slot) & act[:, None] & has_cw
-        threatened = np.bincount(cw_key[threat], minlength=cw_count) > 0
-        walk_ok = ~walk_signalised | ((state_flat[walk_base + t] == SIGNAL_GO) & (left_flat[walk_base + t] >= p_needs))
-        allowed = walk_ok & ~threatened[np.maximum(p_key, 0)]
-        to_curb = p_c0 - 0.6 - ps
-        hold = pact & (to_curb > 0) & (to_curb < 6.0) & ~allowed
-        target = np.where(hold, np.minimum(v_want, np.sqrt(2 * _PED_ACCEL * np.maximum(to_curb - 0.05, 0.0))), v_want)
-        in_way = on_slot[veh, slot] & act[veh] & (rel > -(half_w[veh] + 0.7)) & (rel < half_w[veh] + 1.2)
-        target[ped[in_way]] = 0.0
-        live = np.flatnonzero(pact[pp_i] & pact[pp_j])
-        i, j = pp_i[live], pp_j[live]
-        close = (ps[j] > ps[i]) & (ps[j] - ps[i] < 1.2)
-        np.minimum.at(target, i[close], pv[j[close]])
-        pv_new = np.where(pact, pv + np.minimum(np.maximum(target - pv, -_PED_DECEL * dt), _PED_ACCEL * dt), pv)
-        ps = np.where(pact, ps + (pv + pv_new) * (0.5 * dt), ps)
-        pv = pv_new
-        pstatus = np.where(pact & (ps >= p_len), 2, pstatus).astype(np.int8)
-        enter = (pstatus == 0) & (p_arrive <= t)
-        pstatus = np.where(enter, 1, pstatus).astype(np.int8)
-        pv = np.where(enter, v_want, pv)
-
-        s_log[:, t], v_log[:, t], on_log[:, t] = s, v, status == 1
-        ps_log[:, t], pv_log[:, t], pon_log[:, t] = ps, pv, pstatus == 1
+        _step(t, st, tables, fleet, crowd, pairs)
+        s_log[:, t], v_log[:, t], on_log[:, t] = st.s, st.v, st.status == 1
+        ps_log[:, t], pv_log[:, t], pon_log[:, t] = st.ps, st.pv, st.pstatus == 1
     return (s_log, v_log, on_log), (ps_log, pv_log, pon_log)
+
+
+def _step(t: int, st: _State, tables: _Tables, fleet: _Vehicles, crowd: _Walkers, pairs: _Pairs) -> None:
+    """Advance every vehicle and pedestrian of ``st`` through step ``t``."""
+    act = st.status == 1
+    k = np.minimum((st.s * _INV_STEP).astype(np.intp), fleet.kmax)
+    front, rear = st.s + fleet.half, st.s - fleet.half
+    pact = st.pstatus == 1
+    crossings = _crossings(st.ps, pact, tables, fleet, crowd, pairs)
+    yield_slot = _yield_to_pedestrians(act, front, crossings, fleet)
+    _right_of_way(t, st, act, front, rear, yield_slot, tables, fleet, pairs)
+    lead = _leaders(st, act, k, tables, fleet, pairs)
+    obstacle = _obstacles(front, yield_slot, st.granted, fleet)
+    st.s, st.v, st.status = _drive(st, act, k, lead, obstacle, tables, fleet)
+    act = _enter(t, st, act, fleet, pairs)
+    target = _walk_targets(t, st, act, front, rear, pact, crossings, tables, fleet, crowd)
+    _walk(t, st, pact, target, crowd, pairs)
+
+
+def _crossings(
+    ps: np.ndarray, pact: np.ndarray, tables: _Tables, fleet: _Vehicles, crowd: _Walkers, pairs: _Pairs
+) -> _Crossings:
+    """Pedestrians: where they are on their crosswalk (q, m), and who is committed to crossing."""
+    pk = np.minimum((ps * (1.0 / PATH_STEP_M)).astype(np.intp), crowd.kmax)
+    prem = (ps - pk * PATH_STEP_M) * (1.0 / PATH_STEP_M)
+    q = tables.path_q[crowd.base + pk] * (1 - prem) + tables.path_q[crowd.base + pk + 1] * prem
+    committed = np.flatnonzero(pact & (ps >= crowd.c0 - 0.6) & (ps <= crowd.c1 + 0.3))
+    owner, pos = _gather(pairs.x_ptr, committed)
+    ped, veh, slot = committed[owner], pairs.x_v[pos], pairs.x_slot[pos]
+    return _Crossings(ped, veh, slot, (fleet.cross_q[veh, slot] - q[ped]) * crowd.direction[ped])
+
+
+def _yield_to_pedestrians(act: np.ndarray, front: np.ndarray, crossings: _Crossings, fleet: _Vehicles) -> np.ndarray:
+    """Drivers yield to pedestrians about to walk across their path: ``(A, 2)``, per crosswalk slot."""
+    veh, slot, rel = crossings.veh, crossings.slot, crossings.rel
+    yield_slot = np.zeros((len(act), 2), dtype=bool)
+    hit = act[veh] & (rel > -(fleet.half_w[veh] + 1.5)) & (rel < 14.0) & (front[veh] < fleet.cross_s0[veh, slot])
+    yield_slot[veh[hit], slot[hit]] = True
+    return yield_slot
+
+
+def _right_of_way(
+    t: int,
+    st: _State,
+    act: np.ndarray,
+    front: np.ndarray,
+    rear: np.ndarray,
+    yield_slot: np.ndarray,
+    tables: _Tables,
+    fleet: _Vehicles,
+    pairs: _Pairs,
+) -> None:
+    """Right of way at the intersection: note arrivals at a stop line, and grant the crossing."""
+    v, granted = st.v, st.granted
+    to_line = fleet.stop_s - front
+    waiting = act & ~granted & fleet.controlled
+    signal = tables.state[fleet.sig_base + t]
+    near = (to_line > -3.0) & (to_line < v * v / (2 * fleet.decel) + 3.0)
+    go_signal = near & ((signal == SIGNAL_GO) | ((signal == SIGNAL_CAUTION) & (to_line < v * v / 8.0)))
+    arrival = np.where(waiting & fleet.is_stop & (to_line < 1.5) & (v < 0.3) & (st.arrival == _BIG), t, st.arrival)
+    st.arrival = arrival
+    candidate = waiting & np.where(fleet.is_signal, go_signal, arrival <= t - STOP_WAIT_STEPS)
+    wanting = np.flatnonzero(candidate)
+    if not len(wanting):
+        return
+    priority = np.where(fleet.is_stop, arrival, 0) * len(v) + fleet.index
+    committed_v = act & granted
+    oncoming = waiting & (v > 1.0) & (to_line < 4.0 * v + 5.0)
+    owner, pos = _gather(pairs.c_ptr, wanting)
+    other = pairs.c_j[pos]
+    conflict = pairs.c_conflict[pos]
+    # A granted vehicle holds a conflicting path until its rear has cleared it; a
+    # permissive left turn waits for a gap; everyone waits for pedestrians ahead.
+    holding = committed_v[other] & (rear[other] < pairs.c_clear[pos])
+    stopper = (conflict & holding) | (pairs.c_yields[pos] & oncoming[other])
+    # The first in line goes where two conflict; one waiting for pedestrians is not in line.
+    in_line = np.zeros(len(v), dtype=bool)
+    in_line[wanting[~yield_slot[wanting, 0]]] = True
+    stopper |= conflict & in_line[other] & (priority[other] < priority[wanting[owner]])
+    blocked = yield_slot[wanting, 0]
+    blocked[owner[stopper]] = True
+    granted[wanting[~blocked]] = True
+
+
+def _leaders(
+    st: _State, act: np.ndarray, k: np.ndarray, tables: _Tables, fleet: _Vehicles, pairs: _Pairs
+) -> np.ndarray:
+    """Leaders: every agent ahead on a coincident route; the most constraining one counts (the
+    squared ratio of desired to actual gap, 0 without a leader)."""
+    s, v = st.s, st.v
+    rem = s - k * STEP_M
+    live = np.flatnonzero(act[pairs.f_i] & act[pairs.f_j])
+    i, j = pairs.f_i[live], pairs.f_j[live]
+    along = tables.follow[pairs.f_base[live] + k[j]] + rem[j]
+    ahead = np.flatnonzero(along > s[i])
+    i, j, gap = i[ahead], j[ahead], (along - s[i] - pairs.f_half[live])[ahead]
+    vi = v[i]
+    want = fleet.s0[i] + np.maximum(0.0, vi * fleet.gap_t[i] + vi * (vi - v[j]) / fleet.idm_2sqrt[i])
+    ratio = want / np.maximum(gap, 0.1)
+    lead = np.zeros(len(s))
+    np.maximum.at(lead, i, ratio * ratio)
+    return lead
+
+
+def _obstacles(front: np.ndarray, yield_slot: np.ndarray, granted: np.ndarray, fleet: _Vehicles) -> np.ndarray:
+    """Standing obstacles: a stop line not yet granted, a crosswalk to yield at (m to the nearest)."""
+    obstacle = np.where(yield_slot, fleet.cross_s0 - 0.5 - front[:, None], np.inf).min(axis=1)
+    return np.minimum(obstacle, np.where(granted, np.inf, fleet.stop_s + fleet.s0 - 0.3 - front))
+
+
+def _drive(
+    st: _State,
+    act: np.ndarray,
+    k: np.ndarray,
+    lead: np.ndarray,
+    obstacle: np.ndarray,
+    tables: _Tables,
+    fleet: _Vehicles,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Intelligent Driver Model step: the new arc lengths, speeds and statuses (2 past the end)."""
+    dt = TIMING.step_seconds
+    s, v, accel = st.s, st.v, fleet.accel
+    # Powers as products, which are exact whatever the array size.
+    want_o = fleet.s0 + v * fleet.gap_t + v * v / fleet.idm_2sqrt
+    ratio_o = want_o / np.maximum(obstacle, 0.1)
+    ratio_v = v / np.minimum(fleet.v0, tables.vmax[fleet.vmax_base + k])
+    ratio_v *= ratio_v
+    acc = accel * (1.0 - ratio_v * ratio_v - np.maximum(lead, ratio_o * ratio_o))
+    acc = np.minimum(np.maximum(acc, -MAX_DECEL), accel)
+    v_new = v + acc * dt
+    moved = np.where(v_new < 0, v * v / (2 * np.maximum(-acc, 1e-9)), (v + v_new) * (0.5 * dt))
+    s = np.where(act, s + moved, s)
+    v = np.where(act, np.maximum(v_new, 0.0), v)
+    return s, v, np.where(act & (s + fleet.half >= fleet.route_len), 2, st.status).astype(np.int8)
+
+
+def _enter(t: int, st: _State, act: np.ndarray, fleet: _Vehicles, pairs: _Pairs) -> np.ndarray:
+    """Arrivals enter, one per entry at a time, when the first metres of their lane are clear.
+
+    Returns the vehicles on the map as the pedestrians then see them: ``act`` when none is due,
+    else those on the map after the IDM step (not those that just left, nor the new arrivals)."""
+    status, s, v = st.status, st.s, st.v
+    pending = np.flatnonzero((status == 0) & (fleet.arrive <= t))
+    if not len(pending):
+        return act
+    act = status == 1
+    owner, pos = _gather(pairs.e_ptr, pending)
+    other = pairs.e_j[pos]
+    queued = np.zeros(len(pending), dtype=bool)
+    queued[owner[(status[other] == 0) & (fleet.arrive[other] <= t) & (other < pending[owner])]] = True
+    rear_other = np.where(act[other], s[other] - fleet.half[other], np.inf)
+    last = np.full(len(pending), np.inf)
+    np.minimum.at(last, owner, rear_other)
+    lead_in = np.full(len(pending), np.inf)
+    np.minimum.at(lead_in, owner, np.where(rear_other == last[owner], v[other], np.inf))
+    s0, v0 = fleet.s0[pending], fleet.v0[pending]
+    room = last - fleet.length[pending]
+    go = ~queued & (room > s0 + 2.0)
+    lead_in = np.where(np.isfinite(lead_in), lead_in, v0)
+    v_in = np.minimum(v0, _calm_speed(room, lead_in, s0, fleet.gap_t[pending], fleet.idm_2sqrt[pending]))
+    status[pending[go]] = 1
+    v[pending[go]] = v_in[go]
+    return act
+
+
+def _walk_targets(
+    t: int,
+    st: _State,
+    act: np.ndarray,
+    front: np.ndarray,
+    rear: np.ndarray,
+    pact: np.ndarray,
+    crossings: _Crossings,
+    tables: _Tables,
+    fleet: _Vehicles,
+    crowd: _Walkers,
+) -> np.ndarray:
+    """Pedestrians' target speeds: wait at the curb for a walk signal and a gap, stop for a vehicle
+    in the way."""
+    v, cross_s0 = st.v, fleet.cross_s0
+    approaching = (
+        (front[:, None] > cross_s0 - (v * v / 4.0 + 6.0)[:, None]) & (front[:, None] <= cross_s0) & (v[:, None] > 1.0)
+    )
+    on_slot = (front[:, None] > cross_s0) & (rear[:, None] < fleet.cross_s1)
+    threat = (approaching | on_slot) & act[:, None] & fleet.has_cw
+    threatened = np.bincount(fleet.cw_key[threat], minlength=tables.cw_count) > 0
+    walk_now = crowd.walk_base + t
+    walk_ok = ~crowd.walk_signalised | ((tables.state[walk_now] == SIGNAL_GO) & (tables.left[walk_now] >= crowd.needs))
+    allowed = walk_ok & ~threatened[np.maximum(crowd.key, 0)]
+    to_curb = crowd.c0 - 0.6 - st.ps
+    hold = pact & (to_curb > 0) & (to_curb < 6.0) & ~allowed
+    v_want = crowd.v_want
+    target = np.where(hold, np.minimum(v_want, np.sqrt(2 * _PED_ACCEL * np.maximum(to_curb - 0.05, 0.0))), v_want)
+    ped, veh, slot, rel = crossings
+    half_w = fleet.half_w[veh]
+    in_way = on_slot[veh, slot] & act[veh] & (rel > -(half_w + 0.7)) & (rel < half_w + 1.2)
+    target[ped[in_way]] = 0.0
+    return target
+
+
+def _walk(t: int, st: _State, pact: np.ndarray, target: np.ndarray, crowd: _Walkers, pairs: _Pairs) -> None:
+    """Pedestrians walk towards ``target``, no faster than one just ahead on their path; those at
+    its end leave, and arrivals due enter."""
+    dt = TIMING.step_seconds
+    ps, pv = st.ps, st.pv
+    live = np.flatnonzero(pact[pairs.pp_i] & pact[pairs.pp_j])
+    i, j = pairs.pp_i[live], pairs.pp_j[live]
+    close = (ps[j] > ps[i]) & (ps[j] - ps[i] < 1.2)
+    np.minimum.at(target, i[close], pv[j[close]])
+    pv_new = np.where(pact, pv + np.minimum(np.maximum(target - pv, -_PED_DECEL * dt), _PED_ACCEL * dt), pv)
+    ps = np.where(pact, ps + (pv + pv_new) * (0.5 * dt), ps)
+    pstatus = np.where(pact & (ps >= crowd.length), 2, st.pstatus).astype(np.int8)
+    enter = (pstatus == 0) & (crowd.arrive <= t)
+    st.ps, st.pv = ps, np.where(enter, crowd.v_want, pv_new)
+    st.pstatus = np.where(enter, 1, pstatus).astype(np.int8)
 
 
 # --- recording ---------------------------------------------------------------------------------
