@@ -18,7 +18,7 @@ layout's local frame (m), headings in radians, speeds in m/s.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -165,6 +165,120 @@ def _signal_plan(layout: Layout, rng: np.random.Generator, total: int) -> tuple[
 
 
 @dataclass
+class _Placer:
+    """Draws the vehicles and cyclists of one scene from ``rng``, as ``rows``: kind, route, s, v,
+    status, arrival step, granted, and size (3,) of each."""
+
+    layout: Layout
+    rng: np.random.Generator
+    density: float
+    rows: list[tuple] = field(default_factory=list)
+
+    @property
+    def limit(self) -> float:
+        """The speed limit (m/s)."""
+        return self.layout.speed_limit_mph * 0.44704
+
+    def pick(self, entry_routes: np.ndarray, on_bike_lane: bool, count: int) -> tuple[np.ndarray, ...]:
+        """Kinds, routes and sizes of ``count`` vehicles entering by the same lane."""
+        routes, rng = self.layout.routes, self.rng
+        if on_bike_lane:
+            kind = np.full(count, _CYCLIST)
+            route = entry_routes[rng.integers(len(entry_routes), size=count)]
+        else:
+            weights = np.cumsum(np.where(routes.movement[entry_routes] == Movement.STRAIGHT, 3.0, 1.0))
+            route = entry_routes[np.searchsorted(weights / weights[-1], rng.random(count), side="right")]
+            roll = rng.random(count)
+            kind = np.where((roll < 0.06) & routes.truck[route], _TRUCK, _CAR)
+            kind = np.where((roll > 0.96) & routes.bike[route], _CYCLIST, kind)
+        size = _SIZE_LOW[kind] + (_SIZE_HIGH[kind] - _SIZE_LOW[kind]) * rng.random((count, 3))
+        return kind, route, size
+
+    def fill(
+        self, entry_routes: np.ndarray, lo: float, hi: float, queue: int, on_bike_lane: bool, granted: bool
+    ) -> None:
+        """Vehicles along [lo, hi] of the routes' shared stretch, front first: ``queue`` of them
+        standing at ``hi``, then moving ones with random gaps."""
+        routes, rng = self.layout.routes, self.rng
+        most = 30
+        kinds, chosen, sizes = self.pick(entry_routes, on_bike_lane, most)
+        standing_gap = rng.uniform(1.8, 3.0, most)
+        spacing = rng.exponential(1.0, most) / self.density
+        speed = np.where(kinds == _CYCLIST, rng.uniform(4.0, 6.0, most), self.limit * rng.uniform(0.8, 1.0, most))
+        slack = rng.uniform(0.0, 4.0, most)
+        front, lead_v = hi, 0.0
+        for m in range(most):
+            route, size = int(chosen[m]), sizes[m]
+            length = size[0]
+            if m < queue:
+                v = 0.0
+                gap_after = standing_gap[m]
+            else:
+                extra = spacing[m] * (25.0 if kinds[m] != _CYCLIST else 40.0) if m or queue else 0.0
+                front -= extra
+                v = min(speed[m], float(_calm_speed(extra, lead_v, 2.4, 1.6, 2 * np.sqrt(1.4 * 1.8))))
+                gap_after = 2.0 + v * 1.2 + slack[m]
+            # Nothing stands on a crosswalk at the start.
+            for slot in range(2):
+                c0, c1 = routes.cross_s0[route, slot], routes.cross_s1[route, slot]
+                if np.isfinite(c0) and front > c0 - 1.0 and front - length < c1 + 1.0:
+                    front = c0 - 1.0
+            if front - length < lo:
+                return
+            self.rows.append((kinds[m], route, front - length / 2, v, 1, -1, granted, size))
+            front -= length + gap_after
+            lead_v = v
+
+    def place(self, states: np.ndarray) -> None:
+        """The vehicles on the map at the start, with the signal ``states`` of the first step:
+        queues and traffic before each entry's stop line, then traffic past the intersection."""
+        layout, routes, rng = self.layout, self.layout.routes, self.rng
+        for e in np.unique(routes.entry):
+            entry_routes = np.flatnonzero(routes.entry == e)
+            first = entry_routes[0]
+            if layout.control == Control.NONE:
+                self.fill(
+                    entry_routes,
+                    0.0,
+                    routes.length[first] - rng.uniform(0, 30),
+                    0,
+                    bool(routes.bike[first]),
+                    True,
+                )
+                continue
+            stop = routes.stop_s[first] - 0.4
+            go = layout.control == Control.SIGNAL and states[routes.group[first], 0] == SIGNAL_GO
+            queue = 0 if go else int(rng.integers(0, 7 if layout.control == Control.SIGNAL else 4))
+            self.fill(entry_routes, 0.0, stop if queue else stop - rng.uniform(0, 25), queue, False, False)
+        if layout.control != Control.NONE:
+            # Vehicles already through the intersection, on each outbound lane.
+            for lane in sorted({lanes[-1] for lanes in routes.lanes}):
+                ending = np.flatnonzero([lanes[-1] == lane for lanes in routes.lanes])
+                r = ending[np.argsort(routes.movement[ending] != Movement.STRAIGHT, kind="stable")][:1]
+                self.fill(r, routes.exit_s[r[0]] + 1.0, routes.length[r[0]] - rng.uniform(0, 20), 0, False, True)
+
+    def arrive(self, total: int) -> None:
+        """The vehicles entering during ``total`` steps, at random times at each entry."""
+        layout, routes, rng, density = self.layout, self.layout.routes, self.rng, self.density
+        dt = TIMING.step_seconds
+        for e in np.unique(routes.entry):
+            entry_routes = np.flatnonzero(routes.entry == e)
+            on_bike_lane = bool(routes.bike[entry_routes[0]]) and layout.control == Control.NONE
+            rate = density * (rng.uniform(0.04, 0.1) if on_bike_lane else rng.uniform(0.12, 0.3))
+            if layout.control == Control.STOP:
+                # An all-way stop passes a car every few seconds: quiet streets have them.
+                rate *= 0.4
+            times = np.cumsum(rng.exponential(1 / rate, size=int(total * dt * rate * 2) + 4))
+            steps = (times[times < total * dt] / dt).astype(np.int64)
+            kinds, chosen, sizes = self.pick(entry_routes, on_bike_lane, len(steps))
+            # Arrivals enter with their rear on the map's edge.
+            self.rows.extend(
+                (kinds[i], int(chosen[i]), sizes[i, 0] / 2, 0.0, 0, int(steps[i]), False, sizes[i])
+                for i in range(len(steps))
+            )
+
+
+@dataclass
 class _Fleet:
     """Vehicles and cyclists, ``N`` slots: those on the map at the start, then arrivals in order
     of arrival. ``status`` is 0 before entering, 1 on the map, 2 gone."""
@@ -189,107 +303,19 @@ class _Fleet:
     def populate(
         cls, layout: Layout, rng: np.random.Generator, density: float, states: np.ndarray, total: int
     ) -> _Fleet:
-        routes = layout.routes
-        limit = layout.speed_limit_mph * 0.44704
-        # Per vehicle: kind, route, s, v, status, arrival step, granted, and size (3,).
-        rows: list[tuple] = []
-
-        def pick(entry_routes: np.ndarray, on_bike_lane: bool, count: int) -> tuple[np.ndarray, ...]:
-            """Kinds, routes and sizes of ``count`` vehicles entering by the same lane."""
-            if on_bike_lane:
-                kind = np.full(count, _CYCLIST)
-                route = entry_routes[rng.integers(len(entry_routes), size=count)]
-            else:
-                weights = np.cumsum(np.where(routes.movement[entry_routes] == Movement.STRAIGHT, 3.0, 1.0))
-                route = entry_routes[np.searchsorted(weights / weights[-1], rng.random(count), side="right")]
-                roll = rng.random(count)
-                kind = np.where((roll < 0.06) & routes.truck[route], _TRUCK, _CAR)
-                kind = np.where((roll > 0.96) & routes.bike[route], _CYCLIST, kind)
-            size = _SIZE_LOW[kind] + (_SIZE_HIGH[kind] - _SIZE_LOW[kind]) * rng.random((count, 3))
-            return kind, route, size
-
-        def fill(entry_routes: np.ndarray, lo: float, hi: float, queue: int, on_bike_lane: bool, granted: bool) -> None:
-            """Vehicles along [lo, hi] of the routes' shared stretch, front first: ``queue`` of them
-            standing at ``hi``, then moving ones with random gaps."""
-            most = 30
-            kinds, chosen, sizes = pick(entry_routes, on_bike_lane, most)
-            standing_gap = rng.uniform(1.8, 3.0, most)
-            spacing = rng.exponential(1.0, most) / density
-            speed = np.where(kinds == _CYCLIST, rng.uniform(4.0, 6.0, most), limit * rng.uniform(0.8, 1.0, most))
-            slack = rng.uniform(0.0, 4.0, most)
-            front, lead_v = hi, 0.0
-            for m in range(most):
-                route, size = int(chosen[m]), sizes[m]
-                length = size[0]
-                if m < queue:
-                    v = 0.0
-                    gap_after = standing_gap[m]
-                else:
-                    extra = spacing[m] * (25.0 if kinds[m] != _CYCLIST else 40.0) if m or queue else 0.0
-                    front -= extra
-                    v = min(speed[m], float(_calm_speed(extra, lead_v, 2.4, 1.6, 2 * np.sqrt(1.4 * 1.8))))
-                    gap_after = 2.0 + v * 1.2 + slack[m]
-                # Nothing stands on a crosswalk at the start.
-                for slot in range(2):
-                    c0, c1 = routes.cross_s0[route, slot], routes.cross_s1[route, slot]
-                    if np.isfinite(c0) and front > c0 - 1.0 and front - length < c1 + 1.0:
-                        front = c0 - 1.0
-                if front - length < lo:
-                    return
-                rows.append((kinds[m], route, front - length / 2, v, 1, -1, granted, size))
-                front -= length + gap_after
-                lead_v = v
-
-        entries = np.unique(routes.entry)
-        for e in entries:
-            entry_routes = np.flatnonzero(routes.entry == e)
-            first = entry_routes[0]
-            if layout.control == Control.NONE:
-                fill(
-                    entry_routes,
-                    0.0,
-                    routes.length[first] - rng.uniform(0, 30),
-                    0,
-                    bool(routes.bike[first]),
-                    True,
-                )
-                continue
-            stop = routes.stop_s[first] - 0.4
-            go = layout.control == Control.SIGNAL and states[routes.group[first], 0] == SIGNAL_GO
-            queue = 0 if go else int(rng.integers(0, 7 if layout.control == Control.SIGNAL else 4))
-            fill(entry_routes, 0.0, stop if queue else stop - rng.uniform(0, 25), queue, False, False)
-        if layout.control != Control.NONE:
-            # Vehicles already through the intersection, on each outbound lane.
-            for lane in sorted({lanes[-1] for lanes in routes.lanes}):
-                ending = np.flatnonzero([lanes[-1] == lane for lanes in routes.lanes])
-                r = ending[np.argsort(routes.movement[ending] != Movement.STRAIGHT, kind="stable")][:1]
-                fill(r, routes.exit_s[r[0]] + 1.0, routes.length[r[0]] - rng.uniform(0, 20), 0, False, True)
-
-        dt = TIMING.step_seconds
-        for e in entries:
-            entry_routes = np.flatnonzero(routes.entry == e)
-            on_bike_lane = bool(routes.bike[entry_routes[0]]) and layout.control == Control.NONE
-            rate = density * (rng.uniform(0.04, 0.1) if on_bike_lane else rng.uniform(0.12, 0.3))
-            if layout.control == Control.STOP:
-                # An all-way stop passes a car every few seconds: quiet streets have them.
-                rate *= 0.4
-            times = np.cumsum(rng.exponential(1 / rate, size=int(total * dt * rate * 2) + 4))
-            steps = (times[times < total * dt] / dt).astype(np.int64)
-            kinds, chosen, sizes = pick(entry_routes, on_bike_lane, len(steps))
-            # Arrivals enter with their rear on the map's edge.
-            rows.extend(
-                (kinds[i], int(chosen[i]), sizes[i, 0] / 2, 0.0, 0, int(steps[i]), False, sizes[i])
-                for i in range(len(steps))
-            )
-
+        """The vehicles of a scene on ``layout`` whose signals start in ``states``, drawn from ``rng``."""
+        placer = _Placer(layout, rng, density)
+        placer.place(states)
+        placer.arrive(total)
         # On the map first, then arrivals in order of arrival: the first pending slot of an entry
         # is the next to enter.
-        rows = [r for r in rows if r[4] == 1] + sorted((r for r in rows if r[4] == 0), key=lambda r: r[5])
+        placed = placer.rows
+        rows = [r for r in placed if r[4] == 1] + sorted((r for r in placed if r[4] == 0), key=lambda r: r[5])
         n = len(rows)
         kind = np.array([r[0] for r in rows], dtype=int)
         size = np.array([r[7] for r in rows]).reshape(n, 3)
         idm = _IDM_LOW[kind] + (_IDM_HIGH[kind] - _IDM_LOW[kind]) * rng.random((n, 5))
-        v0 = np.where(kind == _CYCLIST, idm[:, 0], idm[:, 0] * limit)
+        v0 = np.where(kind == _CYCLIST, idm[:, 0], idm[:, 0] * placer.limit)
         return cls(
             kind=kind,
             route=np.array([r[1] for r in rows], dtype=int),
