@@ -427,7 +427,7 @@ class _Tables:
 @dataclass(frozen=True)
 class _Vehicles:
     """What stays fixed of the vehicles and cyclists of all scenes: ``(A,)`` each, ``(A, 2)`` per
-    crosswalk slot (``cross_*``, ``inf`` or ``-inf`` where none); ``*_base`` index the tables."""
+    crosswalk slot (``cross_*``; ``cross_s0`` is ``inf`` where none); ``*_base`` index the tables."""
 
     route_len: np.ndarray
     stop_s: np.ndarray
@@ -758,6 +758,7 @@ def _flatten(scenes: list[tuple], total: int) -> tuple[_Tables, _Vehicles, _Walk
 
 
 _INV_STEP = 1.0 / STEP_M
+"""Samples per metre of the route tables."""
 
 
 class _Crossings(NamedTuple):
@@ -798,7 +799,7 @@ def _step(t: int, st: _State, tables: _Tables, fleet: _Vehicles, crowd: _Walkers
     k = np.minimum((st.s * _INV_STEP).astype(np.intp), fleet.kmax)
     front, rear = st.s + fleet.half, st.s - fleet.half
     pact = st.pstatus == 1
-    crossings = _crossings(st.ps, pact, tables, fleet, crowd, pairs)
+    crossings = _on_crosswalks(st.ps, pact, tables, fleet, crowd, pairs)
     yield_slot = _yield_to_pedestrians(act, front, crossings, fleet)
     _right_of_way(t, st, act, front, rear, yield_slot, tables, fleet, pairs)
     lead = _leaders(st, act, k, tables, fleet, pairs)
@@ -809,7 +810,7 @@ def _step(t: int, st: _State, tables: _Tables, fleet: _Vehicles, crowd: _Walkers
     _walk(t, st, pact, target, crowd, pairs)
 
 
-def _crossings(
+def _on_crosswalks(
     ps: np.ndarray, pact: np.ndarray, tables: _Tables, fleet: _Vehicles, crowd: _Walkers, pairs: _Pairs
 ) -> _Crossings:
     """Pedestrians: where they are on their crosswalk (q, m), and who is committed to crossing."""
