@@ -105,9 +105,17 @@ class TrainSummary:
         )
 
 
-def _occupancy_pos_weight(samples: str | Path) -> float:
-    """The weight that balances the occupied class against the free one in a samples dataset's labels:
-    free occlusion anchors per occupied one, from its manifest's counts (``--occupancy-pos-weight auto``)."""
+def _occupancy_pos_weight(samples: str | Path, option: float | str | None) -> float | None:
+    """The occupied class's weight that ``--occupancy-pos-weight`` names: a number, or for ``auto`` the weight
+    that balances the classes in a samples dataset's labels, free occlusion anchors per occupied one, from its
+    manifest's counts; None leaves :class:`~occsim.model.config.TrainConfig`'s default."""
+    if option is None:
+        return None
+    if option != "auto":
+        try:
+            return float(option)
+        except ValueError:
+            raise OccsimError(f"--occupancy-pos-weight takes a number or auto (got {option!r})") from None
     counts = Manifest.read(samples).counts
     occupied = counts.get("occupied_anchors", 0)
     if not occupied:
@@ -144,22 +152,61 @@ def train_on_samples(
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise OccsimError(f"{out} is a file; --out takes a folder for the run")
+    examples, info = _training_examples(samples, variant, occupancy_pos_weight, draw, draw_workers, train_options)
+    info = {"variant": variant, "samples": str(Path(samples).resolve()), "config": config, **info}
+    _claim_run(out, samples, info, resume)
+    weight = _occupancy_pos_weight(samples, occupancy_pos_weight)
+    if weight is not None:
+        train_options["occupancy_pos_weight"] = weight
+    if variant == Variant.prior:
+        OccupancyPrior.fit(examples.dataset).save(out)
+        return TrainSummary(str(out), variant, 0, len(examples.dataset), 0.0, {})
+    try:
+        model_config = model_config_of(config, variant)
+        result = _train_network(examples, out, model_config, train_options, steps, epochs, resume, progress)
+    finally:
+        if isinstance(examples, SceneDraws):
+            examples.close()
+    return TrainSummary(str(out), variant, result.steps, result.samples, result.samples_per_second, result.loss)
+
+
+class _Stream:
+    """A samples dataset's examples, read afresh each epoch."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+
+    def __call__(self):
+        return (s.to_example() for s in self.dataset)
+
+
+def _training_examples(
+    samples: str | Path,
+    variant: str,
+    occupancy_pos_weight: float | str | None,
+    draw: OccludeConfig | None,
+    draw_workers: int | None,
+    train_options: dict,
+) -> tuple[SceneDraws | _Stream, dict]:
+    """What a run trains on, and what its run file records of it: a scenes dataset's draws, or a samples dataset."""
     if Manifest.read(samples).kind == "scenes":
-        if variant == "prior" or occupancy_pos_weight == "auto":
+        if variant == Variant.prior or occupancy_pos_weight == "auto":
             raise OccsimError(
                 f"{samples} is a scenes dataset: the prior and --occupancy-pos-weight auto need a samples "
                 "dataset's fixed labels (occsim occlude)"
             )
         draws = SceneDraws(samples, draw or OccludeConfig(), train_options.get("seed", 0), draw_workers)
-        examples, info = draws, {"draws": draws.describe()}
-    else:
-        if draw is not None:
-            raise OccsimError(f"{samples} is a samples dataset, drawn already: the draw options need a scenes dataset")
-        dataset = _samples(samples)
-        if len(dataset) == 0:
-            raise OccsimError(f"{samples} holds no samples: there is nothing to train on")
-        examples, info = (lambda: (s.to_example() for s in dataset)), {}
-    info = {"variant": variant, "samples": str(Path(samples).resolve()), "config": config, **info}
+        return draws, {"draws": draws.describe()}
+    if draw is not None:
+        raise OccsimError(f"{samples} is a samples dataset, drawn already: the draw options need a scenes dataset")
+    dataset = _samples(samples)
+    if len(dataset) == 0:
+        raise OccsimError(f"{samples} holds no samples: there is nothing to train on")
+    return _Stream(dataset), {}
+
+
+def _claim_run(out: Path, samples: str | Path, info: dict, resume: bool) -> None:
+    """Make ``out`` the run folder of ``info``: a new one, or the same run resumed."""
     if (out / RUN_INFO).exists():
         if not resume:
             raise OccsimError(f"{out} already holds a run; pass --resume to continue it, or train into a new folder")
@@ -172,17 +219,10 @@ def train_on_samples(
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(Path(samples) / MANIFEST, out / SAMPLES_MANIFEST)
     (out / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
-    if occupancy_pos_weight == "auto":
-        train_options["occupancy_pos_weight"] = _occupancy_pos_weight(samples)
-    elif occupancy_pos_weight is not None:
-        try:
-            train_options["occupancy_pos_weight"] = float(occupancy_pos_weight)
-        except ValueError:
-            raise OccsimError(f"--occupancy-pos-weight takes a number or auto (got {occupancy_pos_weight!r})") from None
-    if variant == "prior":
-        prior = OccupancyPrior.fit(dataset)
-        prior.save(out)
-        return TrainSummary(str(out), variant, 0, len(dataset), 0.0, {})
+
+
+def _train_network(examples, out: Path, model_config, train_options: dict, steps, epochs, resume: bool, progress: bool):
+    """Train the network on ``examples`` into ``out``; the training's result."""
     backend.load()
     from occsim.model.config import TrainConfig
     from occsim.model.training import train
@@ -192,10 +232,10 @@ def train_on_samples(
     except (TypeError, ValueError) as exc:
         raise OccsimError(str(exc)) from None
     try:
-        result = train(
+        return train(
             examples,
             out,
-            model_config_of(config, variant),
+            model_config,
             train_config,
             steps=steps,
             epochs=epochs,
@@ -207,10 +247,6 @@ def train_on_samples(
         raise OccsimError(f"{exc}; pass --resume to continue it") from None
     except ValueError as exc:
         raise OccsimError(str(exc)) from None
-    finally:
-        if isinstance(examples, SceneDraws):
-            examples.close()
-    return TrainSummary(str(out), variant, result.steps, result.samples, result.samples_per_second, result.loss)
 
 
 def _occluded_query(sample: Sample) -> dict:
