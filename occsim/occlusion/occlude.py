@@ -12,7 +12,7 @@ import json
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 
 from occsim.config import GEOMETRY, STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
-from occsim.datasets.output import ShardWriter, Written, claim_output, finish, shard_files, verify_shard
+from occsim.datasets.output import ShardWriter, Written, shard_files, verify_shard
 from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
 from occsim.datasets.scenes import (
     HEIGHT_COLUMNS,
@@ -34,7 +34,8 @@ from occsim.errors import OccsimError
 from occsim.occlusion.config import Interest, OccludeConfig
 from occsim.occlusion.egos import egos_of, times_of
 from occsim.occlusion.samples import make_samples
-from occsim.running.local import Executor, Kind, report, run_tasks
+from occsim.running.local import Executor, Kind, report
+from occsim.running.stage import ShardResult, run_stage
 from occsim.sample import Sample
 from occsim.scene import Scene
 
@@ -101,6 +102,10 @@ class OccludeTask:
     """The scenes shard's digest, as its manifest records it: a worker process checks the shard against it."""
     then: str | None = None
     """The scenes shard this process works on next, when it runs the tasks in turn: read ahead."""
+
+    @property
+    def source(self) -> str:
+        return self.scenes
 
 
 @dataclass
@@ -180,8 +185,8 @@ def _without_huge_pages():
         _set_madvise_hugepage(before)
 
 
-def _occlude_shard(task: OccludeTask) -> tuple[str, int, SampleTally, Written, str]:
-    """Make one samples shard: its name, rows, tally and file, and the sha256 of the scenes shard it read.
+def _occlude_shard(task: OccludeTask) -> ShardResult:
+    """Make one samples shard; its result carries the sha256 of the scenes shard it read.
 
     The scenes shard's digest is taken while it is worked on, on a core the work leaves
     free, and checked against its manifest before the samples shard is made visible.
@@ -197,7 +202,7 @@ def _occlude_shard(task: OccludeTask) -> tuple[str, int, SampleTally, Written, s
         except BaseException:
             writer.abort()
             raise
-        return task.shard, rows, tally, written, digest.result()
+        return ShardResult.of(task.shard, rows, written, tally, digest.result(), input=task.scenes)
 
 
 def _occlude_scenes(task: OccludeTask, tally: SampleTally, writer: ShardWriter) -> int:
@@ -266,47 +271,54 @@ def occlude(
         for i, (f, entry) in enumerate(zip(files, source.shards))
     ]
     plan = {"config": config.as_dict(), "inputs": inputs}
-    with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:
-        todo = [t for t in tasks if t.shard not in done]
-        if runner.kind == Kind.local and runner.count == 1:  # one after the other, in this process
-            todo = [replace(t, then=following.scenes) for t, following in zip(todo, todo[1:])] + todo[-1:]
-        rows_of = {task.shard: entry["rows"] for task, entry in zip(tasks, inputs)}
-        results = run_tasks(
-            _occlude_shard, todo, [rows_of[t.shard] for t in todo], runner, "occlude", " scenes", progress
-        )
-        by_shard = {shard: made for shard, *made in results}
-        tally = SampleTally()
-        shards = []
-        for task, entry in zip(tasks, inputs):
-            if task.shard in by_shard:
-                rows, t, written, entry["sha256"] = by_shard[task.shard]
-            else:
-                path = out / task.shard
-                meta = pq.read_metadata(path)
-                rows, t = meta.num_rows, SampleTally(**json.loads(meta.metadata[b"occsim.tally"]))
-                written = Written(path.stat().st_size, file_digest(path))
-                verify_shard(entry["path"], task.sha256)  # the input a kept shard was made from is still that
-                entry["sha256"] = task.sha256 or file_digest(entry["path"])
-            tally.merge(t)
-            shards.append(
-                {
-                    "file": task.shard,
-                    "rows": rows,
-                    "bytes": written.bytes,
-                    "sha256": written.sha256,
-                    "input": task.scenes,
-                    "tally": asdict(t),
-                }
-            )
-        manifest = Manifest(
+    rows_of = {task.shard: entry["rows"] for task, entry in zip(tasks, inputs)}
+
+    def record(results: list[ShardResult]) -> Manifest:
+        for entry, result in zip(inputs, results):
+            entry["sha256"] = result.source_sha256
+        return Manifest(
             kind="samples",
             schema_version=SAMPLES_SCHEMA_VERSION,
             config=config.as_dict(),
             inputs=[{"scenes": str(scenes.resolve()), "scenes_created": source.created}] + inputs,
-            shards=shards,
-            counts=asdict(tally),
+            shards=[r.entry for r in results],
+            counts=asdict(_total(results)),
         )
-        finish(out, manifest)
-    return OccludeSummary(
-        str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done), time.perf_counter() - started, config
+
+    run = run_stage(
+        out,
+        plan,
+        tasks,
+        _occlude_shard,
+        _kept_shard,
+        record,
+        runner,
+        size=lambda t: rows_of[t.shard],
+        desc="occlude",
+        unit=" scenes",
+        resume=resume,
+        overwrite=overwrite,
+        progress=progress,
     )
+    seconds = time.perf_counter() - started
+    return OccludeSummary(str(out), _total(run.results), run.bytes_out, len(run.results), run.resumed, seconds, config)
+
+
+def _total(results: list[ShardResult]) -> SampleTally:
+    """The counts of a whole samples dataset: its shards' tallies."""
+    tally = SampleTally()
+    for result in results:
+        tally.merge(result.tally)
+    return tally
+
+
+def _kept_shard(task: OccludeTask) -> ShardResult:
+    """The result of a shard a previous run finished, from its own footer, once its input is checked to be
+    the scenes shard it was made from."""
+    path = Path(task.out) / task.shard
+    meta = pq.read_metadata(path)
+    tally = SampleTally(**json.loads(meta.metadata[b"occsim.tally"]))
+    verify_shard(task.scenes, task.sha256)
+    written = Written(path.stat().st_size, file_digest(path))
+    source = task.sha256 or file_digest(task.scenes)
+    return ShardResult.of(task.shard, meta.num_rows, written, tally, source, input=task.scenes)

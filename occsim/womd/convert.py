@@ -20,7 +20,7 @@ import numpy as np
 from occsim import units
 from occsim.config import STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
-from occsim.datasets.output import ShardWriter, Written, claim_output, finish
+from occsim.datasets.output import ShardWriter, Written
 from occsim.datasets.scenes import (
     SCENES_SCHEMA,
     SCENES_SCHEMA_VERSION,
@@ -29,7 +29,8 @@ from occsim.datasets.scenes import (
     scenes_to_table,
 )
 from occsim.errors import OccsimError, OnError, RecordError
-from occsim.running.local import Executor, Kind, report, run_tasks
+from occsim.running.local import Executor, Kind, report
+from occsim.running.stage import ShardResult, run_stage
 from occsim.scene import Scene, Undecoded
 from occsim.types import MapKind, ObjectType
 from occsim.womd.scenario import compile_decoder, decode_scenario, describe_bad_record
@@ -99,16 +100,12 @@ class ShardTask:
     out: str
     on_error: str
     exact_positions: bool
+    then: str | None = None
+    """The input file this process reads next, when it runs the tasks in turn."""
 
-
-@dataclass
-class ShardResult:
-    task: ShardTask
-    rows: int
-    tally: Tally
-    written: Written
-    crc_digest: str
-    """sha256 of the stored CRC32C of every record the shard read: its inputs' fingerprint."""
+    @property
+    def source(self) -> str:
+        return self.path
 
 
 @dataclass
@@ -250,7 +247,17 @@ def _convert_shard(task: ShardTask) -> ShardResult:
     except BaseException:
         writer.abort()
         raise
-    return ShardResult(task, rows, tally, written, crcs.hexdigest())
+    return ShardResult.of(task.shard, rows, written, tally, **_entry_fields(task, crcs.hexdigest()))
+
+
+def _entry_fields(task: ShardTask, crc_digest: str) -> dict:
+    """A shard's own manifest fields: the records of its input it holds, and their fingerprint."""
+    return {
+        "input": task.path,
+        "first_record": task.start,
+        "records": task.stop - task.start,
+        "crc_digest": crc_digest,
+    }
 
 
 def plan_convert(
@@ -346,35 +353,10 @@ def convert(
         "exact_positions": exact_positions,
     }
     plan = {"config": config, "inputs": described}
-    with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:
-        todo = [t for t in tasks if t.shard not in done]
-        if todo:
-            compile_decoder(announce=progress)
-        results = run_tasks(
-            _convert_shard, todo, [t.stop - t.start for t in todo], runner, "convert", " scenarios", progress
-        )
-        by_shard = {r.task.shard: r for r in results}
-        tally = Tally(skipped=list(skipped))
-        shards = []
-        for task in tasks:
-            if task.shard in by_shard:
-                result = by_shard[task.shard]
-                entry = {
-                    "file": task.shard,
-                    "rows": result.rows,
-                    "bytes": result.written.bytes,
-                    "sha256": result.written.sha256,
-                    "input": task.path,
-                    "first_record": task.start,
-                    "records": task.stop - task.start,
-                    "crc_digest": result.crc_digest,
-                    "tally": asdict(result.tally),
-                }
-            else:
-                entry = _resumed_entry(out, task)
-            tally.merge(Tally(**entry["tally"]))
-            shards.append(entry)
-        manifest = Manifest(
+
+    def record(results: list[ShardResult]) -> Manifest:
+        shards, tally = [r.entry for r in results], _total(results, skipped)
+        return Manifest(
             kind="scenes",
             schema_version=SCENES_SCHEMA_VERSION,
             config=config,
@@ -382,10 +364,33 @@ def convert(
             shards=shards,
             counts=asdict(tally),
         )
-        finish(out, manifest)
-    return ConvertSummary(
-        str(out), tally, sum(s["bytes"] for s in shards), len(shards), len(done), time.perf_counter() - started
+
+    run = run_stage(
+        out,
+        plan,
+        tasks,
+        _convert_shard,
+        _kept_shard,
+        record,
+        runner,
+        size=lambda t: t.stop - t.start,
+        desc="convert",
+        unit=" scenarios",
+        resume=resume,
+        overwrite=overwrite,
+        progress=progress,
+        before=lambda: compile_decoder(announce=progress),
     )
+    seconds = time.perf_counter() - started
+    return ConvertSummary(str(out), _total(run.results, skipped), run.bytes_out, len(run.results), run.resumed, seconds)
+
+
+def _total(results: list[ShardResult], skipped: list[dict]) -> Tally:
+    """The counts of a whole dataset: its shards' tallies, and the records skipped while planning."""
+    tally = Tally(skipped=list(skipped))
+    for result in results:
+        tally.merge(result.tally)
+    return tally
 
 
 def _input_entry(planned: dict, shards: list[dict], skipped: list[dict]) -> dict:
@@ -409,23 +414,15 @@ def _input_entry(planned: dict, shards: list[dict], skipped: list[dict]) -> dict
     return entry
 
 
-def _resumed_entry(out: Path, task: ShardTask) -> dict:
-    """The manifest entry of a shard a previous run finished, from its own footer."""
+def _kept_shard(task: ShardTask) -> ShardResult:
+    """The result of a shard a previous run finished, from its own footer."""
     import pyarrow.parquet as pq
 
-    path = out / task.shard
+    path = Path(task.out) / task.shard
     meta = pq.read_metadata(path)
     tally = json.loads(meta.metadata[b"occsim.tally"]) if meta.metadata and b"occsim.tally" in meta.metadata else None
     if tally is None or b"occsim.crc_digest" not in meta.metadata:
         raise OccsimError(f"{path} was not written by this version of occsim; pass --overwrite to start again")
-    return {
-        "file": task.shard,
-        "rows": meta.num_rows,
-        "bytes": path.stat().st_size,
-        "sha256": file_digest(path),
-        "input": task.path,
-        "first_record": task.start,
-        "records": task.stop - task.start,
-        "crc_digest": meta.metadata[b"occsim.crc_digest"].decode(),
-        "tally": tally,
-    }
+    written = Written(path.stat().st_size, file_digest(path))
+    fields = _entry_fields(task, meta.metadata[b"occsim.crc_digest"].decode())
+    return ShardResult.of(task.shard, meta.num_rows, written, Tally(**tally), **fields)
