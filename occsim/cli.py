@@ -522,6 +522,7 @@ def synth(
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace the file, or the synth shards already in the folder.")
     ] = False,
+    resume: Resume = False,
 ):
     """Generate WOMD-format Scenario TFRecords of synthetic traffic, for demos, tests and benchmarks."""
     from occsim.running.local import default_workers
@@ -537,6 +538,7 @@ def synth(
         executor=executor,
         scheduler=scheduler,
         overwrite=overwrite,
+        resume=resume,
     )
     typer.echo(summary.describe())
 

@@ -115,18 +115,39 @@ def test_synth_refuses_to_replace_a_file_without_overwrite(tmp_path):
 def test_synth_into_a_folder_leaves_no_older_shard_beside_the_new(tmp_path):
     folder = tmp_path / "womd"
     assert cli("synth", "--out", folder, "--scenarios", 6, "--shards", 3).returncode == 0
-    refused(cli("synth", "--out", folder, "--scenarios", 4, "--shards", 2), "already holds synth shards")
+    refused(cli("synth", "--out", folder, "--scenarios", 4, "--shards", 2), "already holds a finished dataset")
     assert cli("synth", "--out", folder, "--scenarios", 4, "--shards", 2, "--overwrite").returncode == 0
-    assert sorted(p.name for p in folder.iterdir()) == [f"synth-0000{i}-of-00002.tfrecord" for i in range(2)]
+    shards = [f"synth-0000{i}-of-00002.tfrecord" for i in range(2)]
+    assert sorted(p.name for p in folder.iterdir()) == [".occsim-lock", "manifest.json", *shards]
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["kind"] == "synth" and [s["file"] for s in manifest["shards"]] == shards
     summary = convert([str(folder)], tmp_path / "scenes", workers=1, progress=False)
     assert summary.tally.scenarios == 4
+
+
+def test_an_interrupted_synth_resumes_to_the_same_bytes(tmp_path):
+    folder, whole = tmp_path / "womd", tmp_path / "whole"
+    assert cli("synth", "--out", whole, "--scenarios", 6, "--shards", 3, "--seed", 4).returncode == 0
+    assert cli("synth", "--out", folder, "--scenarios", 6, "--shards", 3, "--seed", 4).returncode == 0
+    (folder / "manifest.json").unlink()  # as a run stopped before its last step would leave it
+    (folder / "synth-00001-of-00003.tfrecord").unlink()
+    made = json.loads((whole / "manifest.json").read_text())
+    run_file = {"plan": made["plan"], "shards": [s["file"] for s in made["shards"]]}
+    (folder / ".occsim-run.json").write_text(json.dumps(run_file))
+    refused(cli("synth", "--out", folder, "--scenarios", 6, "--shards", 3, "--seed", 5, "--resume"), "seed")
+    run = cli("synth", "--out", folder, "--scenarios", 6, "--shards", 3, "--seed", 4, "--resume")
+    assert run.returncode == 0, run.stderr
+    for shard in made["shards"]:
+        assert (folder / shard["file"]).read_bytes() == (whole / shard["file"]).read_bytes()
+    resumed = json.loads((folder / "manifest.json").read_text())
+    assert resumed["shards"] == made["shards"] and resumed["counts"] == made["counts"]
 
 
 def test_synth_refuses_a_folder_with_the_users_files_even_with_overwrite(tmp_path):
     folder = tmp_path / "womd"
     folder.mkdir()
     (folder / "notes.txt").write_text("mine")
-    refused(cli("synth", "--out", folder, "--scenarios", 2, "--overwrite"), "synth did not write", "notes.txt")
+    refused(cli("synth", "--out", folder, "--scenarios", 2, "--overwrite"), "occsim did not write", "notes.txt")
     assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"]
 
 

@@ -144,7 +144,7 @@ def _prepare(folder: Path, plan: dict, shard_names: list[str], resume: bool, ove
         (folder / MANIFEST).unlink()
     done = set()
     for name in sorted(set(names) & set(shard_names)):
-        damage = _damage(folder / name)
+        damage = _damage(folder / name) if name.endswith(".parquet") else None  # others are whole once named
         if damage:
             print(f"note: {damage}; it is made again", file=sys.stderr)
             (folder / name).unlink()

@@ -299,6 +299,7 @@ def occlude(
         resume=resume,
         overwrite=overwrite,
         progress=progress,
+        read_ahead=True,
     )
     seconds = time.perf_counter() - started
     return OccludeSummary(str(out), _total(run.results), run.bytes_out, len(run.results), run.resumed, seconds, config)

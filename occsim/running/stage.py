@@ -1,6 +1,6 @@
 """The one sharded-stage runner: a stage plans its tasks, and this claims, runs, resumes and records them.
 
-convert and occlude each make a list of tasks, every one naming the shard it writes, a worker
+convert, occlude and synth each make a list of tasks, every one naming the shard it writes, a worker
 function that makes one shard, and a function that reads back a shard an earlier run finished.
 :func:`run_stage` claims the output folder (:func:`~occsim.datasets.output.claim_output`: locked,
 only occsim's own files, the plan of an interrupted run checked), runs the tasks not yet done on
@@ -69,21 +69,22 @@ def run_stage(
     overwrite: bool,
     progress: bool,
     before: Callable[[], None] | None = None,
+    read_ahead: bool = False,
 ) -> StageRun:
     """Run a stage's ``tasks`` into ``out`` and write the manifest that ``record`` makes of their results.
 
     Each task names its shard (``task.shard``). ``work`` makes one (in a worker process, so it is
     a module-level function); ``kept`` gives the result of a shard a previous run with the same
     ``plan`` finished, which ``resume`` keeps; ``size`` is a task's units of work, for the
-    progress bar. ``before`` runs once when there is work to do (compiling a decoder). When this
-    process runs the tasks one after the other, each task is told the input of the next
-    (``then``, from the next task's ``source``), so that its reading begins early.
+    progress bar. ``before`` runs once when there is work to do (compiling a decoder). With
+    ``read_ahead``, when this process runs the tasks one after the other, each task is told the
+    input of the next (``then``, from the next task's ``source``), so that its reading begins early.
     """
     with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:
         todo = [t for t in tasks if t.shard not in done]
         if todo and before is not None:
             before()
-        if executor.kind == Kind.local and executor.count == 1:
+        if read_ahead and executor.kind == Kind.local and executor.count == 1:
             todo = [replace(t, then=following.source) for t, following in zip(todo, todo[1:])] + todo[-1:]
         made = run_tasks(work, todo, [size(t) for t in todo], executor, desc, unit, progress)
         by_shard = {r.entry["file"]: r for r in made}

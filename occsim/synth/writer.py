@@ -17,9 +17,8 @@ from __future__ import annotations
 
 import hashlib
 import math
-import re
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -28,13 +27,16 @@ import numpy as np
 
 from occsim import units
 from occsim.config import TIMING
+from occsim.datasets.manifest import Manifest, add_counts, file_digest
+from occsim.datasets.output import Written
 from occsim.errors import ArgumentError, OccsimError
 from occsim.running.local import Executor, Kind, report, run_tasks
+from occsim.running.stage import ShardResult, run_stage
 from occsim.synth.layouts import VARIANTS, Layout, layout
 from occsim.synth.traffic import SIGNAL_CAUTION, SIGNAL_GO, SIGNAL_STOP, Traffic, simulate
 from occsim.types import SignalState
 from occsim.womd.protos import scenario_pb2 as _scenario_pb2
-from occsim.womd.tfrecord import write_records
+from occsim.womd.tfrecord import read_records, write_records
 
 if TYPE_CHECKING:
     from waymo_open_dataset.protos import scenario_pb2
@@ -43,6 +45,8 @@ WORLD_OFFSET_M = 8000.0
 """A layout's centre lies uniformly within this distance (m) of the world origin, on each axis."""
 GROUND_Z_M = (-200.0, 200.0)
 """Range of the ground's elevation (m); the ground is flat."""
+SYNTH_VERSION = 1
+"""The version of a synth folder's manifest (kind ``synth``): its shards are WOMD Scenario TFRecords."""
 BATCH = 32
 """Scenes simulated together: enough to amortise numpy's per-call cost, few enough to stay small."""
 
@@ -86,22 +90,25 @@ def synthesize(
     executor: Kind = Kind.local,
     scheduler: str | None = None,
     overwrite: bool = False,
+    resume: bool = False,
 ) -> SynthSummary:
     """Write ``scenarios`` synthetic WOMD scenarios as Scenario-proto TFRecords.
 
     With ``shards == 1`` and ``out`` ending in ``.tfrecord``, that file is written; otherwise
     ``out`` is a folder (created if need be) that receives ``synth-{i:05d}-of-{shards:05d}.tfrecord``,
     scenarios split evenly and in order among the shards. Each file appears under its name only
-    when complete. What is there already is replaced only with ``overwrite``, and only if synth
-    wrote it: a folder's older ``synth-*`` shards are removed, so that none is left to mix with
-    the new ones; a folder holding any other file is refused. Shards are made by ``workers``
+    when complete. A folder is written as every sharded stage writes one
+    (:func:`~occsim.running.stage.run_stage`): locked for the run, its manifest (kind ``synth``)
+    written last, an interrupted run continued with ``resume``, a finished one replaced only with
+    ``overwrite``, and a folder holding files occsim did not write refused. Shards are made by ``workers``
     processes (or on Dask, with ``executor="dask"`` and an optional ``scheduler`` address), one task
     per shard; the bytes are the same whatever runs them.
 
     Raises:
         ArgumentError: (a ValueError) a count below 1, more shards than scenarios, a negative seed, or a ``.tfrecord``
             file name given for several shards.
-        OccsimError: ``out`` is there already (without ``overwrite``), or holds files synth did not write.
+        OccsimError: ``out`` is there already (without ``overwrite`` or ``resume``), or holds files occsim did
+            not write.
     """
     for name, value in (("scenarios", scenarios), ("shards", shards), ("workers", workers)):
         if int(value) != value or value < 1:
@@ -110,58 +117,82 @@ def synthesize(
         raise ArgumentError(f"shards ({shards}) cannot exceed scenarios ({scenarios}): a shard would be empty")
     if int(seed) != seed or seed < 0:
         raise ArgumentError(f"seed must be a whole number of at least 0, got {seed!r}")
-    files = _claim(Path(out), shards, overwrite)
-    tasks = [(str(path), seed, i * scenarios // shards, (i + 1) * scenarios // shards) for i, path in enumerate(files)]
+    out = Path(out)
+    runner = Executor(executor, workers, scheduler)
     start = time.perf_counter()
-    results = run_tasks(
-        _write_shard,
-        tasks,
-        [hi - lo for *_, lo, hi in tasks],
-        Executor(executor, workers, scheduler),
-        "synth",
-        "scenario",
-        progress,
-    )
-    return SynthSummary(
-        out=Path(out),
-        scenarios=scenarios,
-        tracks=sum(tracks for tracks, _ in results),
-        bytes=sum(size for _, size in results),
-        seconds=time.perf_counter() - start,
-        files=tuple(files),
-    )
-
-
-_SHARD_NAME = re.compile(r"\.?synth-\d{5}-of-\d{5}\.tfrecord(\.tmp)?")
-"""A folder shard synth writes, or its temporary name while it is written."""
-
-
-def _claim(out: Path, shards: int, overwrite: bool) -> list[Path]:
-    """The files to write at ``out``, once what is there has been checked (and, with ``overwrite``, cleared)."""
+    cuts = [(i * scenarios // shards, (i + 1) * scenarios // shards) for i in range(shards)]
     if shards == 1 and out.suffix == ".tfrecord":
-        if out.is_dir():
-            raise OccsimError(f"{out} is a folder; give a new .tfrecord file name, or the folder without one")
-        if out.exists() and not overwrite:
-            raise OccsimError(f"{out} exists; pass --overwrite to replace it")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        return [out]
-    if out.suffix == ".tfrecord":
-        raise ArgumentError(f"{out} names one file but shards is {shards}; give a folder for several shards")
-    if out.exists() and not out.is_dir():
-        raise OccsimError(f"{out} is a file; --out takes a .tfrecord name or a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    there = sorted(p.name for p in out.iterdir())
-    foreign = [name for name in there if not _SHARD_NAME.fullmatch(name)]
-    if foreign:
-        raise OccsimError(
-            f"{out} holds files that synth did not write ({', '.join(foreign[:3])}"
-            f"{', ...' if len(foreign) > 3 else ''}); write to an empty or new folder"
+        _claim_file(out, overwrite)
+        tasks = [SynthTask(out.name, str(out.parent), seed, 0, scenarios)]
+        results = run_tasks(_write_shard, tasks, [scenarios], runner, "synth", "scenario", progress)
+    else:
+        if out.suffix == ".tfrecord":
+            raise ArgumentError(f"{out} names one file but shards is {shards}; give a folder for several shards")
+        names = [f"synth-{i:05d}-of-{shards:05d}.tfrecord" for i in range(shards)]
+        tasks = [SynthTask(name, str(out), seed, lo, hi) for name, (lo, hi) in zip(names, cuts)]
+        config = {"seed": seed, "scenarios": scenarios, "shards": shards}
+
+        def record(made: list[ShardResult]) -> Manifest:
+            total = SynthTally()
+            for result in made:
+                total.merge(result.tally)
+            return Manifest("synth", SYNTH_VERSION, config, [], [r.entry for r in made], asdict(total))
+
+        run = run_stage(
+            out,
+            {"config": config},
+            tasks,
+            _write_shard,
+            _kept_shard,
+            record,
+            runner,
+            size=lambda t: t.hi - t.lo,
+            desc="synth",
+            unit="scenario",
+            resume=resume,
+            overwrite=overwrite,
+            progress=progress,
         )
-    if there and not overwrite:
-        raise OccsimError(f"{out} already holds synth shards; pass --overwrite to replace them")
-    for name in there:
-        (out / name).unlink()
-    return [out / f"synth-{i:05d}-of-{shards:05d}.tfrecord" for i in range(shards)]
+        results = run.results
+    return SynthSummary(
+        out=out,
+        scenarios=scenarios,
+        tracks=sum(r.tally.tracks for r in results),
+        bytes=sum(r.entry["bytes"] for r in results),
+        seconds=time.perf_counter() - start,
+        files=tuple(Path(t.out) / t.shard for t in tasks),
+    )
+
+
+def _claim_file(out: Path, overwrite: bool) -> None:
+    """Check that the one file ``out`` may be written: new, or replaced with ``overwrite``."""
+    if out.is_dir():
+        raise OccsimError(f"{out} is a folder; give a new .tfrecord file name, or the folder without one")
+    if out.exists() and not overwrite:
+        raise OccsimError(f"{out} exists; pass --overwrite to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+
+@dataclass
+class SynthTally:
+    """What a shard of generated scenarios holds."""
+
+    scenarios: int = 0
+    tracks: int = 0
+
+    def merge(self, other: SynthTally) -> None:
+        add_counts(self, other)
+
+
+@dataclass(frozen=True)
+class SynthTask:
+    """Scenarios ``lo..hi - 1`` of ``seed``, into the file ``shard`` of the folder ``out``."""
+
+    shard: str
+    out: str
+    seed: int
+    lo: int
+    hi: int
 
 
 def make_scenario(seed: int, index: int) -> scenario_pb2.Scenario:
@@ -175,22 +206,34 @@ def scenario_id(seed: int, index: int) -> str:
     return hashlib.blake2b(f"occsim-synth:{seed}:{index}".encode(), digest_size=8).hexdigest()
 
 
-def _write_shard(task: tuple[str, int, int, int]) -> tuple[int, int]:
-    """Make scenarios ``lo..hi - 1`` of ``seed`` into ``path``; return (tracks, bytes written)."""
-    path, seed, lo, hi = task
+def _write_shard(task: SynthTask) -> ShardResult:
+    """Make one shard's scenarios into its file."""
+    path = Path(task.out) / task.shard
     tracks = 0
 
     def records():
         nonlocal tracks
-        for start in range(lo, hi, BATCH):
-            batch = _scenarios(seed, start, min(start + BATCH, hi))
+        for start in range(task.lo, task.hi, BATCH):
+            batch = _scenarios(task.seed, start, min(start + BATCH, task.hi))
             for scenario in batch:
                 tracks += len(scenario.tracks)
                 yield scenario.SerializeToString()
             report(len(batch))
 
     size = write_records(path, records())
-    return tracks, size
+    tally = SynthTally(task.hi - task.lo, tracks)
+    return ShardResult.of(task.shard, tally.scenarios, Written(size, file_digest(path)), tally, first=task.lo)
+
+
+def _kept_shard(task: SynthTask) -> ShardResult:
+    """The result of a shard an interrupted run finished: its scenarios are counted again from the file."""
+    from occsim.womd.scenario import decode_scenario
+
+    path = Path(task.out) / task.shard
+    tracks = sum(len(decode_scenario(record).tracks) for _, record in read_records(path))
+    tally = SynthTally(task.hi - task.lo, tracks)
+    return ShardResult.of(task.shard, tally.scenarios, Written(path.stat().st_size, file_digest(path)), tally,
+                          first=task.lo)
 
 
 def _scenarios(seed: int, lo: int, hi: int) -> list:

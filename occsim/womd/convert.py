@@ -380,6 +380,7 @@ def convert(
         overwrite=overwrite,
         progress=progress,
         before=lambda: compile_decoder(announce=progress),
+        read_ahead=True,
     )
     seconds = time.perf_counter() - started
     return ConvertSummary(str(out), _total(run.results, skipped), run.bytes_out, len(run.results), run.resumed, seconds)
