@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from occsim.convert import convert
@@ -109,3 +110,28 @@ def test_the_command_line_prints_the_table(table, scenes):
     )
     assert run.returncode == 0, run.stderr[-2000:]
     assert "Occlusion classification accuracy" in run.stdout and "wrote" in run.stdout
+
+
+def test_trajectory_prediction_is_told_the_hidden_agents_position_and_nothing_more(table):
+    """The paper queries its vanilla model "by providing an anchor with the ground truth position of the
+    occluded agent": that position at t, in the scene every row sees, scored against the agent's future."""
+    from occsim.datasets.samples import read_samples
+    from occsim.model.pipeline import _scored_example
+
+    asked = partly_seen = 0
+    for sample in read_samples(table.out / "samples" / sweep_set(1.0)):
+        vanilla, informer = _scored_example(sample, "vanilla"), _scored_example(sample, "scene-informer")
+        for name in ("agent_history", "agent_mask", "agent_type", "map_points", "map_mask"):
+            np.testing.assert_array_equal(vanilla[name], informer[name])
+        occluded = vanilla["anchor_is_occlusion"]
+        agents = vanilla["anchor_agent"][occluded]
+        hidden = sample.anchor_agent[sample.anchor_is_occlusion & sample.occupied]
+        np.testing.assert_array_equal(np.sort(agents), np.sort(hidden))
+        np.testing.assert_array_equal(vanilla["anchors"][occluded], sample.history[agents, -1, :2])
+        np.testing.assert_array_equal(vanilla["target_mask"][occluded], sample.future_valid[agents])
+        # the scene holds a hidden agent's earlier observed steps (as for every row), never its state at t
+        rows = np.cumsum(sample.observed.any(axis=1)) - 1
+        seen = agents[sample.observed[agents].any(axis=1)]
+        assert not vanilla["agent_mask"][rows[seen], -1].any() and not vanilla["agent_history"][rows[seen], -1].any()
+        asked, partly_seen = asked + len(agents), partly_seen + len(seen)
+    assert asked and partly_seen
