@@ -8,18 +8,20 @@ the shards that are not yet on disk.
 
 from __future__ import annotations
 
-import glob
 import hashlib
 import json
 import os
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
 
 import numpy as np
 
+from occsim import storage
 from occsim.config import STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
-from occsim.datasets.output import ShardWriter, Written, claim_output, finish
+from occsim.datasets.output import ShardWriter, Written, claim_output, finish, parquet_file
 from occsim.datasets.scenes import (
     MM_COLUMNS,
     SCENES_SCHEMA,
@@ -122,8 +124,8 @@ class ConvertSummary:
     seconds: float
 
 
-def resolve_inputs(inputs: list[str]) -> list[Path]:
-    """Files, globs and folders, expanded to a list of files in a stable order.
+def resolve_inputs(inputs: list[str]) -> list[str]:
+    """Files, globs and folders, on disk or in buckets, expanded to a list of files in a stable order.
 
     A folder contributes the files below it whose names contain ``tfrecord``, as
     WOMD's do; a file named on its own is always taken.
@@ -131,37 +133,36 @@ def resolve_inputs(inputs: list[str]) -> list[Path]:
     Raises:
         OccsimError: a path does not exist, a glob matches nothing, or a folder holds no files.
     """
-    files: list[Path] = []
+    files: list[str] = []
     for text in inputs:
-        path = Path(text)
-        if any(c in text for c in "*?["):
-            matches = sorted(Path(p) for p in glob.glob(text, recursive=True) if Path(p).is_file())
+        place = storage.location(text)
+        if any(c in place for c in "*?["):
+            matches = storage.glob(place)
             if not matches:
                 raise OccsimError(f"{text}: the pattern matches no file")
             files.extend(matches)
-        elif path.is_dir():
+        elif storage.is_dir(place):
             # WOMD names its shards like training.tfrecord-00000-of-01000; other files (a README,
             # checksums) in the folder are not inputs
-            found = sorted(
+            found = [
                 p
-                for p in path.rglob("*")
-                if p.is_file() and not p.name.startswith(".") and "tfrecord" in p.name.lower()
-            )
+                for p in storage.files_below(place)
+                if not storage.name_of(p).startswith(".") and "tfrecord" in storage.name_of(p).lower()
+            ]
             if not found:
                 raise OccsimError(f"{text}: the folder holds no TFRecord files (names containing 'tfrecord')")
             files.extend(found)
-        elif path.exists():
-            files.append(path)
+        elif storage.exists(place):
+            files.append(place)
         else:
             raise OccsimError(f"{text}: no such file or folder")
-    unique = list(dict.fromkeys(p.resolve() for p in files))
-    return unique
+    return list(dict.fromkeys(storage.absolute(p) for p in files))
 
 
 def _convert_shard(task: ShardTask) -> ShardResult:
     """Decode one shard's records and write them; the unit of work of ``convert``."""
     tally = Tally()
-    writer = ShardWriter(Path(task.out) / task.shard, SCENES_SCHEMA, MM_COLUMNS)
+    writer = ShardWriter(storage.join(task.out, task.shard), SCENES_SCHEMA, MM_COLUMNS)
     batch: list[Scene] = []
     crcs = hashlib.sha256()
 
@@ -214,13 +215,14 @@ def _convert_shard(task: ShardTask) -> ShardResult:
 
 
 def plan_convert(
-    inputs: list[str], out: Path, shard_size: int, limit: int | None, on_error: str
+    inputs: list[str], out: str, shard_size: int, limit: int | None, on_error: str
 ) -> tuple[list[ShardTask], list[dict], list[dict]]:
     """Split the inputs into shard tasks: ``(tasks, inputs, skipped)``.
 
     Under ``on_error="skip"`` a file that cannot be read to its end (empty, not a
     TFRecord, a damaged length header or GZIP stream) gives the records before the
-    damage, and the rest of it is listed as skipped, with the reason.
+    damage, and the rest of it is listed as skipped, with the reason. Files in a bucket are
+    scanned several at a time: each record header costs a request there.
     """
     if shard_size < 1:
         raise OccsimError(f"--shard-size must be at least 1 (got {shard_size})")
@@ -230,10 +232,10 @@ def plan_convert(
         raise OccsimError(f"--on-error must be one of {', '.join(ON_ERROR)} (got {on_error!r})")
     tasks, described, skipped = [], [], []
     remaining = limit
-    for i, path in enumerate(resolve_inputs(inputs)):
+    paths = resolve_inputs(inputs)
+    for i, (path, (records, error)) in enumerate(zip(paths, _scanned(paths))):
         if remaining is not None and remaining <= 0:
             break
-        records, error = scan_records(path)
         if error is not None and on_error == "fail":
             raise error
         take = records if remaining is None else min(records, remaining)
@@ -248,11 +250,34 @@ def plan_convert(
             )
         if remaining is not None:
             remaining -= take
-        described.append({"path": str(path), "bytes": path.stat().st_size, "records": records, "taken": take})
+        described.append({"path": path, "bytes": storage.size(path), "records": records, "taken": take})
         for part, start in enumerate(range(0, take, shard_size)):
             stop = min(start + shard_size, take)
-            tasks.append(ShardTask(str(path), start, stop, f"scenes-{i:05d}-{part:05d}.parquet", str(out), on_error))
+            tasks.append(ShardTask(path, start, stop, f"scenes-{i:05d}-{part:05d}.parquet", out, on_error))
     return tasks, described, skipped
+
+
+_SCANS = 16
+"""Files in a bucket whose framing is scanned at once: a scan waits on one request per record."""
+
+
+def _scanned(paths: list[str]) -> Iterator[tuple[int, RecordError | None]]:
+    """:func:`scan_records` of each file, in order; a bucket's several at a time, a few ahead of the caller."""
+    if not any(map(storage.is_remote, paths)):
+        yield from map(scan_records, paths)
+        return
+    pending: deque[Future] = deque()
+    with ThreadPoolExecutor(_SCANS, thread_name_prefix="occsim-scan") as pool:
+        try:
+            for path in paths:
+                pending.append(pool.submit(scan_records, path))
+                if len(pending) == _SCANS:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for future in pending:  # the caller stopped early (--limit): the rest are not needed
+                future.cancel()
 
 
 def convert(
@@ -289,7 +314,7 @@ def convert(
     import time
 
     started = time.perf_counter()
-    out = Path(out)
+    out = storage.location(out)
     runner = Executor(executor, workers, scheduler)
     tasks, described, skipped = plan_convert(inputs, out, shard_size, limit, on_error)
     config = {
@@ -364,19 +389,17 @@ def _input_entry(planned: dict, shards: list[dict], skipped: list[dict]) -> dict
     return entry
 
 
-def _resumed_entry(out: Path, task: ShardTask) -> dict:
+def _resumed_entry(out: str, task: ShardTask) -> dict:
     """The manifest entry of a shard a previous run finished, from its own footer."""
-    import pyarrow.parquet as pq
-
-    path = out / task.shard
-    meta = pq.read_metadata(path)
+    path = storage.join(out, task.shard)
+    meta = parquet_file(path).metadata
     tally = json.loads(meta.metadata[b"occsim.tally"]) if meta.metadata and b"occsim.tally" in meta.metadata else None
     if tally is None or b"occsim.crc_digest" not in meta.metadata:
         raise OccsimError(f"{path} was not written by this version of occsim; pass --overwrite to start again")
     return {
         "file": task.shard,
         "rows": meta.num_rows,
-        "bytes": path.stat().st_size,
+        "bytes": storage.size(path),
         "sha256": file_digest(path),
         "input": task.path,
         "first_record": task.start,

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
+import os
 
 import numpy as np
 
+from occsim import storage
 from occsim.datasets.arrow import flat_numpy
 from occsim.datasets.manifest import Manifest
 from occsim.datasets.output import parquet_file, reading, shard_files, verify_shard
@@ -13,7 +14,7 @@ from occsim.errors import OccsimError
 from occsim.types import MapKind, ObjectType
 
 
-def _tally_codes(files: list[Path], column: str, names: dict[int, str]) -> tuple[int, dict[str, int]]:
+def _tally_codes(files: list[str], column: str, names: dict[int, str]) -> tuple[int, dict[str, int]]:
     counts = np.zeros(max(names) + 1, np.int64)
     for file in files:
         parquet = parquet_file(file)
@@ -24,7 +25,7 @@ def _tally_codes(files: list[Path], column: str, names: dict[int, str]) -> tuple
     return int(counts.sum()), {name: int(counts[code]) for code, name in names.items()}
 
 
-def dataset_info(path: str | Path, verify: bool = False) -> dict:
+def dataset_info(path: str | os.PathLike, verify: bool = False) -> dict:
     """Facts about a dataset: its kind, schema version, counts (from the data) and provenance.
 
     The shards are checked against the manifest: each is there, with the size and rows it records,
@@ -35,8 +36,8 @@ def dataset_info(path: str | Path, verify: bool = False) -> dict:
         OccsimError: the folder is not a dataset, or a shard is missing, damaged or not the one
             the manifest lists; the message names it.
     """
-    path = Path(path)
-    if not path.is_dir():
+    path = storage.location(path)
+    if not storage.is_dir(path):
         raise OccsimError(f"{path}: no such dataset folder")
     manifest = Manifest.read(path)
     files = shard_files(path)
@@ -52,7 +53,7 @@ def dataset_info(path: str | Path, verify: bool = False) -> dict:
         "occsim_version": manifest.occsim_version,
         "created": manifest.created,
         "shards": len(files),
-        "bytes": sum(f.stat().st_size for f in files),
+        "bytes": sum(e["bytes"] for e in manifest.shards),
         "checked": _checked(manifest, verify),
     }
     if manifest.kind == "scenes":
@@ -83,7 +84,7 @@ def _checked(manifest: Manifest, verify: bool) -> str:
     return "sha256 of every shard"
 
 
-def _samples_counts(files: list[Path], single: bool) -> dict:
+def _samples_counts(files: list[str], single: bool) -> dict:
     """Samples, anchors, agents at t and labels, counted from the data (the ego, agent 0, left out of the agents).
 
     ``single``: the dataset has the paper's single occlusion of interest, whose share of samples
@@ -126,7 +127,7 @@ def _samples_counts(files: list[Path], single: bool) -> dict:
     return counts
 
 
-def scenario_ids(path: str | Path) -> list[str]:
+def scenario_ids(path: str | os.PathLike) -> list[str]:
     """Every scenario id in a dataset, in order."""
     ids: list[str] = []
     for file in shard_files(path):

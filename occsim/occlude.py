@@ -13,14 +13,21 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
+from occsim import storage
 from occsim.config import GEOMETRY, STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
-from occsim.datasets.output import ShardWriter, Written, claim_output, finish, shard_files, verify_shard
+from occsim.datasets.output import (
+    ShardWriter,
+    Written,
+    claim_output,
+    finish,
+    parquet_file,
+    shard_files,
+    verify_shard,
+)
 from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
 from occsim.datasets.scenes import (
     HEIGHT_COLUMNS,
@@ -159,7 +166,7 @@ def _occlude_shard(task: OccludeTask) -> tuple[str, int, SampleTally, Written, s
     with _without_huge_pages(), ThreadPoolExecutor(1, thread_name_prefix="occsim-digest") as hasher:
         digest = hasher.submit(file_digest, task.scenes)
         tally = SampleTally()
-        writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA, behind=True)
+        writer = ShardWriter(storage.join(task.out, task.shard), SAMPLES_SCHEMA, behind=True)
         try:
             rows = _occlude_scenes(task, tally, writer)
             verify_shard(task.scenes, task.sha256, digest.result())
@@ -221,18 +228,18 @@ def occlude(
     """
     started = time.perf_counter()
     config = OccludeConfig() if config is None else config
-    scenes, out = Path(scenes), Path(out)
-    if not scenes.is_dir():
+    scenes, out = storage.location(scenes), storage.location(out)
+    if not storage.is_dir(scenes):
         raise OccsimError(f"{scenes}: no such scenes dataset")
     source = Manifest.require(scenes, "scenes", SCENES_SCHEMA_VERSION, "occlude")
     runner = Executor(executor, workers, scheduler)
     files = shard_files(scenes)
     inputs = [
-        {"path": str(f.resolve()), "bytes": f.stat().st_size, "rows": entry["rows"]}
+        {"path": storage.absolute(f), "bytes": entry["bytes"], "rows": entry["rows"]}
         for f, entry in zip(files, source.shards)
     ]
     tasks = [
-        OccludeTask(str(f), f"samples-{i:05d}.parquet", str(out), config, entry.get("sha256"))
+        OccludeTask(f, f"samples-{i:05d}.parquet", out, config, entry.get("sha256"))
         for i, (f, entry) in enumerate(zip(files, source.shards))
     ]
     plan = {"config": config.as_dict(), "inputs": inputs}
@@ -251,10 +258,10 @@ def occlude(
             if task.shard in by_shard:
                 rows, t, written, entry["sha256"] = by_shard[task.shard]
             else:
-                path = out / task.shard
-                meta = pq.read_metadata(path)
+                path = storage.join(out, task.shard)
+                meta = parquet_file(path).metadata
                 rows, t = meta.num_rows, SampleTally(**json.loads(meta.metadata[b"occsim.tally"]))
-                written = Written(path.stat().st_size, file_digest(path))
+                written = Written(storage.size(path), file_digest(path))
                 verify_shard(entry["path"], task.sha256)  # the input a kept shard was made from is still that
                 entry["sha256"] = task.sha256 or file_digest(entry["path"])
             tally.merge(t)
@@ -272,7 +279,7 @@ def occlude(
             kind="samples",
             schema_version=SAMPLES_SCHEMA_VERSION,
             config=config.as_dict(),
-            inputs=[{"scenes": str(scenes.resolve()), "scenes_created": source.created}] + inputs,
+            inputs=[{"scenes": storage.absolute(scenes), "scenes_created": source.created}] + inputs,
             shards=shards,
             counts=asdict(tally),
         )

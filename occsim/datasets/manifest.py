@@ -14,7 +14,8 @@ import os
 import platform
 import time
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
+
+from occsim import storage
 
 MANIFEST = "manifest.json"
 RUN_FILE = ".occsim-run.json"
@@ -29,7 +30,7 @@ def occsim_version() -> str:
 def file_digest(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
     """sha256 of a file, streamed."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with storage.open_stream(path) as f:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
@@ -94,18 +95,18 @@ class Manifest:
     def read(cls, folder: str | os.PathLike) -> Manifest:
         from occsim.errors import OccsimError
 
-        path = Path(folder) / MANIFEST
-        if not path.exists():
-            if (Path(folder) / RUN_FILE).exists():
+        path = storage.join(folder, MANIFEST)
+        if not storage.exists(path):
+            if storage.exists(storage.join(folder, RUN_FILE)):
                 raise OccsimError(
                     f"{folder} is an unfinished dataset (a run stopped before it ended); "
                     "finish it with the same command and --resume"
                 )
             raise OccsimError(f"{folder} is not an occsim dataset: it has no {MANIFEST}")
         try:
-            data = json.loads(path.read_text())
+            data = json.loads(storage.read_bytes(path))
             return cls(**data)
-        except (json.JSONDecodeError, TypeError) as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as exc:
             raise OccsimError(f"{path} is damaged: {exc}") from None
 
     @classmethod

@@ -7,6 +7,14 @@ that followed the same plan; ``--overwrite`` removes the files occsim's manifest
 or run file lists, and a folder holding anything else is refused. The manifest
 records each shard's size and sha256, and readers check them before they trust
 a shard.
+
+A folder may be a bucket prefix (:mod:`occsim.storage`). A bucket has no rename,
+but an object appears whole or not at all, so a shard is made in a local
+temporary file and uploaded once complete; and readers trust only the shards
+the manifest lists, which is written last. The lock is an object made with a
+conditional write (S3's ``If-None-Match``, GCS's generation precondition) that
+the run refreshes while it lasts and removes when it ends: a lock left by a run
+that was killed goes stale, and the next run takes it over.
 """
 
 from __future__ import annotations
@@ -17,48 +25,107 @@ import json
 import os
 import socket
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from occsim import storage
 from occsim.config import STORAGE
 from occsim.datasets.manifest import MANIFEST, RUN_FILE, Manifest, differences, file_digest
 from occsim.errors import OccsimError, write_failed
 
 LOCK_FILE = ".occsim-lock"
-"""Held (``flock``) by the run writing into a folder, so that a second run into it stops at once."""
+"""Held (``flock``) by the run writing into a folder, so that a second run into it stops at once; on a bucket,
+an object that the run refreshes."""
+LOCK_REFRESH_S = 30
+"""How often a run writing into a bucket refreshes its lock object."""
+LOCK_STALE_S = 120
+"""A bucket's lock object not refreshed for this long was left by a run that stopped, and is taken over."""
+
+
+def _holder() -> str:
+    return f"process {os.getpid()} on {socket.gethostname()}, since {time.strftime('%Y-%m-%d %H:%M:%S')}"
 
 
 @contextlib.contextmanager
-def _locked(folder: Path) -> Iterator[bool]:
+def _locked(folder: str) -> Iterator[bool]:
     """Hold ``folder``'s lock for the run, or fail at once, naming the process that holds it.
 
-    Yields whether the lock file was made for this run.
+    Yields whether the lock file was made for this run, and is to be removed if the folder is refused.
     """
-    made = not (folder / LOCK_FILE).exists()
-    fd = os.open(folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    if storage.is_remote(folder):
+        with _locked_remote(folder):
+            yield False
+        return
+    lock = storage.join(folder, LOCK_FILE)
+    made = not os.path.exists(lock)
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
-            raise OccsimError(
-                f"{folder} is being written by another run ({holder}); wait for it to end, or write elsewhere"
-            ) from None
+            raise _held(folder, holder) from None
         os.ftruncate(fd, 0)
-        since = time.strftime("%Y-%m-%d %H:%M:%S")
-        os.pwrite(fd, f"process {os.getpid()} on {socket.gethostname()}, since {since}\n".encode(), 0)
+        os.pwrite(fd, f"{_holder()}\n".encode(), 0)
         yield made
     finally:
         os.close(fd)  # which releases the lock; the file stays, so that no two runs lock different files
 
 
-def _listed(folder: Path, names: list[str]) -> set[str]:
+def _held(folder: str, holder: str) -> OccsimError:
+    return OccsimError(f"{folder} is being written by another run ({holder}); wait for it to end, or write elsewhere")
+
+
+@contextlib.contextmanager
+def _locked_remote(folder: str) -> Iterator[None]:
+    """Hold a bucket folder's lock object for the run, refreshed every :data:`LOCK_REFRESH_S` and removed at the end.
+
+    A backend without conditional writes (some S3-compatible servers) makes the lock best-effort:
+    two runs started at the same moment could both take it.
+    """
+    lock = storage.join(folder, LOCK_FILE)
+    holder = _holder()
+
+    def body() -> bytes:
+        return json.dumps({"holder": holder, "refreshed": time.time()}).encode()
+
+    if not storage.write_bytes(lock, body(), exclusive=True):
+        try:
+            current = json.loads(storage.read_bytes(lock))
+            other, age = current["holder"], time.time() - float(current["refreshed"])
+        except (OccsimError, ValueError, KeyError, TypeError):  # gone meanwhile, or not occsim's
+            other, age = "another process", LOCK_STALE_S
+        if age < LOCK_STALE_S:
+            raise _held(folder, other)
+        print(f"note: {folder}'s lock, held by {other}, was not refreshed for {age:.0f} s; it is taken over",
+              file=sys.stderr)
+        storage.remove(lock)
+        if not storage.write_bytes(lock, body(), exclusive=True):
+            raise _held(folder, "another process, which took over the same stale lock")
+    stop = threading.Event()
+
+    def refresh() -> None:
+        while not stop.wait(LOCK_REFRESH_S):
+            with contextlib.suppress(OccsimError, OSError):  # a missed refresh is made up by the next
+                storage.write_bytes(lock, body())
+
+    thread = threading.Thread(target=refresh, name="occsim-lock", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        storage.remove(lock)
+
+
+def _listed(folder: str, names: list[str]) -> set[str]:
     """The files of ``folder`` that occsim wrote: its bookkeeping, and the shards its manifest or run file lists."""
     shards: set[str] = set()
     if MANIFEST in names:
@@ -69,16 +136,17 @@ def _listed(folder: Path, names: list[str]) -> set[str]:
     return own | {LOCK_FILE} | {f".{name}.tmp" for name in own}
 
 
-def _read_run(folder: Path) -> dict:
+def _read_run(folder: str) -> dict:
+    path = storage.join(folder, RUN_FILE)
     try:
-        return json.loads((folder / RUN_FILE).read_text())
+        return json.loads(storage.read_bytes(path))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise OccsimError(f"{folder / RUN_FILE} is damaged ({exc}); move the folder aside and start again") from None
+        raise OccsimError(f"{path} is damaged ({exc}); move the folder aside and start again") from None
 
 
 @contextlib.contextmanager
 def claim_output(
-    folder: Path, plan: dict, shard_names: list[str], resume: bool, overwrite: bool
+    folder: str | os.PathLike, plan: dict, shard_names: list[str], resume: bool, overwrite: bool
 ) -> Iterator[set[str]]:
     """Hold ``folder`` for a run that follows ``plan`` and writes ``shard_names``; yield the shards already done.
 
@@ -92,10 +160,11 @@ def claim_output(
     """
     if resume and overwrite:
         raise OccsimError("--resume and --overwrite contradict each other; pass one")
-    if folder.exists() and not folder.is_dir():
+    folder = storage.location(folder)
+    if storage.is_file(folder):
         raise OccsimError(f"{folder} is a file; --out takes a folder for the dataset")
     try:
-        folder.mkdir(parents=True, exist_ok=True)
+        storage.make_folder(folder)
     except OSError as exc:
         raise OccsimError(f"{folder}: cannot make the folder ({exc.strerror})") from None
     with _locked(folder) as made:
@@ -103,13 +172,13 @@ def claim_output(
             done = _prepare(folder, plan, shard_names, resume, overwrite)
         except OccsimError:
             if made:  # a refused folder is left as it was found
-                (folder / LOCK_FILE).unlink()
+                storage.remove(storage.join(folder, LOCK_FILE))
             raise
         yield done
 
 
-def _prepare(folder: Path, plan: dict, shard_names: list[str], resume: bool, overwrite: bool) -> set[str]:
-    names = sorted(p.name for p in folder.iterdir() if p.name != LOCK_FILE)
+def _prepare(folder: str, plan: dict, shard_names: list[str], resume: bool, overwrite: bool) -> set[str]:
+    names = [n for n in storage.names(folder) if n != LOCK_FILE]
     foreign = [n for n in names if n not in _listed(folder, names)]
     if foreign:
         raise OccsimError(
@@ -125,7 +194,7 @@ def _prepare(folder: Path, plan: dict, shard_names: list[str], resume: bool, ove
         raise OccsimError(f"{folder} already holds {state}; pass {hint}")
     if overwrite:
         for name in names:
-            (folder / name).unlink()
+            storage.remove(storage.join(folder, name))
         names = []
     if resume and names:
         previous = _read_run(folder).get("plan") if unfinished else Manifest.read(folder).plan
@@ -138,22 +207,22 @@ def _prepare(folder: Path, plan: dict, shard_names: list[str], resume: bool, ove
             )
     for name in names:
         if name.endswith(".tmp"):
-            (folder / name).unlink()  # a shard or manifest that a stopped run left half-written
-    _write_json(folder / RUN_FILE, {"plan": plan, "shards": shard_names})
-    if (folder / MANIFEST).exists():
-        (folder / MANIFEST).unlink()
+            storage.remove(storage.join(folder, name))  # a shard or manifest that a stopped run left half-written
+    _write_json(storage.join(folder, RUN_FILE), {"plan": plan, "shards": shard_names})
+    storage.remove(storage.join(folder, MANIFEST))
     done = set()
     for name in sorted(set(names) & set(shard_names)):
-        damage = _damage(folder / name)
+        path = storage.join(folder, name)
+        damage = _damage(path)
         if damage:
             print(f"note: {damage}; it is made again", file=sys.stderr)
-            (folder / name).unlink()
+            storage.remove(path)
         else:
             done.add(name)
     return done
 
 
-def _damage(path: Path) -> str | None:
+def _damage(path: str) -> str | None:
     """Why a kept shard cannot be trusted (an unreadable footer, a page whose CRC fails), or ``None``."""
     try:
         parquet = parquet_file(path)
@@ -165,24 +234,22 @@ def _damage(path: Path) -> str | None:
     return None
 
 
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
+def _write_json(path: str, data: dict) -> None:
     try:
-        tmp.write_text(json.dumps(data, indent=2) + "\n")
-        os.replace(tmp, path)
+        storage.write_bytes(path, (json.dumps(data, indent=2) + "\n").encode())
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise write_failed(path, exc) from None
 
 
-def finish(folder: Path, manifest: Manifest) -> Path:
+def finish(folder: str | os.PathLike, manifest: Manifest) -> str:
     """Write the manifest, which marks the dataset complete, with the run's plan, and drop the run file."""
-    run = folder / RUN_FILE
-    if run.exists():
+    folder = storage.location(folder)
+    run = storage.join(folder, RUN_FILE)
+    if storage.exists(run):
         manifest.plan = _read_run(folder)["plan"]
-    path = folder / MANIFEST
+    path = storage.join(folder, MANIFEST)
     _write_json(path, asdict(manifest))
-    run.unlink(missing_ok=True)
+    storage.remove(run)
     return path
 
 
@@ -213,14 +280,14 @@ class ShardWriter:
     while the caller makes the next (Parquet encoding releases the GIL), for
     callers whose own work is mostly Python, as occlude's is.
 
-    ``close()`` renames it into place; a writer dropped without ``close()``
-    (an error, a killed process) leaves only the temporary file behind. A write
-    that fails (a full disk) raises :class:`OccsimError` naming the shard.
+    ``close()`` renames it into place, or uploads it to a bucket; a writer dropped
+    without ``close()`` (an error, a killed process) leaves only the temporary file
+    behind. A write that fails (a full disk) raises :class:`OccsimError` naming the shard.
     """
 
-    def __init__(self, path: Path, schema: pa.Schema, split_columns: list[str] = (), behind: bool = False):
-        self.path = path
-        self.tmp = path.with_name(f".{path.name}.tmp")
+    def __init__(self, path: str, schema: pa.Schema, split_columns: list[str] = (), behind: bool = False):
+        self.path = storage.location(path)
+        self.tmp = storage.spool(self.path)
         self.rows = 0
         self._behind = ThreadPoolExecutor(1, thread_name_prefix="occsim-write") if behind else None
         self._pending: Future | None = None
@@ -266,8 +333,12 @@ class ShardWriter:
             if metadata:
                 self._writer.add_key_value_metadata(metadata)
             self._writer.close()
-            written = Written(self.tmp.stat().st_size, file_digest(self.tmp))
-            os.replace(self.tmp, self.path)
+            written = Written(os.path.getsize(self.tmp), file_digest(self.tmp))
+            if storage.is_remote(self.path):
+                storage.upload(self.tmp, self.path)
+                os.unlink(self.tmp)
+            else:
+                os.replace(self.tmp, self.path)
         self._stop()
         return written
 
@@ -276,7 +347,7 @@ class ShardWriter:
             self._finish_pending()
         with contextlib.suppress(OSError):
             self._writer.close()
-        self.tmp.unlink(missing_ok=True)
+        storage.remove(self.tmp)
         self._stop()
 
     def _stop(self) -> None:
@@ -284,27 +355,27 @@ class ShardWriter:
             self._behind.shutdown()
 
 
-def shard_files(folder: str | os.PathLike) -> list[Path]:
+def shard_files(folder: str | os.PathLike) -> list[str]:
     """The dataset's shards, in order, as its manifest lists them, each checked to have the size it records.
 
     Raises:
         OccsimError: a shard is missing, or its size is not the one the manifest records
             (cut short, or replaced); the message names it.
     """
-    folder = Path(folder)
+    folder = storage.location(folder)
     manifest = Manifest.read(folder)
     files = []
     for entry in manifest.shards:
-        path = folder / entry["file"]
-        if not path.exists():
+        path = storage.join(folder, entry["file"])
+        if not storage.exists(path):
             raise OccsimError(f"{path} is missing: the manifest of {folder} lists it")
-        size = path.stat().st_size
+        size = storage.size(path)
         if size != entry["bytes"]:
             raise OccsimError(
                 f"{path} is damaged: it holds {size} bytes where the manifest records {entry['bytes']}; "
                 "make the dataset again"
             )
-        _EXPECTED[str(path)] = entry.get("sha256")
+        _EXPECTED[path] = entry.get("sha256")
         files.append(path)
     return files
 
@@ -312,8 +383,9 @@ def shard_files(folder: str | os.PathLike) -> list[Path]:
 _EXPECTED: dict[str, str | None] = {}
 """The sha256 that the manifest records for each shard that :func:`shard_files` listed."""
 
-_VERIFIED: set[tuple[str, int, int, int]] = set()
-"""The shards (path, inode, size, mtime) this process has checked against their manifest's digest."""
+_VERIFIED: set[tuple] = set()
+"""The shards (location and :func:`occsim.storage.version`) this process has checked against their manifest's
+digest."""
 
 
 def verify_shard(path: str | os.PathLike, expected: str | None = None, digest: str | None = None) -> None:
@@ -327,12 +399,11 @@ def verify_shard(path: str | os.PathLike, expected: str | None = None, digest: s
     Raises:
         OccsimError: the shard's bytes are not the ones written; the message names it.
     """
-    path = str(path)
+    path = storage.location(path)
     expected = expected or _EXPECTED.get(path)
     if expected is None:
         return
-    stat = os.stat(path)
-    key = (path, stat.st_ino, stat.st_size, stat.st_mtime_ns)
+    key = (path, *storage.version(path))
     if key in _VERIFIED:
         return
     if (digest or file_digest(path)) != expected:
@@ -355,7 +426,7 @@ def reading(path: str | os.PathLike) -> Iterator[None]:
 def parquet_file(path: str | os.PathLike) -> pq.ParquetFile:
     """A shard whose pages are checked against their CRCs as they are read."""
     with reading(path):
-        return pq.ParquetFile(path, page_checksum_verification=True)
+        return pq.ParquetFile(storage.parquet_source(path), page_checksum_verification=True)
 
 
 def open_shard(path: str | os.PathLike) -> pq.ParquetFile:

@@ -7,13 +7,14 @@ as WKB, which shapely, GeoPandas and DuckDB's spatial extension read directly.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import shapely
 
+from occsim import storage
 from occsim.datasets.arrow import flat_numpy, list_array, nested_list_array, starts_of
 from occsim.datasets.output import open_shard, reading, shard_files
 from occsim.sample import Sample
@@ -247,10 +248,10 @@ def table_to_samples(table: pa.Table) -> list[Sample]:
 class SamplesDataset:
     """A samples dataset on disk: iterate its :class:`Sample` objects (streaming), or index them."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | os.PathLike):
         from occsim.datasets.manifest import Manifest
 
-        self.path = Path(path)
+        self.path = storage.location(path)
         self.manifest = Manifest.require(self.path, "samples", SAMPLES_SCHEMA_VERSION, "read_samples")
         self.files = shard_files(self.path)
 
@@ -277,6 +278,6 @@ class SamplesDataset:
         raise IndexError(index)
 
 
-def read_samples(path: str | Path) -> SamplesDataset:
+def read_samples(path: str | os.PathLike) -> SamplesDataset:
     """Open a samples dataset written by ``occsim occlude``."""
     return SamplesDataset(path)

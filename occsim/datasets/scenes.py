@@ -14,16 +14,17 @@ the layout: ``schemas/`` and ``docs/format.md`` are generated from it.
 
 from __future__ import annotations
 
+import os
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import fields
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from occsim import storage
 from occsim.config import STORAGE
 from occsim.datasets.arrow import flat, flat_numpy, items, list_array, nested_list_array, numpy_of, starts_of
 from occsim.datasets.output import open_shard, parquet_file, reading, shard_files, verify_shard
@@ -579,10 +580,10 @@ class ScenesDataset:
     faster, for work on geometry alone.
     """
 
-    def __init__(self, path: str | Path, links: bool = True):
+    def __init__(self, path: str | os.PathLike, links: bool = True):
         from occsim.datasets.manifest import Manifest
 
-        self.path = Path(path)
+        self.path = storage.location(path)
         Manifest.require(self.path, "scenes", SCENES_SCHEMA_VERSION, "read_scenes")
         self.files = shard_files(self.path)
         self.columns = None if links else [n for n in SCENES_SCHEMA.names if n not in LINK_COLUMNS + UNDECODED_COLUMNS]
@@ -635,11 +636,13 @@ _AHEAD: dict[tuple[str, tuple[str, ...] | None], list[Future]] = {}
 """The first row groups, being read and decoded, of the shard an :func:`iter_shard` call was told comes next."""
 
 
-def _key(file: str | Path, columns: list[str] | None) -> tuple[str, tuple[str, ...] | None]:
-    return str(Path(file)), None if columns is None else tuple(columns)
+def _key(file: str | os.PathLike, columns: list[str] | None) -> tuple[str, tuple[str, ...] | None]:
+    return storage.location(file), None if columns is None else tuple(columns)
 
 
-def iter_shard(file: str | Path, columns: list[str] | None = None, then: str | Path | None = None) -> Iterator[Scene]:
+def iter_shard(
+    file: str | os.PathLike, columns: list[str] | None = None, then: str | os.PathLike | None = None
+) -> Iterator[Scene]:
     """The scenes of one shard, row group by row group.
 
     The next two row groups are read and decoded in a background thread while
@@ -654,7 +657,7 @@ def iter_shard(file: str | Path, columns: list[str] | None = None, then: str | P
     parquet = parquet_file(file)
     groups = parquet.num_row_groups
 
-    def scenes_of(source: pq.ParquetFile, name: str | Path, group: int) -> list[Scene]:
+    def scenes_of(source: pq.ParquetFile, name: str | os.PathLike, group: int) -> list[Scene]:
         # one thread reads: more would only take the core the caller works on
         with reading(name):
             return table_to_scenes(source.read_row_group(group, columns=columns, use_threads=False))
@@ -681,6 +684,6 @@ def iter_shard(file: str | Path, columns: list[str] | None = None, then: str | P
             yield from scenes
 
 
-def read_scenes(path: str | Path, links: bool = True) -> ScenesDataset:
+def read_scenes(path: str | os.PathLike, links: bool = True) -> ScenesDataset:
     """Open a scenes dataset written by ``occsim convert`` (see :class:`ScenesDataset`)."""
     return ScenesDataset(path, links)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import google_crc32c
 
+from occsim import storage
 from occsim.errors import RecordError, write_failed
 
 _GZIP_MAGIC = b"\x1f\x8b"
@@ -40,14 +41,26 @@ def masked_crc(data: bytes) -> int:
 
 def is_gzip(path: str | os.PathLike) -> bool:
     """True when the file starts with the GZIP magic bytes."""
-    with open(path, "rb") as f:
+    with storage.open_read(path, storage.SCAN_BLOCK) as f:
         return f.read(2) == _GZIP_MAGIC
 
 
-def _open(path: str | os.PathLike) -> io.BufferedIOBase:
-    if is_gzip(path):
-        return gzip.open(path, "rb")
-    return open(path, "rb", buffering=1 << 20)
+def _open(path: str | os.PathLike, scan: bool = False) -> io.BufferedIOBase:
+    """The file's records' bytes, unzipped if need be. From a bucket: streamed with read-ahead, or, to ``scan``
+    the framing of a plain file, fetched a little past each header, so that the records' data are skipped."""
+    gzipped = is_gzip(path)
+    raw = storage.open_read(path, storage.SCAN_BLOCK) if scan and not gzipped else storage.open_stream(path)
+    return _GzipStream(fileobj=raw, mode="rb") if gzipped else raw
+
+
+class _GzipStream(gzip.GzipFile):
+    """A GZIP stream that closes the file it reads when it is closed."""
+
+    def close(self) -> None:
+        raw = self.fileobj
+        super().close()
+        if raw is not None:
+            raw.close()
 
 
 def read_records(
@@ -64,8 +77,8 @@ def read_records(
     updated with the stored CRC of each record yielded: a fingerprint of the
     records' content at no cost beyond the checks.
     """
-    path = str(path)
-    if os.path.getsize(path) == 0:
+    path = storage.location(path)
+    if storage.size(path) == 0:
         raise RecordError(path, 0, _EMPTY)
     with _open(path) as f:
         index = 0
@@ -79,7 +92,7 @@ def read_records(
                     raise RecordError(path, 0, "the file holds no records")
                 return
             length = _check_header(path, index, header)
-            if index < start and not isinstance(f, gzip.GzipFile):
+            if index < start and f.seekable() and not isinstance(f, gzip.GzipFile):
                 f.seek(length + 4, io.SEEK_CUR)
                 index += 1
                 continue
@@ -130,11 +143,12 @@ def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None]:
     empty file, one that is not a TFRecord, a damaged length header, a record cut
     short, a damaged GZIP stream). The ``count`` records before it can be read.
     """
-    path = str(path)
-    if os.path.getsize(path) == 0:
+    path = storage.location(path)
+    size = storage.size(path)
+    if size == 0:
         return 0, RecordError(path, 0, _EMPTY)
-    count, size = 0, os.path.getsize(path)
-    f = _open(path)
+    count = 0
+    f = _open(path, scan=True)
     try:
         with f:
             while True:

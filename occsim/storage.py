@@ -1,0 +1,373 @@
+"""Where inputs and datasets live: local paths, or object storage (``gs://``, ``s3://``).
+
+Everything occsim reads or writes is named by a *location*: a local path, a
+``file://`` URL, or a bucket URL. Local locations go straight to the operating
+system, as they always have, so local work costs what it did. Bucket URLs go
+through fsspec's ``gcsfs`` and ``s3fs`` (``pip install 'occsim[cloud]'``), and
+their Parquet through pyarrow's filesystem layer over them.
+
+Credentials come only from each library's standard sources (environment
+variables, their config files, a cloud machine's metadata server), never from
+occsim: a URL that carries one is refused, so that none reaches a manifest or a log.
+
+An object store has no folders and no rename, but an object written by one PUT
+(or one multipart upload) appears whole or not at all. So occsim writes each
+object once, under its final key, when it is complete: a shard is made in a
+local temporary file and then uploaded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import glob as local_glob
+import io
+import os
+import queue
+import tempfile
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from urllib.parse import urlsplit
+
+from occsim.errors import OccsimError
+
+Location = str | os.PathLike
+REMOTE = {"gs": "gcsfs", "gcs": "gcsfs", "s3": "s3fs"}
+"""The URL schemes of object stores occsim reads and writes, and the package each needs."""
+SCAN_BLOCK = 1 << 16
+"""Bytes fetched per request while a TFRecord's framing is scanned: the header and a little after it."""
+STREAM_CHUNK = 8 << 20
+"""Bytes per request while an input is streamed."""
+STREAM_AHEAD = 4
+"""Chunks fetched ahead of the reader: the transfer overlaps the decoding, and memory stays bounded."""
+
+
+def is_remote(location: Location) -> bool:
+    """Whether ``location`` is a bucket URL (``gs://``, ``s3://``)."""
+    return isinstance(location, str) and urlsplit(location).scheme in REMOTE
+
+
+def location(text: Location) -> str:
+    """``text`` as occsim names it: a bucket URL without a trailing slash, or a local path (``file://`` dropped).
+
+    Raises:
+        OccsimError: a URL of a scheme occsim does not read, or one that carries a credential.
+    """
+    text = os.fspath(text)
+    parts = urlsplit(text)
+    if parts.scheme == "file":
+        return parts.path
+    if parts.scheme in REMOTE:
+        if "@" in parts.netloc:
+            raise OccsimError(
+                f"{parts.scheme}://...@{parts.netloc.rpartition('@')[2]}{parts.path}: occsim takes no credential "
+                "in a URL; set it where the storage library looks (its environment variables or config file)"
+            )
+        return text.rstrip("/")
+    if "://" in text:
+        raise OccsimError(f"{text}: occsim reads and writes local paths, file://, gs:// and s3:// URLs")
+    return text
+
+
+def absolute(place: Location) -> str:
+    """A location that names the same file from any working folder: a local path resolved, a URL as it is."""
+    place = location(place)
+    return place if is_remote(place) else str(Path(place).resolve())
+
+
+def join(folder: Location, name: str) -> str:
+    """The location of ``name`` in ``folder``."""
+    folder = location(folder)
+    return f"{folder}/{name}" if is_remote(folder) else os.path.join(folder, name)
+
+
+def name_of(place: Location) -> str:
+    """The last part of a location: a file's name."""
+    return location(place).rstrip("/").rsplit("/", 1)[-1]
+
+
+def _filesystem(scheme: str):
+    """fsspec's filesystem for a scheme: its own cache keeps one per process, and makes a new one in a forked
+    worker, whose parent's connections it must not share."""
+    import fsspec
+
+    try:
+        # listings are not cached: several processes write into one prefix, and each must see the others' objects
+        return fsspec.filesystem(scheme, use_listings_cache=False)
+    except ImportError:
+        raise OccsimError(
+            f"{scheme}:// needs {REMOTE[scheme]}: pip install 'occsim[cloud]'"
+        ) from None
+
+
+def _remote(url: str):
+    """``(filesystem, path)``: fsspec's filesystem for a bucket URL, and the path it takes (bucket/key)."""
+    parts = urlsplit(url)
+    return _filesystem(parts.scheme), f"{parts.netloc}{parts.path}".rstrip("/")
+
+
+def _url(url: str, path: str) -> str:
+    """The URL, in ``url``'s scheme, of a path a filesystem returned (bucket/key)."""
+    return f"{urlsplit(url).scheme}://{path}"
+
+
+@contextlib.contextmanager
+def naming(place: Location) -> Iterator[None]:
+    """Report a failed storage call as a one-line error naming the location."""
+    try:
+        yield
+    except FileNotFoundError as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else "not found"
+        raise OccsimError(f"{place}: no such file, folder or bucket ({reason})") from None
+    except PermissionError as exc:
+        raise OccsimError(
+            f"{place}: access denied ({exc}); occsim uses the credentials the storage library finds in its "
+            "environment variables or config file"
+        ) from None
+
+
+def exists(place: Location) -> bool:
+    place = location(place)
+    if not is_remote(place):
+        return os.path.exists(place)
+    fs, path = _remote(place)
+    with naming(place):
+        return fs.exists(path)
+
+
+def is_dir(place: Location) -> bool:
+    """Whether ``place`` is a folder: on a bucket, a prefix that holds objects."""
+    place = location(place)
+    if not is_remote(place):
+        return os.path.isdir(place)
+    fs, path = _remote(place)
+    with naming(place):
+        return fs.isdir(path)
+
+
+def is_file(place: Location) -> bool:
+    place = location(place)
+    if not is_remote(place):
+        return os.path.isfile(place)
+    fs, path = _remote(place)
+    with naming(place):
+        return fs.isfile(path)
+
+
+def size(place: Location) -> int:
+    """Bytes of a file."""
+    place = location(place)
+    if not is_remote(place):
+        return os.path.getsize(place)
+    fs, path = _remote(place)
+    with naming(place):
+        return fs.size(path)
+
+
+def version(place: Location) -> tuple:
+    """What changes when a file is replaced: inode, size and time on disk; size and ETag (or generation) on a bucket."""
+    place = location(place)
+    if not is_remote(place):
+        stat = os.stat(place)
+        return stat.st_ino, stat.st_size, stat.st_mtime_ns
+    fs, path = _remote(place)
+    with naming(place):
+        info = fs.info(path)
+    return info["size"], info.get("ETag") or info.get("generation") or info.get("etag")
+
+
+def names(folder: Location) -> list[str]:
+    """The names of the files directly in ``folder``, sorted; none for a folder that does not exist."""
+    folder = location(folder)
+    if not is_remote(folder):
+        return sorted(p.name for p in Path(folder).iterdir() if p.is_file()) if os.path.isdir(folder) else []
+    fs, path = _remote(folder)
+    with naming(folder):
+        if not fs.isdir(path):
+            return []
+        return sorted(name_of(entry["name"]) for entry in fs.ls(path, detail=True) if entry["type"] == "file")
+
+
+def files_below(folder: Location) -> list[str]:
+    """Every file below ``folder``, at any depth, sorted."""
+    folder = location(folder)
+    if not is_remote(folder):
+        return sorted(str(p) for p in Path(folder).rglob("*") if p.is_file())
+    fs, path = _remote(folder)
+    with naming(folder):
+        return sorted(_url(folder, p) for p in fs.find(path))
+
+
+def glob(pattern: str) -> list[str]:
+    """The files a pattern (``*``, ``?``, ``[...]``, ``**``) matches, sorted."""
+    pattern = location(pattern)
+    if not is_remote(pattern):
+        return sorted(p for p in local_glob.glob(pattern, recursive=True) if os.path.isfile(p))
+    fs, path = _remote(pattern)
+    with naming(pattern):
+        found = fs.glob(path, detail=True)
+    return sorted(_url(pattern, p) for p, info in found.items() if info["type"] == "file")
+
+
+def make_folder(folder: Location) -> None:
+    """Make a folder and its parents; on a bucket, where folders are only prefixes, nothing."""
+    folder = location(folder)
+    if not is_remote(folder):
+        os.makedirs(folder, exist_ok=True)
+
+
+def remove(place: Location) -> None:
+    """Delete a file, if it is there."""
+    place = location(place)
+    if not is_remote(place):
+        Path(place).unlink(missing_ok=True)
+        return
+    fs, path = _remote(place)
+    with naming(place), contextlib.suppress(FileNotFoundError):
+        fs.rm_file(path)
+
+
+def read_bytes(place: Location) -> bytes:
+    place = location(place)
+    if not is_remote(place):
+        return Path(place).read_bytes()
+    fs, path = _remote(place)
+    with naming(place):
+        return fs.cat_file(path)
+
+
+def write_bytes(place: Location, data: bytes, exclusive: bool = False) -> bool:
+    """Write a small file whole: renamed into place on disk, one PUT on a bucket.
+
+    With ``exclusive``, only if there is no file there yet (S3's ``If-None-Match``, GCS's
+    generation precondition); returns whether it was written.
+    """
+    place = location(place)
+    if not is_remote(place):
+        if exclusive:
+            try:
+                fd = os.open(place, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                return False
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            return True
+        tmp = spool(place)
+        try:
+            Path(tmp).write_bytes(data)
+            os.replace(tmp, place)
+        except OSError:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return True
+    fs, path = _remote(place)
+    with naming(place):
+        try:
+            fs.pipe_file(path, data, mode="create" if exclusive else "overwrite")
+        except FileExistsError:
+            return False
+    return True
+
+
+def upload(local: Location, place: Location) -> None:
+    """Copy a finished local file to ``place`` (a bucket URL) in one upload."""
+    fs, path = _remote(location(place))
+    with naming(place):
+        fs.put_file(os.fspath(local), path)
+
+
+def spool(place: Location) -> str:
+    """Where a file bound for ``place`` is made before it is complete: beside it on disk, in the temporary
+    folder for a bucket (which has no rename)."""
+    place = location(place)
+    if not is_remote(place):
+        return os.path.join(os.path.dirname(place), f".{name_of(place)}.tmp")
+    fd, tmp = tempfile.mkstemp(prefix="occsim-", suffix=f"-{name_of(place)}.tmp")
+    os.close(fd)
+    return tmp
+
+
+def open_read(place: Location, block: int | None = None) -> io.BufferedIOBase:
+    """A file opened for reading; on a bucket, fetched ``block`` bytes at a time as it is read (ranged GETs)."""
+    place = location(place)
+    if not is_remote(place):
+        return open(place, "rb", buffering=1 << 20)
+    fs, path = _remote(place)
+    with naming(place):
+        return fs.open(path, "rb", block_size=block or STREAM_CHUNK)
+
+
+def open_stream(place: Location) -> io.BufferedIOBase:
+    """A file to read from start to end; a bucket's is fetched ahead of the reader in a background thread."""
+    place = location(place)
+    if not is_remote(place):
+        return open_read(place)
+    return io.BufferedReader(_Prefetching(place), 1 << 20)
+
+
+class _Prefetching(io.RawIOBase):
+    """A bucket object read front to back, whose next :data:`STREAM_AHEAD` chunks are fetched while the
+    caller works on this one: transfer and decoding overlap, and at most that many chunks are held."""
+
+    def __init__(self, url: str):
+        self.url = url
+        self._source = open_read(url, STREAM_CHUNK)
+        self._chunks: queue.Queue = queue.Queue(STREAM_AHEAD)
+        self._stop = threading.Event()
+        self._buffer = memoryview(b"")
+        self._done = False
+        self._thread = threading.Thread(target=self._fetch, name="occsim-fetch", daemon=True)
+        self._thread.start()
+
+    def _fetch(self) -> None:
+        try:
+            while not self._stop.is_set():
+                chunk = self._source.read(STREAM_CHUNK)
+                self._put(chunk)
+                if not chunk:
+                    return
+        except Exception as exc:  # raised in the reader, where it can be reported
+            self._put(exc)
+
+    def _put(self, item) -> None:
+        while not self._stop.is_set():
+            try:
+                self._chunks.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, out) -> int:
+        while not self._buffer and not self._done:
+            item = self._chunks.get()
+            if isinstance(item, Exception):
+                with naming(self.url):
+                    raise item
+            self._done = not item
+            self._buffer = memoryview(item)
+        n = min(len(out), len(self._buffer))
+        out[:n] = self._buffer[:n]
+        self._buffer = self._buffer[n:]
+        return n
+
+    def close(self) -> None:
+        if not self.closed:
+            self._stop.set()
+            self._thread.join()
+            self._source.close()
+        super().close()
+
+
+def parquet_source(place: Location):
+    """What pyarrow's Parquet reader takes for a location: the path on disk, a pyarrow file on a bucket."""
+    from pyarrow.fs import FSSpecHandler, PyFileSystem
+
+    place = location(place)
+    if not is_remote(place):
+        return place
+    fs, path = _remote(place)
+    with naming(place):
+        return PyFileSystem(FSSpecHandler(fs)).open_input_file(path)

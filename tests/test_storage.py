@@ -1,0 +1,271 @@
+"""Inputs and datasets in object storage, against real S3 and GCS servers that the tests start on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from occsim import storage
+from occsim.convert import convert
+from occsim.datasets.output import LOCK_FILE, LOCK_STALE_S, shard_files
+from occsim.datasets.scenes import read_scenes
+from occsim.errors import OccsimError
+from occsim.occlude import occlude
+from occsim.protocol import OccludeConfig
+from tests.factories import small_scenario, write_scenarios
+
+OCCSIM = [sys.executable, "-m", "occsim.cli"]
+WOMD_PREFIX = "uncompressed/scenario/training"
+"""Where WOMD's bucket keeps its training shards, named training.tfrecord-00000-of-01000 and so on."""
+
+
+class Bucket:
+    """Fresh buckets on one server, and the filesystem that fills them."""
+
+    def __init__(self, scheme: str):
+        import fsspec
+
+        self.scheme = scheme
+        self.fs = fsspec.filesystem(scheme, use_listings_cache=False)
+
+    def new(self) -> str:
+        name = f"occsim-{uuid.uuid4().hex[:12]}"
+        self.fs.mkdir(name)
+        return f"{self.scheme}://{name}"
+
+    def put(self, local: Path, url: str) -> str:
+        self.fs.put_file(str(local), url.split("://", 1)[1])
+        return url
+
+
+def _server_env(monkeypatch: pytest.MonkeyPatch, values: dict[str, str]) -> None:
+    for key, value in values.items():
+        monkeypatch.setenv(key, value)
+
+
+@pytest.fixture(scope="session")
+def s3():
+    """moto's S3 server on 127.0.0.1; s3fs finds it, and its credentials, in the environment."""
+    server_module = pytest.importorskip("moto.server", reason="moto[server] is not installed")
+    pytest.importorskip("s3fs", reason="s3fs (occsim[cloud]) is not installed")
+    try:
+        server = server_module.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+        server.start()
+    except OSError as exc:
+        pytest.skip(f"moto's S3 server cannot start on 127.0.0.1: {exc}")
+    host, port = server.get_host_and_port()
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        _server_env(
+            monkeypatch,
+            {
+                "AWS_ENDPOINT_URL": f"http://{host}:{port}",
+                "AWS_ACCESS_KEY_ID": "occsim-test",
+                "AWS_SECRET_ACCESS_KEY": "occsim-test",
+                "AWS_DEFAULT_REGION": "us-east-1",
+            },
+        )
+        yield Bucket("s3")
+    server.stop()
+
+
+@pytest.fixture(scope="session")
+def gcs():
+    """gcp-storage-emulator on 127.0.0.1; gcsfs finds it through STORAGE_EMULATOR_HOST."""
+    emulator = pytest.importorskip("gcp_storage_emulator.server", reason="gcp-storage-emulator is not installed")
+    try:
+        server = emulator.create_server("127.0.0.1", 0, in_memory=True)
+        server.start()
+    except OSError as exc:
+        pytest.skip(f"the GCS emulator cannot start on 127.0.0.1: {exc}")
+    host, port = server._api._httpd.server_address
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        _server_env(
+            monkeypatch,
+            {
+                "STORAGE_EMULATOR_HOST": f"http://{host}:{port}",
+                "FSSPEC_GCS_TOKEN": "anon",  # fsspec's own config variable: the emulator takes no credentials
+                "GCSFS_EXPERIMENTAL_ZB_HNS_SUPPORT": "false",  # gRPC probing the emulator does not answer
+            },
+        )
+        pytest.importorskip("gcsfs", reason="gcsfs (occsim[cloud]) is not installed")
+        yield Bucket("gs")
+    server.stop()
+
+
+@pytest.fixture(scope="session")
+def womd_files(tmp_path_factory) -> list[Path]:
+    """Two training shards named as WOMD names them, one plain and one GZIP."""
+    folder = tmp_path_factory.mktemp("womd")
+    return [
+        write_scenarios(folder / "training.tfrecord-00000-of-00002", [small_scenario(i) for i in range(5)]),
+        write_scenarios(
+            folder / "training.tfrecord-00001-of-00002", [small_scenario(i, seed=1) for i in range(4)], compress=True
+        ),
+    ]
+
+
+def _upload_womd(bucket: Bucket, files: list[Path]) -> str:
+    """The bucket URL of WOMD's training folder, holding ``files``."""
+    training = f"{bucket.new()}/{WOMD_PREFIX}"
+    for file in files:
+        bucket.put(file, f"{training}/{file.name}")
+    return training
+
+
+def table_of(dataset: str | Path) -> pa.Table:
+    """Every row of a dataset, in order, read through the manifest's shards."""
+    return pa.concat_tables(pq.read_table(storage.parquet_source(f)) for f in shard_files(dataset))
+
+
+@pytest.fixture(scope="session")
+def local_scenes(womd_files, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("local") / "scenes"
+    convert([str(f) for f in womd_files], out, shard_size=3, workers=1, progress=False)
+    return out
+
+
+def test_convert_reads_womd_shards_from_a_bucket_by_glob_and_folder_with_the_rows_of_a_local_run(
+    s3, womd_files, local_scenes
+):
+    training = _upload_womd(s3, womd_files)
+    out = f"{training.split('/uncompressed')[0]}/occsim/scenes"
+    summary = convert([f"{training}/training.tfrecord-*"], out, shard_size=3, workers=1, progress=False)
+    assert summary.tally.scenarios == 9
+    assert table_of(out).equals(table_of(local_scenes))
+    manifest = json.loads(storage.read_bytes(f"{out}/manifest.json"))
+    assert [i["path"] for i in manifest["inputs"]] == [f"{training}/{f.name}" for f in womd_files]
+    assert not s3.fs.exists(f"{out.split('://')[1]}/{LOCK_FILE}")
+
+    again = f"{out}-from-folder"
+    convert([training + "/"], again, shard_size=3, workers=2, progress=False)
+    assert table_of(again).equals(table_of(local_scenes))
+
+
+def test_read_scenes_streams_a_dataset_from_a_bucket(s3, local_scenes):
+    out = f"{s3.new()}/scenes"
+    for name in storage.names(local_scenes):
+        s3.put(local_scenes / name, f"{out}/{name}")
+    remote, local = read_scenes(out), read_scenes(local_scenes)
+    assert len(remote) == len(local) == 9
+    assert remote.ids() == local.ids()
+    for a, b in zip(remote, local):
+        assert a.scenario_id == b.scenario_id
+        assert (a.tracks.x == b.tracks.x).all() and (a.map.points.values == b.map.points.values).all()
+    first = local.ids()[0]
+    assert (remote[first].tracks.valid == local[first].tracks.valid).all()
+
+
+def test_occlude_goes_from_bucket_to_bucket_with_the_rows_of_a_local_run(s3, womd_files, local_scenes, tmp_path):
+    root = s3.new()
+    convert([str(f) for f in womd_files], f"{root}/scenes", shard_size=3, workers=1, progress=False)
+    config = OccludeConfig(prob=0.5, seed=3)
+    occlude(f"{root}/scenes", f"{root}/samples", config, workers=2, progress=False)
+    occlude(local_scenes, tmp_path / "samples", config, workers=1, progress=False)
+    assert table_of(f"{root}/samples").equals(table_of(tmp_path / "samples"))
+
+
+def test_a_run_interrupted_on_a_bucket_resumes_to_the_rows_of_an_uninterrupted_one(
+    s3, womd_files, local_scenes, monkeypatch
+):
+    import occsim.convert as module
+
+    training = _upload_womd(s3, womd_files)
+    out = f"{training.split('/uncompressed')[0]}/scenes"
+    inputs = [f"{training}/training.tfrecord-*"]
+    real, calls = module.decode_scenario, []
+
+    def interrupt_on_the_seventh(data):
+        calls.append(1)
+        if len(calls) == 7:
+            raise KeyboardInterrupt
+        return real(data)
+
+    monkeypatch.setattr(module, "decode_scenario", interrupt_on_the_seventh)
+    with pytest.raises(KeyboardInterrupt):
+        convert(inputs, out, shard_size=3, workers=1, progress=False)
+    monkeypatch.setattr(module, "decode_scenario", real)
+    kept = storage.names(out)
+    assert ".occsim-run.json" in kept and "manifest.json" not in kept and LOCK_FILE not in kept
+    with pytest.raises(OccsimError, match="--resume"):
+        convert(inputs, out, shard_size=3, workers=1, progress=False)
+    summary = convert(inputs, out, shard_size=3, workers=1, progress=False, resume=True)
+    assert summary.shards_resumed == 2
+    assert table_of(out).equals(table_of(local_scenes))
+    with pytest.raises(OccsimError, match="--overwrite"):
+        convert(inputs, out, shard_size=3, workers=1, progress=False)
+    convert(inputs, out, shard_size=3, workers=1, progress=False, overwrite=True)
+    assert table_of(out).equals(table_of(local_scenes))
+
+
+def test_a_bucket_folder_held_by_a_live_run_is_refused_and_a_stale_lock_is_taken_over(s3, womd_files):
+    out = f"{s3.new()}/scenes"
+    lock = f"{out}/{LOCK_FILE}"
+    storage.write_bytes(lock, json.dumps({"holder": "process 1 on elsewhere", "refreshed": time.time()}).encode())
+    with pytest.raises(OccsimError, match="being written by another run .process 1 on elsewhere"):
+        convert([str(womd_files[0])], out, workers=1, progress=False)
+    storage.write_bytes(lock, json.dumps({"holder": "process 1", "refreshed": time.time() - LOCK_STALE_S}).encode())
+    convert([str(womd_files[0])], out, workers=1, progress=False)
+    assert not storage.exists(lock)
+    assert len(read_scenes(out)) == 5
+
+
+def test_a_missing_bucket_or_key_is_refused_with_its_url(s3, womd_files, tmp_path):
+    root = s3.new()
+    for missing in (f"{root}/training.tfrecord-00000-of-01000", "s3://occsim-no-such-bucket/training.tfrecord"):
+        with pytest.raises(OccsimError, match=re.escape(f"{missing}: no such file or folder")):
+            convert([missing], tmp_path / "out", progress=False)
+    with pytest.raises(OccsimError, match=re.escape(f"{root}/nothing*: the pattern matches no file")):
+        convert([f"{root}/nothing*"], tmp_path / "out", progress=False)
+    with pytest.raises(OccsimError, match=f"{root}/scenes is not an occsim dataset"):
+        read_scenes(f"{root}/scenes")
+    with pytest.raises(OccsimError, match="s3://occsim-no-such-bucket/scenes"):
+        convert([str(womd_files[0])], "s3://occsim-no-such-bucket/scenes", progress=False)
+    with pytest.raises(OccsimError, match="takes no credential in a URL"):
+        convert(["s3://key:secret@bucket/x.tfrecord"], tmp_path / "out", progress=False)
+
+
+def test_the_cli_converts_and_occludes_bucket_to_bucket(s3, womd_files, local_scenes, tmp_path):
+    training = _upload_womd(s3, womd_files)
+    root = training.split("/uncompressed")[0]
+    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"}
+    for args in (
+        ["convert", f"{training}/training.tfrecord-*", "--out", f"{root}/scenes", "--shard-size", "3", "--workers", "1"],
+        ["occlude", f"{root}/scenes", "--out", f"{root}/samples", "--prob", "1", "--workers", "1"],
+        ["info", f"{root}/samples"],
+    ):
+        done = subprocess.run([*OCCSIM, *args], capture_output=True, text=True, env=env, timeout=120)
+        assert done.returncode == 0, done.stderr
+    assert "samples" in done.stdout
+    assert table_of(f"{root}/scenes").equals(table_of(local_scenes))
+    occlude(local_scenes, tmp_path / "samples", OccludeConfig(prob=1.0), workers=1, progress=False)
+    assert table_of(f"{root}/samples").equals(table_of(tmp_path / "samples"))
+
+
+def test_dask_workers_sharing_only_a_bucket_make_the_dataset_of_a_local_run(s3, womd_files, local_scenes, tmp_path):
+    pytest.importorskip("distributed")
+    training = _upload_womd(s3, womd_files)
+    root = training.split("/uncompressed")[0]
+    convert([training], f"{root}/scenes", shard_size=3, workers=2, executor="dask", progress=False)
+    assert table_of(f"{root}/scenes").equals(table_of(local_scenes))
+    config = OccludeConfig(prob=0.5)
+    occlude(f"{root}/scenes", f"{root}/samples", config, workers=2, executor="dask", progress=False)
+    occlude(local_scenes, tmp_path / "samples", config, workers=1, progress=False)
+    assert table_of(f"{root}/samples").equals(table_of(tmp_path / "samples"))
+
+
+def test_convert_and_read_scenes_work_on_gcs(gcs, womd_files, local_scenes):
+    training = _upload_womd(gcs, womd_files)
+    out = f"{training.split('/uncompressed')[0]}/scenes"
+    convert([f"{training}/training.tfrecord-*"], out, shard_size=3, workers=1, progress=False)
+    assert table_of(out).equals(table_of(local_scenes))
+    assert read_scenes(out).ids() == read_scenes(local_scenes).ids()
