@@ -248,8 +248,13 @@ def _split(text: str) -> tuple[float, float]:
 
 @app.command()
 def convert(
-    inputs: Annotated[list[str], typer.Argument(help="Scenario TFRecord files, globs or folders (plain or GZIP).")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the scenes dataset to write.")],
+    inputs: Annotated[
+        list[str],
+        typer.Argument(help="Scenario TFRecord files, globs or folders (plain or GZIP), on disk or gs:// or s3://."),
+    ],
+    out: Annotated[
+        str, typer.Option("--out", "-o", help="Folder (or gs://, s3:// URL) of the scenes dataset to write.")
+    ],
     shard_size: Annotated[int, typer.Option(min=1, help="Scenarios per Parquet shard.")] = STORAGE.scenes_per_shard,
     workers: Workers = None,
     executor: ExecutorKind = "local",
@@ -320,7 +325,7 @@ def convert(
 
 @app.command()
 def info(
-    dataset: Annotated[Path, typer.Argument(help="An occsim dataset folder (scenes or samples).")],
+    dataset: Annotated[str, typer.Argument(help="An occsim dataset folder or URL (scenes or samples).")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
     ids: Annotated[bool, typer.Option("--ids", help="List the scenario ids, one per line.")] = False,
     verify: Annotated[
@@ -340,7 +345,7 @@ def info(
 @app.command()
 def export(
     scenes: Annotated[
-        Path,
+        str,
         typer.Argument(help="A scenes dataset (occsim convert), or a Parquet file in its schema (a DuckDB query's)."),
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="TFRecord file of WOMD Scenario protos to write.")],
@@ -358,7 +363,7 @@ def export(
 
 @app.command()
 def render(
-    dataset: Annotated[Path, typer.Argument(help="A scenes or samples dataset.")],
+    dataset: Annotated[str, typer.Argument(help="A scenes or samples dataset (a folder or URL).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Image to write: .png or .svg.")],
     scenario_id: Annotated[str | None, typer.Option("--id", help="Scenario id to draw.")] = None,
     index: Annotated[int | None, typer.Option(min=0, help="Row to draw, in dataset order.")] = None,
@@ -394,7 +399,7 @@ def render(
 @with_draw_options
 def train(
     samples: Annotated[
-        Path | None,
+        str | None,
         typer.Argument(
             help="A samples dataset (occsim occlude), or a scenes dataset (occsim convert) whose samples are "
             "drawn afresh every epoch with the observability and sampling options; not needed with --dry-run.",
@@ -489,7 +494,9 @@ def train(
 @app.command("eval")
 def evaluate(
     run: Annotated[Path, typer.Argument(help="A run folder (occsim train).")],
-    samples: Annotated[list[Path], typer.Argument(help="Samples datasets, one per observability level.")],
+    samples: Annotated[
+        list[str], typer.Argument(help="Samples datasets (folders or URLs), one per observability level.")
+    ],
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as one JSON object.")] = False,
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="Folder for metrics.json, table.md, metrics.png [RUN/eval].")
@@ -652,8 +659,10 @@ def demo(
 @app.command()
 @with_draw_options
 def occlude(
-    scenes: Annotated[Path, typer.Argument(help="A scenes dataset (occsim convert).")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the samples dataset to write.")],
+    scenes: Annotated[str, typer.Argument(help="A scenes dataset (occsim convert): a folder or URL.")],
+    out: Annotated[
+        str, typer.Option("--out", "-o", help="Folder (or gs://, s3:// URL) of the samples dataset to write.")
+    ],
     workers: Workers = None,
     executor: ExecutorKind = "local",
     scheduler: Scheduler = None,

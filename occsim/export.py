@@ -15,6 +15,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from occsim import storage
 from occsim.datasets.scenes import SCENES_SCHEMA, iter_shard, read_scenes
 from occsim.errors import OccsimError
 from occsim.scene import Scene
@@ -32,15 +33,15 @@ class ExportSummary:
     seconds: float
 
 
-def _source(scenes: Path) -> tuple[Iterator[Scene], int]:
+def _source(scenes: str) -> tuple[Iterator[Scene], int]:
     """The scenes to export and how many there are: a scenes dataset's, or a Parquet file's in its schema."""
-    if scenes.is_dir():
+    if storage.is_dir(scenes):
         dataset = read_scenes(scenes)
         return iter(dataset), len(dataset)
-    if not scenes.exists():
+    if not storage.exists(scenes):
         raise OccsimError(f"{scenes}: no such scenes dataset or Parquet file")
     try:
-        parquet = pq.ParquetFile(scenes)
+        parquet = pq.ParquetFile(storage.parquet_source(scenes))
     except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
         raise OccsimError(f"{scenes} is neither a scenes dataset (a folder) nor a Parquet file ({exc})") from None
     missing = [name for name in SCENES_SCHEMA.names if name not in parquet.schema_arrow.names]
@@ -68,7 +69,7 @@ def export(
             or lacks its columns; a scene that cannot be written as a Scenario, named by its id.
     """
     started = time.perf_counter()
-    scenes, out = Path(scenes), Path(out)
+    scenes, out = storage.location(scenes), Path(out)
     if out.is_dir():
         raise OccsimError(f"{out} is a folder; --out names the TFRecord file to write")
     if out.exists() and not overwrite:

@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import os
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 
+from occsim import storage
 from occsim.datasets.manifest import MANIFEST, Manifest, file_digest
 from occsim.datasets.output import parquet_file, reading, shard_files, verify_shard
 from occsim.datasets.scenes import SCENES_SCHEMA_VERSION, table_to_scenes
@@ -74,14 +75,14 @@ class SceneDraws:
             this process.
     """
 
-    def __init__(self, scenes: str | Path, config: OccludeConfig, seed: int = 0, workers: int | None = None):
-        self.scenes = Path(scenes)
+    def __init__(self, scenes: str | os.PathLike, config: OccludeConfig, seed: int = 0, workers: int | None = None):
+        self.scenes = storage.location(scenes)
         self.config = config
         self.seed = seed
         self.workers = spare_cores() if workers is None else workers
         manifest = Manifest.require(self.scenes, "scenes", SCENES_SCHEMA_VERSION, "train")
         self.groups = [
-            (str(f), entry.get("sha256"), g)
+            (f, entry.get("sha256"), g)
             for f, entry in zip(shard_files(self.scenes), manifest.shards)
             for g in range(parquet_file(f).num_row_groups)
         ]
@@ -89,11 +90,15 @@ class SceneDraws:
 
     def digest(self) -> str:
         """The sha256 of the scenes dataset's manifest, which names every shard's digest in turn."""
-        return file_digest(self.scenes / MANIFEST)
+        return file_digest(storage.join(self.scenes, MANIFEST))
 
     def describe(self) -> dict:
         """What a run folder records of its draws, so that a resume with other ones is refused."""
-        return {"scenes": str(self.scenes.resolve()), "scenes_manifest_sha256": self.digest(), **self.config.as_dict()}
+        return {
+            "scenes": storage.absolute(self.scenes),
+            "scenes_manifest_sha256": self.digest(),
+            **self.config.as_dict(),
+        }
 
     def __call__(self, epoch: int) -> Iterator[dict[str, np.ndarray]]:
         config = dataclasses.replace(self.config, seed=draw_seed(self.seed, epoch))

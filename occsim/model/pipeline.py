@@ -15,13 +15,13 @@ from __future__ import annotations
 import collections
 import json
 import math
-import shutil
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from occsim import storage
 from occsim.datasets.manifest import MANIFEST, Manifest, differences
 from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION, read_samples
 from occsim.errors import OccsimError
@@ -151,7 +151,7 @@ def train_on_samples(
         if len(dataset) == 0:
             raise OccsimError(f"{samples} holds no samples: there is nothing to train on")
         examples, info = (lambda: (s.to_example() for s in dataset)), {}
-    info = {"variant": variant, "samples": str(Path(samples).resolve()), "config": config, **info}
+    info = {"variant": variant, "samples": storage.absolute(samples), "config": config, **info}
     if (out / RUN_INFO).exists():
         if not resume:
             raise OccsimError(f"{out} already holds a run; pass --resume to continue it, or train into a new folder")
@@ -162,7 +162,7 @@ def train_on_samples(
                 "--variant and --config, or train into a new folder"
             )
     out.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(Path(samples) / MANIFEST, out / SAMPLES_MANIFEST)
+    (out / SAMPLES_MANIFEST).write_bytes(storage.read_bytes(storage.join(samples, MANIFEST)))
     (out / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
     if occupancy_pos_weight == "auto":
         train_options["occupancy_pos_weight"] = _occupancy_pos_weight(samples)
@@ -259,7 +259,8 @@ def evaluate(
 
     def examples():
         for i, dataset in enumerate(opened):
-            for sample in tqdm(dataset, desc=f"eval {Path(datasets[i]).name}", unit=" samples", disable=not progress):
+            desc = f"eval {storage.name_of(datasets[i])}"
+            for sample in tqdm(dataset, desc=desc, unit=" samples", disable=not progress):
                 example = _scored_example(sample, variant)
                 taken.append((i, sample, example))
                 yield sample, example
@@ -280,7 +281,7 @@ def evaluate(
         if keep:
             Path(save_predictions).mkdir(parents=True, exist_ok=True)
             columns = [list(c) for c in zip(*rows)] if rows else [[], [], []]
-            write_predictions(Path(save_predictions) / f"{Path(path).name}.npz", *columns)
+            write_predictions(Path(save_predictions) / f"{storage.name_of(path)}.npz", *columns)
     return results
 
 
