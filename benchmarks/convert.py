@@ -2,22 +2,29 @@
 
 Decode-only is what any reader of WOMD pays: tf.data reads the records and the
 official ``Scenario.FromString`` parses them. ``occsim convert`` runs with one
-and with two workers on the same records (the corpus of ``corpus.py``). Each
+and with two workers on the same records (the corpus of ``corpus.py``). With
+``--source s3`` it converts, with one worker, the same files from disk and from a
+bucket on a local S3 server (moto, on 127.0.0.1, in this process), and prints
+the two rates side by side. Each
 measurement runs in a fresh process so that its peak RSS is its own, ``--runs``
 times in turn with the others; the fastest run of each counts, and the spread
 (slowest over fastest) shows how noisy the machine was, and so do the cores
 found free before and after (:func:`corpus.free_cores`).
 
-    python benchmarks/convert.py [--scenarios 1000] [--files 4] [--runs 3]
+    python benchmarks/convert.py [--scenarios 1000] [--files 4] [--runs 3] [--source disk|s3]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import logging
+import os
 import shutil
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from corpus import REAL, WORK, decode_only, fastest_of, free_cores, in_child, make_corpus, peak_rss_mb
@@ -42,11 +49,67 @@ def measure(mode: str, paths: list[Path], out: Path) -> dict:
     return in_child(__file__, mode, "--out", out, *paths)
 
 
+@contextlib.contextmanager
+def local_s3(paths: list[Path]) -> Iterator[list[str]]:
+    """The files in a bucket on a moto S3 server on loopback, named as WOMD names its shards; their URLs.
+
+    The server's address and its test credentials are put in the environment, where s3fs (in the
+    children that convert) finds them, as it would a real endpoint's.
+    """
+    from moto.server import ThreadedMotoServer
+
+    logging.getLogger("werkzeug").setLevel(logging.WARNING)  # a line per request otherwise
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    os.environ.update(
+        AWS_ENDPOINT_URL=f"http://{host}:{port}",
+        AWS_ACCESS_KEY_ID="bench",
+        AWS_SECRET_ACCESS_KEY="bench",
+        AWS_DEFAULT_REGION="us-east-1",
+    )
+    import s3fs
+
+    fs = s3fs.S3FileSystem()
+    fs.mkdir("occsim-bench")
+    urls = []
+    for i, path in enumerate(paths):
+        key = f"occsim-bench/uncompressed/scenario/training/training.tfrecord-{i:05d}-of-{len(paths):05d}"
+        fs.put_file(str(path), key)
+        urls.append(f"s3://{key}")
+    try:
+        yield urls
+    finally:
+        server.stop()
+
+
+def compare_sources(args, paths: list[Path], out: Path) -> None:
+    """Convert's rate from disk and from a bucket on a local S3 server, one worker each, same files."""
+    bytes_in = sum(p.stat().st_size for p in paths)
+    with local_s3(paths) as urls:
+        runs = fastest_of(
+            args.runs, {"disk": lambda: measure("convert1", paths, out), "s3": lambda: measure("convert1", urls, out)}
+        )
+    print(f"corpus: {runs['disk']['scenarios']} scenarios, {bytes_in / 1e6:.0f} MB in {len(paths)} files")
+    print(f"fastest of {args.runs} runs each, 1 worker, output on disk")
+    print(f"{'':34}{'scenarios/s':>12}{'MB/s':>8}{'peak RSS MB':>13}{'spread':>8}")
+    for key, label in (("disk", "convert from disk"), ("s3", "convert from s3:// (moto, loopback)")):
+        r = runs[key]
+        print(
+            f"{label:34}{r['scenarios'] / r['seconds']:>12.1f}{bytes_in / 1e6 / r['seconds']:>8.0f}"
+            f"{r['peak_rss_mb']:>13.0f}{r['spread']:>8.2f}"
+        )
+    print(f"bucket time / disk time:          {runs['s3']['seconds'] / runs['disk']['seconds']:.2f}")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenarios", type=int, default=1000)
     parser.add_argument("--files", type=int, default=4)
     parser.add_argument("--runs", type=int, default=3, help="runs of each measurement; the fastest counts")
+    parser.add_argument(
+        "--source", choices=("disk", "s3"), default="disk", help="s3: convert from a local S3 bucket beside disk"
+    )
     parser.add_argument("--child")
     parser.add_argument("--out")
     parser.add_argument("paths", nargs="*")
@@ -60,6 +123,9 @@ def main() -> int:
     paths = make_corpus(args.scenarios, args.files)
     bytes_in = sum(p.stat().st_size for p in paths)
     out = WORK / "convert-out"
+    if args.source == "s3":
+        compare_sources(args, paths, out)
+        return 0
     free_before = free_cores()
     runs = fastest_of(args.runs, {mode: lambda mode=mode: measure(mode, paths, out) for mode in MODES})
     free_after = free_cores()

@@ -89,9 +89,9 @@ def name_of(place: Location) -> str:
 def _filesystem(scheme: str):
     """fsspec's filesystem for a scheme: its own cache keeps one per process, and makes a new one in a forked
     worker, whose parent's connections it must not share."""
-    import fsspec
-
     try:
+        import fsspec
+
         # listings are not cached: several processes write into one prefix, and each must see the others' objects
         return fsspec.filesystem(scheme, use_listings_cache=False)
     except ImportError:

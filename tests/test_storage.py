@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import re
-import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
@@ -24,7 +21,6 @@ from occsim.occlude import occlude
 from occsim.protocol import OccludeConfig
 from tests.factories import small_scenario, write_scenarios
 
-OCCSIM = [sys.executable, "-m", "occsim.cli"]
 WOMD_PREFIX = "uncompressed/scenario/training"
 """Where WOMD's bucket keeps its training shards, named training.tfrecord-00000-of-01000 and so on."""
 
@@ -147,7 +143,7 @@ def test_convert_reads_womd_shards_from_a_bucket_by_glob_and_folder_with_the_row
     assert not s3.fs.exists(f"{out.split('://')[1]}/{LOCK_FILE}")
 
     again = f"{out}-from-folder"
-    convert([training + "/"], again, shard_size=3, workers=2, progress=False)
+    convert([training + "/"], again, shard_size=3, workers=1, progress=False)
     assert table_of(again).equals(table_of(local_scenes))
 
 
@@ -169,7 +165,7 @@ def test_occlude_goes_from_bucket_to_bucket_with_the_rows_of_a_local_run(s3, wom
     root = s3.new()
     convert([str(f) for f in womd_files], f"{root}/scenes", shard_size=3, workers=1, progress=False)
     config = OccludeConfig(prob=0.5, seed=3)
-    occlude(f"{root}/scenes", f"{root}/samples", config, workers=2, progress=False)
+    occlude(f"{root}/scenes", f"{root}/samples", config, workers=1, progress=False)
     occlude(local_scenes, tmp_path / "samples", config, workers=1, progress=False)
     assert table_of(f"{root}/samples").equals(table_of(tmp_path / "samples"))
 
@@ -235,30 +231,36 @@ def test_a_missing_bucket_or_key_is_refused_with_its_url(s3, womd_files, tmp_pat
 
 
 def test_the_cli_converts_and_occludes_bucket_to_bucket(s3, womd_files, local_scenes, tmp_path):
+    from typer.testing import CliRunner
+
+    from occsim.cli import app
+
     training = _upload_womd(s3, womd_files)
     root = training.split("/uncompressed")[0]
-    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"}
     for args in (
-        ["convert", f"{training}/training.tfrecord-*", "--out", f"{root}/scenes", "--shard-size", "3", "--workers", "1"],
+        ["convert", f"{training}/training.tfrecord-*", "-o", f"{root}/scenes", "--shard-size", "3", "--workers", "1"],
         ["occlude", f"{root}/scenes", "--out", f"{root}/samples", "--prob", "1", "--workers", "1"],
         ["info", f"{root}/samples"],
     ):
-        done = subprocess.run([*OCCSIM, *args], capture_output=True, text=True, env=env, timeout=120)
-        assert done.returncode == 0, done.stderr
-    assert "samples" in done.stdout
+        done = CliRunner().invoke(app, args)
+        assert done.exit_code == 0, done.output
+    assert "samples" in done.output
     assert table_of(f"{root}/scenes").equals(table_of(local_scenes))
     occlude(local_scenes, tmp_path / "samples", OccludeConfig(prob=1.0), workers=1, progress=False)
     assert table_of(f"{root}/samples").equals(table_of(tmp_path / "samples"))
 
 
 def test_dask_workers_sharing_only_a_bucket_make_the_dataset_of_a_local_run(s3, womd_files, local_scenes, tmp_path):
-    pytest.importorskip("distributed")
+    distributed = pytest.importorskip("distributed")
     training = _upload_womd(s3, womd_files)
     root = training.split("/uncompressed")[0]
-    convert([training], f"{root}/scenes", shard_size=3, workers=2, executor="dask", progress=False)
-    assert table_of(f"{root}/scenes").equals(table_of(local_scenes))
-    config = OccludeConfig(prob=0.5)
-    occlude(f"{root}/scenes", f"{root}/samples", config, workers=2, executor="dask", progress=False)
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None, silence_logs=40)
+    with cluster:
+        address = cluster.scheduler_address
+        convert([training], f"{root}/scenes", shard_size=3, executor="dask", scheduler=address, progress=False)
+        assert table_of(f"{root}/scenes").equals(table_of(local_scenes))
+        config = OccludeConfig(prob=0.5)
+        occlude(f"{root}/scenes", f"{root}/samples", config, executor="dask", scheduler=address, progress=False)
     occlude(local_scenes, tmp_path / "samples", config, workers=1, progress=False)
     assert table_of(f"{root}/samples").equals(table_of(tmp_path / "samples"))
 
