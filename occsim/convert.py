@@ -222,7 +222,7 @@ def plan_convert(
     Under ``on_error="skip"`` a file that cannot be read to its end (empty, not a
     TFRecord, a damaged length header or GZIP stream) gives the records before the
     damage, and the rest of it is listed as skipped, with the reason. Files in a bucket are
-    scanned several at a time: each record header costs a request there.
+    scanned several at a time, since each is streamed through.
     """
     if shard_size < 1:
         raise OccsimError(f"--shard-size must be at least 1 (got {shard_size})")
@@ -258,7 +258,7 @@ def plan_convert(
 
 
 _SCANS = 16
-"""Files in a bucket whose framing is scanned at once: a scan waits on one request per record."""
+"""Files in a bucket scanned at once: one stream each, which alone would not fill the network."""
 
 
 def _scanned(paths: list[str]) -> Iterator[tuple[int, RecordError | None]]:

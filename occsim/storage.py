@@ -34,8 +34,8 @@ from occsim.errors import OccsimError
 Location = str | os.PathLike
 REMOTE = {"gs": "gcsfs", "gcs": "gcsfs", "s3": "s3fs"}
 """The URL schemes of object stores occsim reads and writes, and the package each needs."""
-SCAN_BLOCK = 1 << 16
-"""Bytes fetched per request while a TFRecord's framing is scanned: the header and a little after it."""
+HEAD_BLOCK = 1 << 16
+"""Bytes fetched by the first request of a file opened to read its first bytes (a GZIP magic number)."""
 STREAM_CHUNK = 8 << 20
 """Bytes per request while an input is streamed."""
 STREAM_AHEAD = 4
@@ -177,15 +177,16 @@ def version(place: Location) -> tuple:
 
 
 def names(folder: Location) -> list[str]:
-    """The names of the files directly in ``folder``, sorted; none for a folder that does not exist."""
+    """The names of what ``folder`` holds directly (files and folders), sorted; none for a folder that does not
+    exist."""
     folder = location(folder)
     if not is_remote(folder):
-        return sorted(p.name for p in Path(folder).iterdir() if p.is_file()) if os.path.isdir(folder) else []
+        return sorted(os.listdir(folder)) if os.path.isdir(folder) else []
     fs, path = _remote(folder)
     with naming(folder):
         if not fs.isdir(path):
             return []
-        return sorted(name_of(entry["name"]) for entry in fs.ls(path, detail=True) if entry["type"] == "file")
+        return sorted(name_of(entry) for entry in fs.ls(path, detail=False))
 
 
 def files_below(folder: Location) -> list[str]:

@@ -41,16 +41,14 @@ def masked_crc(data: bytes) -> int:
 
 def is_gzip(path: str | os.PathLike) -> bool:
     """True when the file starts with the GZIP magic bytes."""
-    with storage.open_read(path, storage.SCAN_BLOCK) as f:
+    with storage.open_read(path, storage.HEAD_BLOCK) as f:
         return f.read(2) == _GZIP_MAGIC
 
 
-def _open(path: str | os.PathLike, scan: bool = False) -> io.BufferedIOBase:
-    """The file's records' bytes, unzipped if need be. From a bucket: streamed with read-ahead, or, to ``scan``
-    the framing of a plain file, fetched a little past each header, so that the records' data are skipped."""
-    gzipped = is_gzip(path)
-    raw = storage.open_read(path, storage.SCAN_BLOCK) if scan and not gzipped else storage.open_stream(path)
-    return _GzipStream(fileobj=raw, mode="rb") if gzipped else raw
+def _open(path: str | os.PathLike) -> io.BufferedIOBase:
+    """The file's records' bytes, unzipped if need be; from a bucket, streamed front to back with read-ahead."""
+    raw = storage.open_stream(path)
+    return _GzipStream(fileobj=raw, mode="rb") if is_gzip(path) else raw
 
 
 class _GzipStream(gzip.GzipFile):
@@ -142,13 +140,15 @@ def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None]:
     last record, and otherwise names the record where reading cannot go on (an
     empty file, one that is not a TFRecord, a damaged length header, a record cut
     short, a damaged GZIP stream). The ``count`` records before it can be read.
+    A file in a bucket is streamed through, since a request per header would cost
+    more in latency than the bytes between headers take to arrive.
     """
     path = storage.location(path)
     size = storage.size(path)
     if size == 0:
         return 0, RecordError(path, 0, _EMPTY)
     count = 0
-    f = _open(path, scan=True)
+    f = _open(path)
     try:
         with f:
             while True:
@@ -156,7 +156,7 @@ def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None]:
                 if not header:
                     break
                 length = _check_header(path, count, header)
-                if isinstance(f, gzip.GzipFile):
+                if isinstance(f, gzip.GzipFile) or not f.seekable():
                     body = len(f.read(length + 4))
                 else:
                     body = min(length + 4, max(size - f.tell(), 0))
