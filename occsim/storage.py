@@ -58,6 +58,11 @@ def location(text: Location) -> str:
     if parts.scheme == "file":
         return parts.path
     if parts.scheme in REMOTE:
+        if not parts.netloc:
+            raise OccsimError(
+                f"{text}: no bucket; a pathlib.Path folds {parts.scheme}:// into {parts.scheme}:/, so pass a URL as a "
+                "string"
+            )
         if "@" in parts.netloc:
             raise OccsimError(
                 f"{parts.scheme}://...@{parts.netloc.rpartition('@')[2]}{parts.path}: occsim takes no credential "

@@ -15,6 +15,7 @@ import pytest
 from occsim import storage
 from occsim.convert import convert
 from occsim.datasets.output import LOCK_FILE, LOCK_STALE_S, shard_files
+from occsim.datasets.samples import read_samples
 from occsim.datasets.scenes import read_scenes
 from occsim.errors import OccsimError
 from occsim.occlude import occlude
@@ -159,6 +160,9 @@ def test_read_scenes_streams_a_dataset_from_a_bucket(s3, local_scenes):
         assert (a.tracks.x == b.tracks.x).all() and (a.map.points.values == b.map.points.values).all()
     first = local.ids()[0]
     assert (remote[first].tracks.valid == local[first].tracks.valid).all()
+    assert read_scenes(f"file://{local_scenes}").ids() == local.ids()
+    with pytest.raises(OccsimError, match="pass a URL as a string"):
+        read_scenes(Path(out))
 
 
 def test_occlude_goes_from_bucket_to_bucket_with_the_rows_of_a_local_run(s3, womd_files, local_scenes, tmp_path):
@@ -168,6 +172,9 @@ def test_occlude_goes_from_bucket_to_bucket_with_the_rows_of_a_local_run(s3, wom
     occlude(f"{root}/scenes", f"{root}/samples", config, workers=1, progress=False)
     occlude(local_scenes, tmp_path / "samples", config, workers=1, progress=False)
     assert table_of(f"{root}/samples").equals(table_of(tmp_path / "samples"))
+    remote, local = read_samples(f"{root}/samples"), read_samples(tmp_path / "samples")
+    assert len(remote) == len(local) > 0
+    assert [(s.scenario_id, s.t) for s in remote] == [(s.scenario_id, s.t) for s in local]
 
 
 def test_a_run_interrupted_on_a_bucket_resumes_to_the_rows_of_an_uninterrupted_one(
