@@ -348,7 +348,9 @@ def export(
         str,
         typer.Argument(help="A scenes dataset (occsim convert), or a Parquet file in its schema (a DuckDB query's)."),
     ],
-    out: Annotated[Path, typer.Option("--out", "-o", help="TFRecord file of WOMD Scenario protos to write.")],
+    out: Annotated[
+        str, typer.Option("--out", "-o", help="TFRecord file (or gs://, s3:// URL) of WOMD Scenario protos to write.")
+    ],
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the file already at --out.")] = False,
 ):
     """Write scenes back as WOMD Scenario TFRecords, one record per scene, for any WOMD tool.
@@ -364,7 +366,7 @@ def export(
 @app.command()
 def render(
     dataset: Annotated[str, typer.Argument(help="A scenes or samples dataset (a folder or URL).")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Image to write: .png or .svg.")],
+    out: Annotated[str, typer.Option("--out", "-o", help="Image (a path or URL) to write: .png or .svg.")],
     scenario_id: Annotated[str | None, typer.Option("--id", help="Scenario id to draw.")] = None,
     index: Annotated[int | None, typer.Option(min=0, help="Row to draw, in dataset order.")] = None,
     compare: Annotated[

@@ -69,13 +69,12 @@ def export(
             or lacks its columns; a scene that cannot be written as a Scenario, named by its id.
     """
     started = time.perf_counter()
-    scenes, out = storage.location(scenes), Path(out)
-    if out.is_dir():
+    scenes, out = storage.location(scenes), storage.location(out)
+    if storage.is_dir(out):
         raise OccsimError(f"{out} is a folder; --out names the TFRecord file to write")
-    if out.exists() and not overwrite:
+    if storage.exists(out) and not overwrite:
         raise OccsimError(f"{out} already exists; pass --overwrite to replace it")
     source, total = _source(scenes)
-    out.parent.mkdir(parents=True, exist_ok=True)
     count = 0
 
     def records() -> Iterator[bytes]:
@@ -90,5 +89,7 @@ def export(
                 bar.update(1)
                 yield data
 
-    size = write_records(out, records())
-    return ExportSummary(str(out), count, size, time.perf_counter() - started)
+    with storage.written(out) as local:
+        Path(local).parent.mkdir(parents=True, exist_ok=True)
+        size = write_records(local, records())
+    return ExportSummary(out, count, size, time.perf_counter() - started)

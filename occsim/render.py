@@ -9,6 +9,7 @@ mode's probability in :data:`MODE_CMAP`; the legend and the colorbar say what ea
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -16,6 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import shapely
 
+from occsim import storage
 from occsim.config import GEOMETRY, TIMING
 from occsim.errors import OccsimError
 from occsim.geometry.frames import to_ego
@@ -386,15 +388,17 @@ def _colorbar(fig, axes) -> None:
 
 def render(
     panels: list, out: str | Path, dpi: int = 150, columns: int | None = None, range_m: float = GEOMETRY.range_m
-) -> Path:
-    """Draw panels side by side and write them to ``out`` (``.png`` or ``.svg``).
+) -> Path | str:
+    """Draw panels side by side and write them to ``out`` (``.png`` or ``.svg``, a path or a bucket URL).
 
     Each panel is ``(draw, item, title)`` with ``draw`` one of :func:`draw_scene`
     or :func:`draw_sample` (or a callable taking ``(ax, item, range_m, title)``).
+    Returns the image's path, or its URL.
     """
-    out = Path(out)
-    if out.suffix.lower() not in (".png", ".svg"):
-        raise OccsimError(f"{out}: the image must end in .png or .svg")
+    place = storage.location(out)
+    suffix = os.path.splitext(place)[1].lower()
+    if suffix not in (".png", ".svg"):
+        raise OccsimError(f"{place}: the image must end in .png or .svg")
     plt = _pyplot()
     count = max(len(panels), 1)
     columns = columns or count
@@ -410,10 +414,13 @@ def render(
         draw(ax, item, range_m=range_m, title=title)
     _legend(fig, axes, columns)
     _colorbar(fig, axes)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi, facecolor=COLORS["background"], bbox_inches="tight", pad_inches=0.05)
+    with storage.written(place) as local:
+        Path(local).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(
+            local, format=suffix[1:], dpi=dpi, facecolor=COLORS["background"], bbox_inches="tight", pad_inches=0.05
+        )
     plt.close(fig)
-    return out
+    return place if storage.is_remote(place) else Path(place)
 
 
 PANELS = (
@@ -475,7 +482,7 @@ def render_dataset(
     predictions: str | Path | None = None,
     range_m: float = GEOMETRY.range_m,
     dpi: int = 150,
-) -> Path:
+) -> Path | str:
     """Preview a scenes or samples dataset (``occsim render``)."""
     from occsim.datasets.manifest import Manifest
 

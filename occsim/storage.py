@@ -282,6 +282,22 @@ def upload(local: Location, place: Location) -> None:
         fs.put_file(os.fspath(local), path)
 
 
+@contextlib.contextmanager
+def written(place: Location) -> Iterator[str]:
+    """A local path to make a file bound for ``place`` at: ``place`` itself on disk; for a bucket, a temporary
+    file, uploaded when the block ends without an error, and removed in any case."""
+    place = location(place)
+    if not is_remote(place):
+        yield place
+        return
+    tmp = spool(place)
+    try:
+        yield tmp
+        upload(tmp, place)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
 def spool(place: Location) -> str:
     """Where a file bound for ``place`` is made before it is complete: beside it on disk, in the temporary
     folder for a bucket (which has no rename)."""

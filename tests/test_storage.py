@@ -177,6 +177,18 @@ def test_occlude_goes_from_bucket_to_bucket_with_the_rows_of_a_local_run(s3, wom
     assert [(s.scenario_id, s.t) for s in remote] == [(s.scenario_id, s.t) for s in local]
 
 
+def test_export_and_render_write_into_a_bucket(s3, local_scenes):
+    from occsim.export import export
+    from occsim.render import render_dataset
+
+    root = s3.new()
+    export(local_scenes, f"{root}/back/training.tfrecord-00000-of-00001", progress=False)
+    convert([f"{root}/back/"], f"{root}/again", workers=1, progress=False)
+    assert table_of(f"{root}/again").column("scenario_id").equals(table_of(local_scenes).column("scenario_id"))
+    assert render_dataset(f"{root}/again", f"{root}/scene.png", dpi=20) == f"{root}/scene.png"
+    assert storage.read_bytes(f"{root}/scene.png").startswith(b"\x89PNG")
+
+
 def test_a_run_interrupted_on_a_bucket_resumes_to_the_rows_of_an_uninterrupted_one(
     s3, womd_files, local_scenes, monkeypatch
 ):
