@@ -14,7 +14,7 @@ import os
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
@@ -100,6 +100,8 @@ class ShardTask:
     shard: str
     out: str
     on_error: str
+    then: str | None = None
+    """The input file this process reads next, when it runs the tasks in turn: its transfer begins early."""
 
 
 @dataclass
@@ -163,6 +165,8 @@ def _convert_shard(task: ShardTask) -> ShardResult:
     """Decode one shard's records and write them; the unit of work of ``convert``."""
     tally = Tally()
     writer = ShardWriter(storage.join(task.out, task.shard), SCENES_SCHEMA, MM_COLUMNS)
+    if task.then is not None and task.then != task.path:
+        storage.start_stream(task.then)
     batch: list[Scene] = []
     crcs = hashlib.sha256()
 
@@ -328,6 +332,8 @@ def convert(
     plan = {"config": config, "inputs": described}
     with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:
         todo = [t for t in tasks if t.shard not in done]
+        if runner.kind == "local" and runner.count == 1:  # one after the other, in this process
+            todo = [replace(t, then=following.path) for t, following in zip(todo, todo[1:])] + todo[-1:]
         if todo:
             compile_decoder(announce=progress)
         results = run_tasks(

@@ -129,6 +129,8 @@ def naming(place: Location) -> Iterator[None]:
             f"{place}: access denied ({exc}); occsim uses the credentials the storage library finds in its "
             "environment variables or config file"
         ) from None
+    except OSError as exc:  # what s3fs and gcsfs make of the service's other refusals
+        raise OccsimError(f"{place}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
 
 
 def exists(place: Location) -> bool:
@@ -320,11 +322,29 @@ def open_read(place: Location, block: int | None = None) -> io.BufferedIOBase:
 
 
 def open_stream(place: Location) -> io.BufferedIOBase:
-    """A file to read from start to end; a bucket's is fetched ahead of the reader in a background thread."""
+    """A file to read from start to end; a bucket's is fetched ahead of the reader in a background thread
+    (begun already if :func:`start_stream` was told of it)."""
     place = location(place)
     if not is_remote(place):
         return open_read(place)
-    return io.BufferedReader(_Prefetching(place), 1 << 20)
+    started = _STARTED.pop(place, None)
+    return started or io.BufferedReader(_Prefetching(place), 1 << 20)
+
+
+_STARTED: dict[str, io.BufferedIOBase] = {}
+"""Streams of bucket files that this process reads next, begun while it works on another."""
+
+
+def start_stream(place: Location) -> None:
+    """Begin fetching a bucket file that the next :func:`open_stream` here will read, while this process works on
+    another: the next input's first chunks arrive during this one's work. Nothing, for a file on disk."""
+    place = location(place)
+    if not is_remote(place) or place in _STARTED:
+        return
+    for other in _STARTED.values():  # begun for a read that went elsewhere (a run that stopped)
+        other.close()
+    _STARTED.clear()
+    _STARTED[place] = io.BufferedReader(_Prefetching(place), 1 << 20)
 
 
 class _Prefetching(io.RawIOBase):
