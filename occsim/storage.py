@@ -27,7 +27,6 @@ import tempfile
 import threading
 from collections.abc import Iterator
 from pathlib import Path
-from urllib.parse import urlsplit
 
 from occsim.errors import OccsimError
 
@@ -42,31 +41,39 @@ STREAM_AHEAD = 4
 """Chunks fetched ahead of the reader: the transfer overlaps the decoding, and memory stays bounded."""
 
 
+def _scheme(text: str) -> str:
+    """A URL's scheme (``s3``), or an empty string for a path. Not ``urlsplit``, which takes a glob's ``?``
+    for the start of a query."""
+    scheme, sep, _ = text.partition(":")
+    return scheme.lower() if sep and scheme.isalnum() else ""
+
+
 def is_remote(location: Location) -> bool:
     """Whether ``location`` is a bucket URL (``gs://``, ``s3://``)."""
-    return isinstance(location, str) and urlsplit(location).scheme in REMOTE
+    return isinstance(location, str) and _scheme(location) in REMOTE and "://" in location
 
 
 def location(text: Location) -> str:
     """``text`` as occsim names it: a bucket URL without a trailing slash, or a local path (``file://`` dropped).
 
     Raises:
-        OccsimError: a URL of a scheme occsim does not read, or one that carries a credential.
+        OccsimError: a URL of a scheme occsim does not read, one without a bucket, or one that carries a
+            credential.
     """
     text = os.fspath(text)
-    parts = urlsplit(text)
-    if parts.scheme == "file":
-        return parts.path
-    if parts.scheme in REMOTE:
-        if not parts.netloc:
+    scheme = _scheme(text)
+    if scheme == "file" and text.startswith("file://"):
+        return text.removeprefix("file://")
+    if scheme in REMOTE:
+        bucket = text.partition("://")[2].partition("/")[0]
+        if "://" not in text or not bucket:
             raise OccsimError(
-                f"{text}: no bucket; a pathlib.Path folds {parts.scheme}:// into {parts.scheme}:/, so pass a URL as a "
-                "string"
+                f"{text}: no bucket; a pathlib.Path folds {scheme}:// into {scheme}:/, so pass a URL as a string"
             )
-        if "@" in parts.netloc:
+        if "@" in bucket:
             raise OccsimError(
-                f"{parts.scheme}://...@{parts.netloc.rpartition('@')[2]}{parts.path}: occsim takes no credential "
-                "in a URL; set it where the storage library looks (its environment variables or config file)"
+                f"{scheme}://...@{text.partition('@')[2]}: occsim takes no credential in a URL; set it where the "
+                "storage library looks (its environment variables or config file)"
             )
         return text.rstrip("/")
     if "://" in text:
@@ -107,13 +114,13 @@ def _filesystem(scheme: str):
 
 def _remote(url: str):
     """``(filesystem, path)``: fsspec's filesystem for a bucket URL, and the path it takes (bucket/key)."""
-    parts = urlsplit(url)
-    return _filesystem(parts.scheme), f"{parts.netloc}{parts.path}".rstrip("/")
+    scheme, _, path = url.partition("://")
+    return _filesystem(scheme.lower()), path.rstrip("/")
 
 
 def _url(url: str, path: str) -> str:
     """The URL, in ``url``'s scheme, of a path a filesystem returned (bucket/key)."""
-    return f"{urlsplit(url).scheme}://{path}"
+    return f"{_scheme(url)}://{path}"
 
 
 @contextlib.contextmanager

@@ -196,7 +196,7 @@ def test_a_run_interrupted_on_a_bucket_resumes_to_the_rows_of_an_uninterrupted_o
 
     training = _upload_womd(s3, womd_files)
     out = f"{training.split('/uncompressed')[0]}/scenes"
-    inputs = [f"{training}/training.tfrecord-*"]
+    inputs = [f"{training}/training.tfrecord-0000?-of-00002"]
     real, calls = module.decode_scenario, []
 
     def interrupt_on_the_seventh(data):
