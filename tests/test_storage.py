@@ -189,6 +189,20 @@ def test_export_and_render_write_into_a_bucket(s3, local_scenes):
     assert storage.read_bytes(f"{root}/scene.png").startswith(b"\x89PNG")
 
 
+def test_train_and_eval_read_samples_and_scenes_from_a_bucket(s3, local_scenes, tmp_path):
+    pytest.importorskip("tensorflow")
+    from occsim.model.pipeline import evaluate, train_on_samples
+
+    root = s3.new()
+    for name in storage.names(local_scenes):
+        s3.put(local_scenes / name, f"{root}/scenes/{name}")
+    occlude(f"{root}/scenes", f"{root}/samples", OccludeConfig(prob=1.0), workers=1, progress=False)
+    options = dict(config="tiny", steps=2, progress=False, batch_size=2, grad_accumulation=1, warmup_steps=1)
+    assert train_on_samples(f"{root}/samples", tmp_path / "run", **options).steps == 2
+    assert set(evaluate(tmp_path / "run", [f"{root}/samples"], progress=False)) == {f"{root}/samples"}
+    assert train_on_samples(f"{root}/scenes", tmp_path / "drawn", draw_workers=0, **options).steps == 2
+
+
 def test_a_run_interrupted_on_a_bucket_resumes_to_the_rows_of_an_uninterrupted_one(
     s3, womd_files, local_scenes, monkeypatch
 ):
