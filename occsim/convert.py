@@ -100,8 +100,11 @@ class ShardTask:
     shard: str
     out: str
     on_error: str
-    then: str | None = None
-    """The input file this process reads next, when it runs the tasks in turn: its transfer begins early."""
+    offset: int = 0
+    """The byte where record ``start`` begins, in a plain file: reading begins there."""
+    then: tuple[str, int] | None = None
+    """The input file, and offset, that this process reads next when it runs the tasks in turn: its transfer
+    begins early."""
 
 
 @dataclass
@@ -165,8 +168,8 @@ def _convert_shard(task: ShardTask) -> ShardResult:
     """Decode one shard's records and write them; the unit of work of ``convert``."""
     tally = Tally()
     writer = ShardWriter(storage.join(task.out, task.shard), SCENES_SCHEMA, MM_COLUMNS)
-    if task.then is not None and task.then != task.path:
-        storage.start_stream(task.then)
+    if task.then is not None:
+        storage.start_stream(*task.then)
     batch: list[Scene] = []
     crcs = hashlib.sha256()
 
@@ -183,7 +186,9 @@ def _convert_shard(task: ShardTask) -> ShardResult:
 
     try:
         try:
-            records = read_records(task.path, task.start, task.stop, recover=task.on_error == "skip", digest=crcs)
+            records = read_records(
+                task.path, task.start, task.stop, recover=task.on_error == "skip", digest=crcs, offset=task.offset
+            )
             for index, data in records:
                 if isinstance(data, RecordError):
                     skip(data)
@@ -237,7 +242,7 @@ def plan_convert(
     tasks, described, skipped = [], [], []
     remaining = limit
     paths = resolve_inputs(inputs)
-    for i, (path, (records, error)) in enumerate(zip(paths, _scanned(paths))):
+    for i, (path, (records, error, starts)) in enumerate(zip(paths, _scanned(paths))):
         if remaining is not None and remaining <= 0:
             break
         if error is not None and on_error == "fail":
@@ -257,7 +262,8 @@ def plan_convert(
         described.append({"path": path, "bytes": storage.size(path), "records": records, "taken": take})
         for part, start in enumerate(range(0, take, shard_size)):
             stop = min(start + shard_size, take)
-            tasks.append(ShardTask(path, start, stop, f"scenes-{i:05d}-{part:05d}.parquet", out, on_error))
+            offset = starts[start] if starts else 0
+            tasks.append(ShardTask(path, start, stop, f"scenes-{i:05d}-{part:05d}.parquet", out, on_error, offset))
     return tasks, described, skipped
 
 
@@ -265,7 +271,7 @@ _SCANS = 16
 """Files in a bucket scanned at once: one stream each, which alone would not fill the network."""
 
 
-def _scanned(paths: list[str]) -> Iterator[tuple[int, RecordError | None]]:
+def _scanned(paths: list[str]) -> Iterator[tuple[int, RecordError | None, list[int]]]:
     """:func:`scan_records` of each file, in order; a bucket's several at a time, a few ahead of the caller."""
     if not any(map(storage.is_remote, paths)):
         yield from map(scan_records, paths)
@@ -333,7 +339,7 @@ def convert(
     with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:
         todo = [t for t in tasks if t.shard not in done]
         if runner.kind == "local" and runner.count == 1:  # one after the other, in this process
-            todo = [replace(t, then=following.path) for t, following in zip(todo, todo[1:])] + todo[-1:]
+            todo = [replace(t, then=(f.path, f.offset)) for t, f in zip(todo, todo[1:])] + todo[-1:]
         if todo:
             compile_decoder(announce=progress)
         results = run_tasks(

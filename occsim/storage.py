@@ -328,39 +328,44 @@ def open_read(place: Location, block: int | None = None) -> io.BufferedIOBase:
         return fs.open(path, "rb", block_size=block or STREAM_CHUNK)
 
 
-def open_stream(place: Location) -> io.BufferedIOBase:
-    """A file to read from start to end; a bucket's is fetched ahead of the reader in a background thread
-    (begun already if :func:`start_stream` was told of it)."""
+def open_stream(place: Location, offset: int = 0) -> io.BufferedIOBase:
+    """A file to read from byte ``offset`` to its end; a bucket's is fetched ahead of the reader in a background
+    thread (begun already if :func:`start_stream` was told of it)."""
     place = location(place)
     if not is_remote(place):
-        return open_read(place)
-    started = _STARTED.pop(place, None)
-    return started or io.BufferedReader(_Prefetching(place), 1 << 20)
+        f = open_read(place)
+        f.seek(offset)
+        return f
+    started = _STARTED.pop((place, offset), None)
+    return started or io.BufferedReader(_Prefetching(place, offset), 1 << 20)
 
 
-_STARTED: dict[str, io.BufferedIOBase] = {}
-"""Streams of bucket files that this process reads next, begun while it works on another."""
+_STARTED: dict[tuple[str, int], io.BufferedIOBase] = {}
+"""Streams of bucket files (from an offset) that this process reads next, begun while it works on another."""
 
 
-def start_stream(place: Location) -> None:
-    """Begin fetching a bucket file that the next :func:`open_stream` here will read, while this process works on
-    another: the next input's first chunks arrive during this one's work. Nothing, for a file on disk."""
-    place = location(place)
-    if not is_remote(place) or place in _STARTED:
+def start_stream(place: Location, offset: int = 0) -> None:
+    """Begin fetching a bucket file, from byte ``offset``, that the next :func:`open_stream` here will read, while
+    this process works on another: the next input's first chunks arrive during this one's work. Nothing, for a
+    file on disk."""
+    key = (location(place), offset)
+    if not is_remote(key[0]) or key in _STARTED:
         return
     for other in _STARTED.values():  # begun for a read that went elsewhere (a run that stopped)
         other.close()
     _STARTED.clear()
-    _STARTED[place] = io.BufferedReader(_Prefetching(place), 1 << 20)
+    _STARTED[key] = io.BufferedReader(_Prefetching(*key), 1 << 20)
 
 
 class _Prefetching(io.RawIOBase):
     """A bucket object read front to back, whose next :data:`STREAM_AHEAD` chunks are fetched while the
     caller works on this one: transfer and decoding overlap, and at most that many chunks are held."""
 
-    def __init__(self, url: str):
+    def __init__(self, url: str, offset: int = 0):
         self.url = url
         self._source = open_read(url, STREAM_CHUNK)
+        self._source.seek(offset)
+        self._position = offset
         self._chunks: queue.Queue = queue.Queue(STREAM_AHEAD)
         self._stop = threading.Event()
         self._buffer = memoryview(b"")
@@ -400,7 +405,11 @@ class _Prefetching(io.RawIOBase):
         n = min(len(out), len(self._buffer))
         out[:n] = self._buffer[:n]
         self._buffer = self._buffer[n:]
+        self._position += n
         return n
+
+    def tell(self) -> int:
+        return self._position
 
     def close(self) -> None:
         if not self.closed:

@@ -45,9 +45,10 @@ def is_gzip(path: str | os.PathLike) -> bool:
         return f.read(2) == _GZIP_MAGIC
 
 
-def _open(path: str | os.PathLike) -> io.BufferedIOBase:
-    """The file's records' bytes, unzipped if need be; from a bucket, streamed front to back with read-ahead."""
-    raw = storage.open_stream(path)
+def _open(path: str | os.PathLike, offset: int = 0) -> io.BufferedIOBase:
+    """The file's records' bytes from byte ``offset`` on (of a plain file), unzipped if need be; from a bucket,
+    streamed with read-ahead."""
+    raw = storage.open_stream(path, offset)
     return _GzipStream(fileobj=raw, mode="rb") if is_gzip(path) else raw
 
 
@@ -62,7 +63,12 @@ class _GzipStream(gzip.GzipFile):
 
 
 def read_records(
-    path: str | os.PathLike, start: int = 0, stop: int | None = None, recover: bool = False, digest=None
+    path: str | os.PathLike,
+    start: int = 0,
+    stop: int | None = None,
+    recover: bool = False,
+    digest=None,
+    offset: int = 0,
 ) -> Iterator[tuple[int, bytes | RecordError]]:
     """Yield ``(index, data)`` for the records ``start <= index < stop`` of a file.
 
@@ -73,13 +79,15 @@ def read_records(
     ``(index, RecordError)`` and reading goes on, since its framing still
     tells where the next record starts. A ``digest`` (a hashlib object) is
     updated with the stored CRC of each record yielded: a fingerprint of the
-    records' content at no cost beyond the checks.
+    records' content at no cost beyond the checks. ``offset``, when known (from
+    :func:`scan_records`, for a plain file), is the byte where record ``start``
+    begins: reading starts there, without passing the records before it.
     """
     path = storage.location(path)
     if storage.size(path) == 0:
         raise RecordError(path, 0, _EMPTY)
-    with _open(path) as f:
-        index = 0
+    with _open(path, offset) as f:
+        index = start if offset else 0
         while stop is None or index < stop:
             try:
                 header = f.read(12)
@@ -133,10 +141,12 @@ def _check_header(path: str, index: int, header: bytes) -> int:
     return length
 
 
-def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None]:
+def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None, list[int]]:
     """How many records of a file can be read, from their framing alone, and what stops the rest.
 
-    Returns ``(count, error)``: ``error`` is ``None`` when the file ends after its
+    Returns ``(count, error, starts)``: ``starts`` is the byte offset of each of the
+    ``count`` records in a plain file (none for GZIP, whose bytes cannot be sought);
+    ``error`` is ``None`` when the file ends after its
     last record, and otherwise names the record where reading cannot go on (an
     empty file, one that is not a TFRecord, a damaged length header, a record cut
     short, a damaged GZIP stream). The ``count`` records before it can be read.
@@ -146,17 +156,19 @@ def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None]:
     path = storage.location(path)
     size = storage.size(path)
     if size == 0:
-        return 0, RecordError(path, 0, _EMPTY)
-    count = 0
+        return 0, RecordError(path, 0, _EMPTY), []
+    count, starts = 0, []
     f = _open(path)
     try:
         with f:
+            gzipped = isinstance(f, gzip.GzipFile)
             while True:
+                position = None if gzipped else f.tell()
                 header = f.read(12)
                 if not header:
                     break
                 length = _check_header(path, count, header)
-                if isinstance(f, gzip.GzipFile) or not f.seekable():
+                if gzipped or not f.seekable():
                     body = len(f.read(length + 4))
                 else:
                     body = min(length + 4, max(size - f.tell(), 0))
@@ -164,13 +176,15 @@ def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None]:
                 if body < length + 4:
                     raise _truncated(path, count, length, body)
                 count += 1
+                if position is not None:
+                    starts.append(position)
     except RecordError as error:
-        return count, error
+        return count, error, starts
     except _GZIP_ERRORS as exc:
-        return count, RecordError(path, count, f"the GZIP stream is damaged ({exc})")
+        return count, RecordError(path, count, f"the GZIP stream is damaged ({exc})"), starts
     if count == 0:
-        return 0, RecordError(path, 0, "the file holds no records")
-    return count, None
+        return 0, RecordError(path, 0, "the file holds no records"), []
+    return count, None, starts
 
 
 def frame(data: bytes) -> bytes:
