@@ -34,6 +34,8 @@ def child(mode: str, paths: list[str], out: str) -> dict:
     """One measurement, in this (fresh) process."""
     if mode == "decode":
         return decode_only(paths)
+    if mode == "fetch":
+        return fetch_only(paths)
     from occsim.convert import convert
 
     shutil.rmtree(out, ignore_errors=True)
@@ -43,6 +45,18 @@ def child(mode: str, paths: list[str], out: str) -> dict:
 
 
 MODES = ("decode", "convert1", "convert2")
+
+
+def fetch_only(urls: list[str]) -> dict:
+    """The plain transfer of the files, streamed through once, as convert's reader streams them."""
+    from occsim import storage
+
+    start = time.perf_counter()
+    for url in urls:
+        with storage.open_stream(url) as f:
+            while f.read(1 << 20):
+                pass
+    return {"seconds": time.perf_counter() - start, "scenarios": 0, "peak_rss_mb": peak_rss_mb()}
 
 
 def measure(mode: str, paths: list[Path], out: Path) -> dict:
@@ -88,7 +102,12 @@ def compare_sources(args, paths: list[Path], out: Path) -> None:
     bytes_in = sum(p.stat().st_size for p in paths)
     with local_s3(paths) as urls:
         runs = fastest_of(
-            args.runs, {"disk": lambda: measure("convert1", paths, out), "s3": lambda: measure("convert1", urls, out)}
+            args.runs,
+            {
+                "disk": lambda: measure("convert1", paths, out),
+                "s3": lambda: measure("convert1", urls, out),
+                "fetch": lambda: measure("fetch", urls, out),
+            },
         )
     print(f"corpus: {runs['disk']['scenarios']} scenarios, {bytes_in / 1e6:.0f} MB in {len(paths)} files")
     print(f"fastest of {args.runs} runs each, 1 worker, output on disk")
@@ -100,6 +119,11 @@ def compare_sources(args, paths: list[Path], out: Path) -> None:
             f"{r['peak_rss_mb']:>13.0f}{r['spread']:>8.2f}"
         )
     print(f"bucket time / disk time:          {runs['s3']['seconds'] / runs['disk']['seconds']:.2f}")
+    fetch = runs["fetch"]["seconds"]
+    print(
+        f"the bytes alone, streamed once from the bucket: {bytes_in / 1e6 / fetch:.0f} MB/s; convert from the bucket "
+        f"takes {runs['s3']['seconds'] / fetch:.2f}x that (it reads each file twice: to plan, and to convert)"
+    )
 
 
 def main() -> int:

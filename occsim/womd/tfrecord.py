@@ -45,10 +45,11 @@ def is_gzip(path: str | os.PathLike) -> bool:
         return f.read(2) == _GZIP_MAGIC
 
 
-def _open(path: str | os.PathLike, offset: int = 0) -> io.BufferedIOBase:
+def _open(path: str | os.PathLike, offset: int = 0, ahead: bool = True) -> io.BufferedIOBase:
     """The file's records' bytes from byte ``offset`` on (of a plain file), unzipped if need be; from a bucket,
-    streamed with read-ahead."""
-    raw = storage.open_stream(path, offset)
+    streamed with read-ahead, or without (``ahead=False``) where many files are read at once and the memory
+    of each stream's chunks in waiting would add up."""
+    raw = storage.open_stream(path, offset) if ahead else storage.open_read(path)
     return _GzipStream(fileobj=raw, mode="rb") if is_gzip(path) else raw
 
 
@@ -150,15 +151,15 @@ def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None, list
     last record, and otherwise names the record where reading cannot go on (an
     empty file, one that is not a TFRecord, a damaged length header, a record cut
     short, a damaged GZIP stream). The ``count`` records before it can be read.
-    A file in a bucket is streamed through, since a request per header would cost
-    more in latency than the bytes between headers take to arrive.
+    A file in a bucket is read through, in large ranged requests, since a request
+    per header would cost more in latency than the bytes between headers take to arrive.
     """
     path = storage.location(path)
     size = storage.size(path)
     if size == 0:
         return 0, RecordError(path, 0, _EMPTY), []
     count, starts = 0, []
-    f = _open(path)
+    f = _open(path, ahead=False)
     try:
         with f:
             gzipped = isinstance(f, gzip.GzipFile)
