@@ -15,13 +15,13 @@ from __future__ import annotations
 import collections
 import json
 import math
-import shutil
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from occsim import storage
 from occsim.config import RUNS, TIMING
 from occsim.datasets.manifest import MANIFEST, Manifest, differences
 from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION, read_samples
@@ -153,7 +153,7 @@ def train_on_samples(
     if out.exists() and not out.is_dir():
         raise OccsimError(f"{out} is a file; --out takes a folder for the run")
     examples, info = _training_examples(samples, variant, occupancy_pos_weight, draw, draw_workers, train_options)
-    info = {"variant": variant, "samples": str(Path(samples).resolve()), "config": config, **info}
+    info = {"variant": variant, "samples": storage.absolute(samples), "config": config, **info}
     _claim_run(out, samples, info, resume)
     weight = _occupancy_pos_weight(samples, occupancy_pos_weight)
     if weight is not None:
@@ -217,7 +217,7 @@ def _claim_run(out: Path, samples: str | Path, info: dict, resume: bool) -> None
                 "--variant and --config, or train into a new folder"
             )
     out.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(Path(samples) / MANIFEST, out / SAMPLES_MANIFEST)
+    (out / SAMPLES_MANIFEST).write_bytes(storage.read_bytes(storage.join(samples, MANIFEST)))
     (out / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
 
 
@@ -313,7 +313,8 @@ def evaluate(
 
     def examples():
         for i, dataset in enumerate(opened):
-            for sample in tqdm(dataset, desc=f"eval {Path(datasets[i]).name}", unit=" samples", disable=not progress):
+            desc = f"eval {storage.name_of(datasets[i])}"
+            for sample in tqdm(dataset, desc=desc, unit=" samples", disable=not progress):
                 example = _scored_example(sample, variant)
                 taken.append((i, sample, example))
                 yield sample, example
@@ -334,7 +335,7 @@ def evaluate(
         if keep:
             Path(save_predictions).mkdir(parents=True, exist_ok=True)
             columns = [list(c) for c in zip(*rows)] if rows else [[], [], []]
-            write_predictions(Path(save_predictions) / f"{Path(path).name}.npz", *columns)
+            write_predictions(Path(save_predictions) / f"{storage.name_of(path)}.npz", *columns)
     return results
 
 

@@ -13,14 +13,13 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
+from occsim import storage
 from occsim.config import GEOMETRY, STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
-from occsim.datasets.output import ShardWriter, Written, shard_files, verify_shard
+from occsim.datasets.output import ShardWriter, Written, parquet_file, shard_files, verify_shard
 from occsim.datasets.samples import SAMPLES_SCHEMA, SAMPLES_SCHEMA_VERSION, samples_to_table
 from occsim.datasets.scenes import (
     HEIGHT_COLUMNS,
@@ -194,7 +193,7 @@ def _occlude_shard(task: OccludeTask) -> ShardResult:
     with _without_huge_pages(), ThreadPoolExecutor(1, thread_name_prefix="occsim-digest") as hasher:
         digest = hasher.submit(file_digest, task.scenes)
         tally = SampleTally()
-        writer = ShardWriter(Path(task.out) / task.shard, SAMPLES_SCHEMA, behind=True)
+        writer = ShardWriter(storage.join(task.out, task.shard), SAMPLES_SCHEMA, behind=True)
         try:
             rows = _occlude_scenes(task, tally, writer)
             verify_shard(task.scenes, task.sha256, digest.result())
@@ -256,18 +255,18 @@ def occlude(
     """
     started = time.perf_counter()
     config = OccludeConfig() if config is None else config
-    scenes, out = Path(scenes), Path(out)
-    if not scenes.is_dir():
+    scenes, out = storage.location(scenes), storage.location(out)
+    if not storage.is_dir(scenes):
         raise OccsimError(f"{scenes}: no such scenes dataset")
     source = Manifest.require(scenes, "scenes", SCENES_SCHEMA_VERSION, "occlude")
     runner = Executor(executor, workers, scheduler)
     files = shard_files(scenes)
     inputs = [
-        {"path": str(f.resolve()), "bytes": f.stat().st_size, "rows": entry["rows"]}
+        {"path": storage.absolute(f), "bytes": entry["bytes"], "rows": entry["rows"]}
         for f, entry in zip(files, source.shards)
     ]
     tasks = [
-        OccludeTask(str(f), f"samples-{i:05d}.parquet", str(out), config, entry.get("sha256"))
+        OccludeTask(f, f"samples-{i:05d}.parquet", out, config, entry.get("sha256"))
         for i, (f, entry) in enumerate(zip(files, source.shards))
     ]
     plan = {"config": config.as_dict(), "inputs": inputs}
@@ -280,7 +279,7 @@ def occlude(
             kind="samples",
             schema_version=SAMPLES_SCHEMA_VERSION,
             config=config.as_dict(),
-            inputs=[{"scenes": str(scenes.resolve()), "scenes_created": source.created}] + inputs,
+            inputs=[{"scenes": storage.absolute(scenes), "scenes_created": source.created}] + inputs,
             shards=[r.entry for r in results],
             counts=asdict(_total(results)),
         )
@@ -316,10 +315,10 @@ def _total(results: list[ShardResult]) -> SampleTally:
 def _kept_shard(task: OccludeTask) -> ShardResult:
     """The result of a shard a previous run finished, from its own footer, once its input is checked to be
     the scenes shard it was made from."""
-    path = Path(task.out) / task.shard
-    meta = pq.read_metadata(path)
+    path = storage.join(task.out, task.shard)
+    meta = parquet_file(path).metadata
     tally = SampleTally(**json.loads(meta.metadata[b"occsim.tally"]))
     verify_shard(task.scenes, task.sha256)
-    written = Written(path.stat().st_size, file_digest(path))
+    written = Written(storage.size(path), file_digest(path))
     source = task.sha256 or file_digest(task.scenes)
     return ShardResult.of(task.shard, meta.num_rows, written, tally, source, input=task.scenes)

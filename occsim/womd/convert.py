@@ -8,19 +8,20 @@ the shards that are not yet on disk.
 
 from __future__ import annotations
 
-import glob
 import hashlib
 import json
 import os
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
 
 import numpy as np
 
-from occsim import units
+from occsim import storage, units
 from occsim.config import STORAGE
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
-from occsim.datasets.output import ShardWriter, Written
+from occsim.datasets.output import ShardWriter, Written, parquet_file
 from occsim.datasets.scenes import (
     SCENES_SCHEMA,
     SCENES_SCHEMA_VERSION,
@@ -100,12 +101,16 @@ class ShardTask:
     out: str
     on_error: str
     exact_positions: bool
-    then: str | None = None
-    """The input file this process reads next, when it runs the tasks in turn."""
+    offset: int = 0
+    """The byte where record ``start`` begins, in a plain file: reading begins there."""
+    then: tuple[str, int] | None = None
+    """The input file, and offset, that this process reads next when it runs the tasks in turn: its transfer
+    begins early."""
 
     @property
-    def source(self) -> str:
-        return self.path
+    def source(self) -> tuple[str, int]:
+        """Where this task's reading begins: its input file, and the byte offset of its first record."""
+        return self.path, self.offset
 
 
 @dataclass
@@ -159,8 +164,8 @@ class ConvertSummary:
         return "\n".join(lines)
 
 
-def resolve_inputs(inputs: list[str]) -> list[Path]:
-    """Files, globs and folders, expanded to a list of files in a stable order.
+def resolve_inputs(inputs: list[str]) -> list[str]:
+    """Files, globs and folders, on disk or in buckets, expanded to a list of files in a stable order.
 
     A folder contributes the files below it whose names contain ``tfrecord``, as
     WOMD's do; a file named on its own is always taken.
@@ -168,37 +173,38 @@ def resolve_inputs(inputs: list[str]) -> list[Path]:
     Raises:
         OccsimError: a path does not exist, a glob matches nothing, or a folder holds no files.
     """
-    files: list[Path] = []
+    files: list[str] = []
     for text in inputs:
-        path = Path(text)
-        if any(c in text for c in "*?["):
-            matches = sorted(Path(p) for p in glob.glob(text, recursive=True) if Path(p).is_file())
+        place = storage.location(text)
+        if any(c in place for c in "*?["):
+            matches = storage.glob(place)
             if not matches:
                 raise OccsimError(f"{text}: the pattern matches no file")
             files.extend(matches)
-        elif path.is_dir():
+        elif storage.is_dir(place):
             # WOMD names its shards like training.tfrecord-00000-of-01000; other files (a README,
             # checksums) in the folder are not inputs
-            found = sorted(
+            found = [
                 p
-                for p in path.rglob("*")
-                if p.is_file() and not p.name.startswith(".") and "tfrecord" in p.name.lower()
-            )
+                for p in storage.files_below(place)
+                if not storage.name_of(p).startswith(".") and "tfrecord" in storage.name_of(p).lower()
+            ]
             if not found:
                 raise OccsimError(f"{text}: the folder holds no TFRecord files (names containing 'tfrecord')")
             files.extend(found)
-        elif path.exists():
-            files.append(path)
+        elif storage.exists(place):
+            files.append(place)
         else:
             raise OccsimError(f"{text}: no such file or folder")
-    unique = list(dict.fromkeys(p.resolve() for p in files))
-    return unique
+    return list(dict.fromkeys(storage.absolute(p) for p in files))
 
 
 def _convert_shard(task: ShardTask) -> ShardResult:
     """Decode one shard's records and write them; the unit of work of ``convert``."""
     tally = Tally()
-    writer = ShardWriter(Path(task.out) / task.shard, SCENES_SCHEMA, SPLIT_COLUMNS)
+    writer = ShardWriter(storage.join(task.out, task.shard), SCENES_SCHEMA, SPLIT_COLUMNS)
+    if task.then is not None:
+        storage.start_stream(*task.then)
     batch: list[Scene] = []
     crcs = hashlib.sha256()
 
@@ -215,7 +221,9 @@ def _convert_shard(task: ShardTask) -> ShardResult:
 
     try:
         try:
-            records = read_records(task.path, task.start, task.stop, recover=task.on_error == "skip", digest=crcs)
+            records = read_records(
+                task.path, task.start, task.stop, recover=task.on_error == "skip", digest=crcs, offset=task.offset
+            )
             for index, data in records:
                 if isinstance(data, RecordError):
                     skip(data)
@@ -261,13 +269,14 @@ def _entry_fields(task: ShardTask, crc_digest: str) -> dict:
 
 
 def plan_convert(
-    inputs: list[str], out: Path, shard_size: int, limit: int | None, on_error: str, exact_positions: bool = False
+    inputs: list[str], out: str, shard_size: int, limit: int | None, on_error: str, exact_positions: bool = False
 ) -> tuple[list[ShardTask], list[dict], list[dict]]:
     """Split the inputs into shard tasks: ``(tasks, inputs, skipped)``.
 
     Under ``on_error="skip"`` a file that cannot be read to its end (empty, not a
     TFRecord, a damaged length header or GZIP stream) gives the records before the
-    damage, and the rest of it is listed as skipped, with the reason.
+    damage, and the rest of it is listed as skipped, with the reason. Files in a bucket are
+    scanned several at a time, since each is streamed through.
     """
     if shard_size < 1:
         raise OccsimError(f"--shard-size must be at least 1 (got {shard_size})")
@@ -277,10 +286,10 @@ def plan_convert(
         raise OccsimError(f"--on-error must be one of {', '.join(OnError)} (got {on_error!r})")
     tasks, described, skipped = [], [], []
     remaining = limit
-    for i, path in enumerate(resolve_inputs(inputs)):
+    paths = resolve_inputs(inputs)
+    for i, (path, (records, error, starts)) in enumerate(zip(paths, _scanned(paths))):
         if remaining is not None and remaining <= 0:
             break
-        records, error = scan_records(path)
         if error is not None and on_error == "fail":
             raise error
         take = records if remaining is None else min(records, remaining)
@@ -295,12 +304,36 @@ def plan_convert(
             )
         if remaining is not None:
             remaining -= take
-        described.append({"path": str(path), "bytes": path.stat().st_size, "records": records, "taken": take})
+        described.append({"path": path, "bytes": storage.size(path), "records": records, "taken": take})
         for part, start in enumerate(range(0, take, shard_size)):
             stop = min(start + shard_size, take)
             shard = f"scenes-{i:05d}-{part:05d}.parquet"
-            tasks.append(ShardTask(str(path), start, stop, shard, str(out), on_error, exact_positions))
+            offset = starts[start] if starts else 0
+            tasks.append(ShardTask(path, start, stop, shard, out, on_error, exact_positions, offset))
     return tasks, described, skipped
+
+
+_SCANS = 16
+"""Files in a bucket scanned at once: one stream each, which alone would not fill the network."""
+
+
+def _scanned(paths: list[str]) -> Iterator[tuple[int, RecordError | None, list[int]]]:
+    """:func:`scan_records` of each file, in order; a bucket's several at a time, a few ahead of the caller."""
+    if not any(map(storage.is_remote, paths)):
+        yield from map(scan_records, paths)
+        return
+    pending: deque[Future] = deque()
+    with ThreadPoolExecutor(_SCANS, thread_name_prefix="occsim-scan") as pool:
+        try:
+            for path in paths:
+                pending.append(pool.submit(scan_records, path))
+                if len(pending) == _SCANS:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for future in pending:  # the caller stopped early (--limit): the rest are not needed
+                future.cancel()
 
 
 def convert(
@@ -340,7 +373,7 @@ def convert(
     import time
 
     started = time.perf_counter()
-    out = Path(out)
+    out = storage.location(out)
     runner = Executor(executor, workers, scheduler)
     tasks, described, skipped = plan_convert(inputs, out, shard_size, limit, on_error, exact_positions)
     config = {
@@ -417,13 +450,11 @@ def _input_entry(planned: dict, shards: list[dict], skipped: list[dict]) -> dict
 
 def _kept_shard(task: ShardTask) -> ShardResult:
     """The result of a shard a previous run finished, from its own footer."""
-    import pyarrow.parquet as pq
-
-    path = Path(task.out) / task.shard
-    meta = pq.read_metadata(path)
+    path = storage.join(task.out, task.shard)
+    meta = parquet_file(path).metadata
     tally = json.loads(meta.metadata[b"occsim.tally"]) if meta.metadata and b"occsim.tally" in meta.metadata else None
     if tally is None or b"occsim.crc_digest" not in meta.metadata:
         raise OccsimError(f"{path} was not written by this version of occsim; pass --overwrite to start again")
-    written = Written(path.stat().st_size, file_digest(path))
+    written = Written(storage.size(path), file_digest(path))
     fields = _entry_fields(task, meta.metadata[b"occsim.crc_digest"].decode())
     return ShardResult.of(task.shard, meta.num_rows, written, Tally(**tally), **fields)

@@ -15,7 +15,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from occsim import units
+from occsim import storage, units
 from occsim.datasets.scenes import SCENES_SCHEMA, SCENES_SCHEMA_VERSION, iter_shard, read_scenes
 from occsim.errors import OccsimError
 from occsim.scene import Scene
@@ -36,15 +36,15 @@ class ExportSummary:
         return f"wrote {self.out}: {self.scenarios} scenarios, {units.size(self.bytes)} in {self.seconds:.1f} s"
 
 
-def _source(scenes: Path) -> tuple[Iterator[Scene], int]:
+def _source(scenes: str) -> tuple[Iterator[Scene], int]:
     """The scenes to export and how many there are: a scenes dataset's, or a Parquet file's in its schema."""
-    if scenes.is_dir():
+    if storage.is_dir(scenes):
         dataset = read_scenes(scenes)
         return iter(dataset), len(dataset)
-    if not scenes.exists():
+    if not storage.exists(scenes):
         raise OccsimError(f"{scenes}: no such scenes dataset or Parquet file")
     try:
-        parquet = pq.ParquetFile(scenes)
+        parquet = pq.ParquetFile(storage.parquet_source(scenes))
     except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
         raise OccsimError(f"{scenes} is neither a scenes dataset (a folder) nor a Parquet file ({exc})") from None
     version = (parquet.schema_arrow.metadata or {}).get(b"occsim.schema_version")  # a shard's; DuckDB writes none
@@ -78,13 +78,12 @@ def export(
             or lacks its columns; a scene that cannot be written as a Scenario, named by its id.
     """
     started = time.perf_counter()
-    scenes, out = Path(scenes), Path(out)
-    if out.is_dir():
+    scenes, out = storage.location(scenes), storage.location(out)
+    if storage.is_dir(out):
         raise OccsimError(f"{out} is a folder; --out names the TFRecord file to write")
-    if out.exists() and not overwrite:
+    if storage.exists(out) and not overwrite:
         raise OccsimError(f"{out} already exists; pass --overwrite to replace it")
     source, total = _source(scenes)
-    out.parent.mkdir(parents=True, exist_ok=True)
     count = 0
 
     def records() -> Iterator[bytes]:
@@ -99,5 +98,7 @@ def export(
                 bar.update(1)
                 yield data
 
-    size = write_records(out, records())
-    return ExportSummary(str(out), count, size, time.perf_counter() - started)
+    with storage.written(out) as local:
+        Path(local).parent.mkdir(parents=True, exist_ok=True)
+        size = write_records(local, records())
+    return ExportSummary(out, count, size, time.perf_counter() - started)

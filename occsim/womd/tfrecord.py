@@ -21,6 +21,7 @@ from pathlib import Path
 
 import google_crc32c
 
+from occsim import storage
 from occsim.errors import RecordError, write_failed
 
 _GZIP_MAGIC = b"\x1f\x8b"
@@ -40,18 +41,35 @@ def masked_crc(data: bytes) -> int:
 
 def is_gzip(path: str | os.PathLike) -> bool:
     """True when the file starts with the GZIP magic bytes."""
-    with open(path, "rb") as f:
+    with storage.open_read(path, storage.HEAD_BLOCK) as f:
         return f.read(2) == _GZIP_MAGIC
 
 
-def _open(path: str | os.PathLike) -> io.BufferedIOBase:
-    if is_gzip(path):
-        return gzip.open(path, "rb")
-    return open(path, "rb", buffering=1 << 20)
+def _open(path: str | os.PathLike, offset: int = 0, ahead: bool = True) -> io.BufferedIOBase:
+    """The file's records' bytes from byte ``offset`` on (of a plain file), unzipped if need be; from a bucket,
+    streamed with read-ahead, or without (``ahead=False``) where many files are read at once and the memory
+    of each stream's chunks in waiting would add up."""
+    raw = storage.open_stream(path, offset) if ahead else storage.open_read(path)
+    return _GzipStream(fileobj=raw, mode="rb") if is_gzip(path) else raw
+
+
+class _GzipStream(gzip.GzipFile):
+    """A GZIP stream that closes the file it reads when it is closed."""
+
+    def close(self) -> None:
+        raw = self.fileobj
+        super().close()
+        if raw is not None:
+            raw.close()
 
 
 def read_records(
-    path: str | os.PathLike, start: int = 0, stop: int | None = None, recover: bool = False, digest=None
+    path: str | os.PathLike,
+    start: int = 0,
+    stop: int | None = None,
+    recover: bool = False,
+    digest=None,
+    offset: int = 0,
 ) -> Iterator[tuple[int, bytes | RecordError]]:
     """Yield ``(index, data)`` for the records ``start <= index < stop`` of a file.
 
@@ -62,13 +80,15 @@ def read_records(
     ``(index, RecordError)`` and reading goes on, since its framing still
     tells where the next record starts. A ``digest`` (a hashlib object) is
     updated with the stored CRC of each record yielded: a fingerprint of the
-    records' content at no cost beyond the checks.
+    records' content at no cost beyond the checks. ``offset``, when known (from
+    :func:`scan_records`, for a plain file), is the byte where record ``start``
+    begins: reading starts there, without passing the records before it.
     """
-    path = str(path)
-    if os.path.getsize(path) == 0:
+    path = storage.location(path)
+    if storage.size(path) == 0:
         raise RecordError(path, 0, _EMPTY)
-    with _open(path) as f:
-        index = 0
+    with _open(path, offset) as f:
+        index = start if offset else 0
         while stop is None or index < stop:
             try:
                 header = f.read(12)
@@ -79,7 +99,7 @@ def read_records(
                     raise RecordError(path, 0, "the file holds no records")
                 return
             length = _check_header(path, index, header)
-            if index < start and not isinstance(f, gzip.GzipFile):
+            if index < start and f.seekable() and not isinstance(f, gzip.GzipFile):
                 f.seek(length + 4, io.SEEK_CUR)
                 index += 1
                 continue
@@ -122,27 +142,34 @@ def _check_header(path: str, index: int, header: bytes) -> int:
     return length
 
 
-def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None]:
+def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None, list[int]]:
     """How many records of a file can be read, from their framing alone, and what stops the rest.
 
-    Returns ``(count, error)``: ``error`` is ``None`` when the file ends after its
+    Returns ``(count, error, starts)``: ``starts`` is the byte offset of each of the
+    ``count`` records in a plain file (none for GZIP, whose bytes cannot be sought);
+    ``error`` is ``None`` when the file ends after its
     last record, and otherwise names the record where reading cannot go on (an
     empty file, one that is not a TFRecord, a damaged length header, a record cut
     short, a damaged GZIP stream). The ``count`` records before it can be read.
+    A file in a bucket is read through, in large ranged requests, since a request
+    per header would cost more in latency than the bytes between headers take to arrive.
     """
-    path = str(path)
-    if os.path.getsize(path) == 0:
-        return 0, RecordError(path, 0, _EMPTY)
-    count, size = 0, os.path.getsize(path)
-    f = _open(path)
+    path = storage.location(path)
+    size = storage.size(path)
+    if size == 0:
+        return 0, RecordError(path, 0, _EMPTY), []
+    count, starts = 0, []
+    f = _open(path, ahead=False)
     try:
         with f:
+            gzipped = isinstance(f, gzip.GzipFile)
             while True:
+                position = None if gzipped else f.tell()
                 header = f.read(12)
                 if not header:
                     break
                 length = _check_header(path, count, header)
-                if isinstance(f, gzip.GzipFile):
+                if gzipped or not f.seekable():
                     body = len(f.read(length + 4))
                 else:
                     body = min(length + 4, max(size - f.tell(), 0))
@@ -150,13 +177,15 @@ def scan_records(path: str | os.PathLike) -> tuple[int, RecordError | None]:
                 if body < length + 4:
                     raise _truncated(path, count, length, body)
                 count += 1
+                if position is not None:
+                    starts.append(position)
     except RecordError as error:
-        return count, error
+        return count, error, starts
     except _GZIP_ERRORS as exc:
-        return count, RecordError(path, count, f"the GZIP stream is damaged ({exc})")
+        return count, RecordError(path, count, f"the GZIP stream is damaged ({exc})"), starts
     if count == 0:
-        return 0, RecordError(path, 0, "the file holds no records")
-    return count, None
+        return 0, RecordError(path, 0, "the file holds no records"), []
+    return count, None, starts
 
 
 def frame(data: bytes) -> bytes:
