@@ -548,17 +548,9 @@ class _Builder:
         )
 
     def _routes(self, stop_lane_index: int | None) -> Routes:
+        """The routes tabulated along their lanes, with where they stop, follow, conflict and cross."""
         chains = self.route_lanes
-        polylines, offsets = [], []
-        for lanes in chains:
-            parts, offset, cum = [], {}, 0.0
-            for j, lane in enumerate(lanes):
-                p = self.lane_points[lane]
-                offset[lane] = cum
-                cum += np.hypot(*np.diff(p, axis=0).T).sum()
-                parts.append(p if j == 0 else p[1:])
-            polylines.append(np.vstack(parts))
-            offsets.append(offset)
+        polylines, offsets = self._route_polylines()
         xy, heading, length = _tabulate(polylines)
         count, samples = len(chains), xy.shape[1]
         limit = self.mph * 0.44704
@@ -574,52 +566,12 @@ class _Builder:
                 stop_s[r] = offsets[r][lanes[stop_lane_index]]
                 exit_s[r] = offsets[r][lanes[stop_lane_index + 1]]
 
-        # Car following: where route q's samples lie on route r.
         s_axis = np.arange(samples) * STEP_M
-        follow = np.full((count, count, samples), np.nan, dtype=np.float32)
-        for r in range(count):
-            for q in range(count):
-                shared = set(chains[r]) & set(chains[q])
-                for lane in shared:
-                    lo = offsets[q][lane]
-                    hi = lo + np.hypot(*np.diff(self.lane_points[lane], axis=0).T).sum()
-                    k = (s_axis >= lo - 1e-6) & (s_axis <= hi + 1e-6) & (s_axis <= length[q])
-                    follow[r, q, k] = offsets[r][lane] + s_axis[k] - lo
-                if r == q or stop_lane_index is None:
-                    continue
-                if chains[r][0] != chains[q][0] and chains[r][-1] != chains[q][-1]:
-                    continue
-                # Connectors that split from one lane or merge into one: coincident near the ends.
-                k = (s_axis >= stop_s[q]) & (s_axis <= exit_s[q]) & np.isnan(follow[r, q])
-                d = np.hypot(*(xy[q, k][:, None, :] - xy[r, None, :, :]).transpose(2, 0, 1))
-                d[:, s_axis > length[r]] = np.inf
-                near = np.argmin(d, axis=1)
-                dh = np.abs(np.angle(np.exp(1j * (heading[q, k] - heading[r, near]))))
-                good = (d[np.arange(len(near)), near] < _FOLLOW_M) & (dh < _FOLLOW_RAD)
-                follow[r, q, np.flatnonzero(k)[good]] = s_axis[near[good]]
-
+        follow = self._follow(offsets, xy, heading, length, s_axis, stop_s, exit_s, stop_lane_index is not None)
         conflict = np.zeros((count, count), bool)
         clear = np.full((count, count), -np.inf)
         if stop_lane_index is not None:
-            inside = [(s_axis >= stop_s[r]) & (s_axis <= exit_s[r]) for r in range(count)]
-            for r in range(count):
-                for q in range(r + 1, count):
-                    if entry[r] == entry[q]:
-                        continue
-                    a, b = xy[r, inside[r]], xy[q, inside[q]]
-                    d = np.hypot(*(a[:, None, :] - b[None, :, :]).transpose(2, 0, 1))
-                    dh = np.abs(
-                        np.angle(np.exp(1j * (heading[r, inside[r]][:, None] - heading[q, inside[q]][None, :])))
-                    )
-                    # Side by side, either way, needs less room than at an angle.
-                    parallel = np.minimum(dh, math.pi - dh) < math.radians(20.0)
-                    close = d < np.where(parallel, *_CONFLICT_M)
-                    # Where two merging paths have become one, car following keeps them apart.
-                    close &= ~((d < _FOLLOW_M) & (dh < _FOLLOW_RAD))
-                    if close.any():
-                        conflict[r, q] = conflict[q, r] = True
-                        clear[r, q] = s_axis[inside[r]][np.flatnonzero(close.any(axis=1))[-1]] + _CLEAR_M
-                        clear[q, r] = s_axis[inside[q]][np.flatnonzero(close.any(axis=0))[-1]] + _CLEAR_M
+            _conflicts(xy, heading, s_axis, stop_s, exit_s, entry, conflict, clear)
 
         group = np.array(self.route_group, dtype=int)
         yields = np.zeros((count, count), bool)
@@ -632,21 +584,7 @@ class _Builder:
                 & conflict
             )
 
-        cross_s0 = np.full((count, 2), np.nan)
-        cross_s1 = np.full((count, 2), np.nan)
-        cross_q = np.full((count, 2), np.nan)
-        cross_cw = np.full((count, 2), -1, dtype=int)
-        for r in range(count):
-            found = []
-            valid = s_axis <= length[r]
-            for c, cw in enumerate(self.crosswalks):
-                inside = shapely.contains_xy(shapely.Polygon(cw.polygon), xy[r, :, 0], xy[r, :, 1]) & valid
-                if inside.any():
-                    k = np.flatnonzero(inside)
-                    mid = xy[r, (k[0] + k[-1]) // 2]
-                    found.append((s_axis[k[0]], s_axis[k[-1]], float(np.dot(mid - cw.origin, cw.axis)), c))
-            for slot, (s0, s1, q, c) in enumerate(sorted(found)[:2]):
-                cross_s0[r, slot], cross_s1[r, slot], cross_q[r, slot], cross_cw[r, slot] = s0, s1, q, c
+        cross_s0, cross_s1, cross_q, cross_cw = _crosswalk_crossings(self.crosswalks, xy, length, s_axis)
         focus_s = np.where(np.isfinite(stop_s), stop_s, np.nan_to_num(cross_s0[:, 0], nan=length / 2))
 
         bike = np.array(self.route_bike)
@@ -675,6 +613,52 @@ class _Builder:
             cross_cw=cross_cw,
         )
 
+    def _route_polylines(self) -> tuple[list[np.ndarray], list[dict[int, float]]]:
+        """Each route's polyline, its lanes' joined end to end, and the arc length where each of its lanes starts."""
+        polylines, offsets = [], []
+        for lanes in self.route_lanes:
+            parts, offset, cum = [], {}, 0.0
+            for j, lane in enumerate(lanes):
+                p = self.lane_points[lane]
+                offset[lane] = cum
+                cum += np.hypot(*np.diff(p, axis=0).T).sum()
+                parts.append(p if j == 0 else p[1:])
+            polylines.append(np.vstack(parts))
+            offsets.append(offset)
+        return polylines, offsets
+
+    def _follow(
+        self,
+        offsets: list[dict[int, float]],
+        xy: np.ndarray,
+        heading: np.ndarray,
+        length: np.ndarray,
+        s_axis: np.ndarray,
+        stop_s: np.ndarray,
+        exit_s: np.ndarray,
+        junction: bool,
+    ) -> np.ndarray:
+        """Car following, ``(R, R, P)`` float32: where route q's samples lie on route r (``Routes.follow``).
+
+        They coincide on the lanes they share and, at a ``junction``, on the connectors that split from
+        one lane or merge into one.
+        """
+        chains = self.route_lanes
+        count, samples = len(chains), len(s_axis)
+        follow = np.full((count, count, samples), np.nan, dtype=np.float32)
+        for r in range(count):
+            for q in range(count):
+                for lane in set(chains[r]) & set(chains[q]):
+                    lo = offsets[q][lane]
+                    hi = lo + np.hypot(*np.diff(self.lane_points[lane], axis=0).T).sum()
+                    k = (s_axis >= lo - 1e-6) & (s_axis <= hi + 1e-6) & (s_axis <= length[q])
+                    follow[r, q, k] = offsets[r][lane] + s_axis[k] - lo
+                if r == q or not junction:
+                    continue
+                if chains[r][0] == chains[q][0] or chains[r][-1] == chains[q][-1]:
+                    _follow_connectors(follow, r, q, xy, heading, length, s_axis, stop_s, exit_s)
+        return follow
+
     def _paths(self) -> Paths:
         polylines = [_resample(p, PATH_STEP_M) for p in self.path_polylines]
         xy, heading, length = _tabulate(polylines, PATH_STEP_M)
@@ -702,6 +686,84 @@ class _Builder:
         return Paths(xy, heading, length, c0, c1, cw_index, q, direction)
 
 
+def _follow_connectors(
+    follow: np.ndarray,
+    r: int,
+    q: int,
+    xy: np.ndarray,
+    heading: np.ndarray,
+    length: np.ndarray,
+    s_axis: np.ndarray,
+    stop_s: np.ndarray,
+    exit_s: np.ndarray,
+) -> None:
+    """Fill ``follow[r, q]`` inside the junction where connector q runs beside connector r, coincident near
+    the lane they split from or merge into: each sample of q on the nearest sample of r, if near and in line."""
+    k = (s_axis >= stop_s[q]) & (s_axis <= exit_s[q]) & np.isnan(follow[r, q])
+    d = np.hypot(*(xy[q, k][:, None, :] - xy[r, None, :, :]).transpose(2, 0, 1))
+    d[:, s_axis > length[r]] = np.inf
+    near = np.argmin(d, axis=1)
+    dh = np.abs(np.angle(np.exp(1j * (heading[q, k] - heading[r, near]))))
+    good = (d[np.arange(len(near)), near] < _FOLLOW_M) & (dh < _FOLLOW_RAD)
+    follow[r, q, np.flatnonzero(k)[good]] = s_axis[near[good]]
+
+
+def _conflicts(
+    xy: np.ndarray,
+    heading: np.ndarray,
+    s_axis: np.ndarray,
+    stop_s: np.ndarray,
+    exit_s: np.ndarray,
+    entry: np.ndarray,
+    conflict: np.ndarray,
+    clear: np.ndarray,
+) -> None:
+    """Fill ``conflict`` and ``clear`` (``Routes``') for the pairs of routes from different entries whose
+    connectors, between stop line and exit, cross or merge."""
+    count = len(xy)
+    inside = [(s_axis >= stop_s[r]) & (s_axis <= exit_s[r]) for r in range(count)]
+    for r in range(count):
+        for q in range(r + 1, count):
+            if entry[r] == entry[q]:
+                continue
+            a, b = xy[r, inside[r]], xy[q, inside[q]]
+            d = np.hypot(*(a[:, None, :] - b[None, :, :]).transpose(2, 0, 1))
+            dh = np.abs(np.angle(np.exp(1j * (heading[r, inside[r]][:, None] - heading[q, inside[q]][None, :]))))
+            # Side by side, either way, needs less room than at an angle.
+            parallel = np.minimum(dh, math.pi - dh) < math.radians(20.0)
+            close = d < np.where(parallel, *_CONFLICT_M)
+            # Where two merging paths have become one, car following keeps them apart.
+            close &= ~((d < _FOLLOW_M) & (dh < _FOLLOW_RAD))
+            if close.any():
+                conflict[r, q] = conflict[q, r] = True
+                clear[r, q] = s_axis[inside[r]][np.flatnonzero(close.any(axis=1))[-1]] + _CLEAR_M
+                clear[q, r] = s_axis[inside[q]][np.flatnonzero(close.any(axis=0))[-1]] + _CLEAR_M
+
+
+def _crosswalk_crossings(
+    crosswalks: list[Crosswalk], xy: np.ndarray, length: np.ndarray, s_axis: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Where each route crosses its first two crosswalks along it: ``Routes``' ``cross_s0``, ``cross_s1``,
+    ``cross_q`` and ``cross_cw``."""
+    count = len(xy)
+    cross_s0 = np.full((count, 2), np.nan)
+    cross_s1 = np.full((count, 2), np.nan)
+    cross_q = np.full((count, 2), np.nan)
+    cross_cw = np.full((count, 2), -1, dtype=int)
+    for r in range(count):
+        found = []
+        valid = s_axis <= length[r]
+        for c, cw in enumerate(crosswalks):
+            inside = shapely.contains_xy(shapely.Polygon(cw.polygon), xy[r, :, 0], xy[r, :, 1]) & valid
+            if inside.any():
+                k = np.flatnonzero(inside)
+                mid = xy[r, (k[0] + k[-1]) // 2]
+                found.append((s_axis[k[0]], s_axis[k[-1]], float(np.dot(mid - cw.origin, cw.axis)), c))
+        for slot, (s0, s1, q, c) in enumerate(sorted(found)[:2]):
+            cross_s0[r, slot], cross_s1[r, slot], cross_q[r, slot], cross_cw[r, slot] = s0, s1, q, c
+    return cross_s0, cross_s1, cross_q, cross_cw
+
+
 class _Intersection:
     """A four-way intersection of two equal roads, controlled by stop signs or signals.
 
@@ -724,7 +786,30 @@ class _Intersection:
         return _rot(k * math.pi / 2) @ np.array([u, v])
 
     def build(self) -> Layout:
-        b, n, w, half = self.b, self.n, self.w, self.half
+        """The intersection's lanes, lines, curbs, crosswalks, stop signs or signals, routes and paths."""
+        inbound, outbound = self._arms()
+        walk_group = self._curbs_and_crosswalks()
+        if self.control == Control.STOP:
+            for k in range(4):
+                self.b.stop_sign(inbound[k], self.local(k, self.stop_u, self.half + 0.7))
+        protected = self.n > 1
+        self._connectors(inbound, outbound, protected)
+        self._sidewalks()
+        if self.control != Control.SIGNAL:
+            return self.b.finish(1)
+        if protected:
+            phases, greens = (
+                ((0,), (1,), (2,), (3,)),
+                ((12.0, 25.0), (5.0, 9.0), (12.0, 25.0), (5.0, 9.0)),
+            )
+        else:
+            phases, greens = ((0,), (2,)), ((12.0, 25.0), (0.0, 0.0), (12.0, 25.0), (0.0, 0.0))
+        return self.b.finish(1, phases, greens, tuple(walk_group))
+
+    def _arms(self) -> tuple[list[list[int]], list[list[int]]]:
+        """Each arm's inbound and outbound lanes (``[arm][lane]``), with the centre line and the dividers
+        between them."""
+        b, n, w = self.b, self.n, self.w
         inbound = [
             [
                 b.lane(np.array([self.local(k, ARM_M, (i + 0.5) * w), self.local(k, self.stop_u, (i + 0.5) * w)]))
@@ -755,6 +840,11 @@ class _Intersection:
                     b.bound(lanes[i - 1], 1, divider, RoadLineType.BROKEN_SINGLE_WHITE)
                     b.bound(lanes[i], 0, divider, RoadLineType.BROKEN_SINGLE_WHITE)
                     b.pair(lanes[i - 1], lanes[i], divider, RoadLineType.BROKEN_SINGLE_WHITE)
+        return inbound, outbound
+
+    def _curbs_and_crosswalks(self) -> list[int]:
+        """The four blocks' curbs and the four arms' crosswalks; each crosswalk's walk signal group."""
+        b, half = self.b, self.half
         corner = half + CURB_RADIUS_M
         for k in range(4):
             # The curb of the block between arm k and arm k + 1.
@@ -770,11 +860,12 @@ class _Intersection:
             )
             # Crossing arm k's road is walking beside the other road's traffic.
             walk_group.append(0 if k % 2 == 0 else 2)
-        if self.control == Control.STOP:
-            for k in range(4):
-                b.stop_sign(inbound[k], self.local(k, self.stop_u, half + 0.7))
+        return walk_group
 
-        protected = n > 1
+    def _connectors(self, inbound: list[list[int]], outbound: list[list[int]], protected: bool) -> None:
+        """The lanes across the intersection, and the routes through them: straight on from every lane, left
+        from the innermost, right from the outermost; left turns have their own signal group if ``protected``."""
+        b, n = self.b, self.n
         for k in range(4):
             axis_group = 0 if k % 2 == 1 else 2
             for i in range(n):
@@ -785,17 +876,7 @@ class _Intersection:
                 if i == n - 1:
                     moves.append((Movement.RIGHT, (k + 1) % 4, n - 1))
                 for movement, to, j in moves:
-                    p0 = b.lane_points[start][-1]
-                    p1 = b.lane_points[outbound[to][j]][0]
-                    h0 = _rot(k * math.pi / 2) @ np.array([-1.0, 0.0])
-                    h1 = _rot(to * math.pi / 2) @ np.array([1.0, 0.0])
-                    if movement == Movement.STRAIGHT:
-                        points = np.array([p0, p1])
-                    elif movement == Movement.RIGHT:
-                        points = _turn(p0, p1, h0, h1, CURB_RADIUS_M + w / 2)
-                    else:
-                        points = _turn(p0, p1, h0, h1, 0.7 * (self.stop_u + w / 2))
-                    connector = b.lane(points)
+                    connector = b.lane(self._connector_line(movement, k, to, start, outbound[to][j]))
                     group = -1
                     if self.control == Control.SIGNAL:
                         group = axis_group + (1 if protected and movement == Movement.LEFT else 0)
@@ -805,17 +886,18 @@ class _Intersection:
                         bike=i == n - 1 and movement != Movement.LEFT,
                         group=group,
                     )
-        self._sidewalks()
-        if self.control == Control.SIGNAL:
-            if protected:
-                phases, greens = (
-                    ((0,), (1,), (2,), (3,)),
-                    ((12.0, 25.0), (5.0, 9.0), (12.0, 25.0), (5.0, 9.0)),
-                )
-            else:
-                phases, greens = ((0,), (2,)), ((12.0, 25.0), (0.0, 0.0), (12.0, 25.0), (0.0, 0.0))
-            return b.finish(1, phases, greens, tuple(walk_group))
-        return b.finish(1)
+
+    def _connector_line(self, movement: Movement, k: int, to: int, start: int, end: int) -> np.ndarray:
+        """The centre line of a connector from lane ``start`` of arm ``k`` to lane ``end`` of arm ``to``."""
+        p0 = self.b.lane_points[start][-1]
+        p1 = self.b.lane_points[end][0]
+        h0 = _rot(k * math.pi / 2) @ np.array([-1.0, 0.0])
+        h1 = _rot(to * math.pi / 2) @ np.array([1.0, 0.0])
+        if movement == Movement.STRAIGHT:
+            return np.array([p0, p1])
+        if movement == Movement.RIGHT:
+            return _turn(p0, p1, h0, h1, CURB_RADIUS_M + self.w / 2)
+        return _turn(p0, p1, h0, h1, 0.7 * (self.stop_u + self.w / 2))
 
     def _sidewalks(self) -> None:
         """Pedestrian paths: along a corner's sidewalk, across an arm's crosswalk, along another."""
