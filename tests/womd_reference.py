@@ -380,14 +380,8 @@ def _undecoded_fields(draw, s) -> None:
         s.MergeFromString(draw(unknown_fields))
 
 
-@st.composite
-def scenarios(draw):
-    """Small random Scenarios, with fields left out at random so that odd layouts appear."""
-    s = protos().Scenario()
-    s.scenario_id = draw(st.text("0123456789abcdef", min_size=1, max_size=16))
-    steps = draw(st.integers(1, 5))
-    s.timestamps_seconds.extend([0.1 * i for i in range(steps)])
-    s.current_time_index = draw(st.integers(0, steps - 1))
+def _tracks(draw, s, steps: int) -> None:
+    """0-4 tracks of ``steps`` states, each state field set or left out at random."""
     for _ in range(draw(st.integers(0, 4))):
         t = s.tracks.add()
         t.id = draw(st.integers(0, 10**6))
@@ -399,6 +393,83 @@ def scenarios(draw):
                     setattr(state, name, draw(st.floats(-1e3, 1e3, width=32, allow_nan=False)))
             if draw(st.booleans()):
                 state.valid = draw(st.booleans())
+
+
+def _lane(draw, lane) -> None:
+    """A lane: its scalars, polyline, entry and exit lanes, and 0-2 boundaries and neighbours each side."""
+    lane.speed_limit_mph = draw(st.floats(0, 80))
+    lane.type = draw(st.integers(0, 3))
+    lane.interpolating = draw(st.booleans())
+    for x, y, z in draw(points):
+        lane.polyline.add(x=x, y=y, z=z)
+    lane.entry_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
+    lane.exit_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
+    for group in (lane.left_boundaries, lane.right_boundaries):
+        for _ in range(draw(st.integers(0, 2))):
+            group.add(
+                lane_start_index=draw(ints),
+                lane_end_index=draw(st.integers(0, 300)),
+                boundary_feature_id=draw(st.integers(0, 10**9)),
+                boundary_type=draw(st.integers(0, 8)),
+            )
+    for group in (lane.left_neighbors, lane.right_neighbors):
+        for _ in range(draw(st.integers(0, 2))):
+            n = group.add(
+                feature_id=draw(st.integers(0, 10**9)),
+                self_start_index=draw(ints),
+                self_end_index=draw(st.integers(0, 500)),
+                neighbor_start_index=0,
+                neighbor_end_index=draw(st.integers(0, 500)),
+            )
+            for _ in range(draw(st.integers(0, 2))):
+                n.boundaries.add(
+                    lane_start_index=1,
+                    lane_end_index=draw(st.integers(0, 300)),
+                    boundary_feature_id=draw(st.integers(0, 10**9)),
+                    boundary_type=2,
+                )
+
+
+def _map_feature(draw, f) -> None:
+    """A map feature: an id, and a member of a random kind (or none) with random contents."""
+    f.id = draw(st.integers(-5, 10**12))
+    kind = draw(st.sampled_from([*KINDS, None]))
+    if kind == "lane":
+        _lane(draw, f.lane)
+    elif kind in ("road_line", "road_edge"):
+        msg = getattr(f, kind)
+        msg.type = draw(st.integers(0, 2))
+        for x, y, z in draw(points):
+            msg.polyline.add(x=x, y=y, z=z)
+    elif kind == "stop_sign":
+        f.stop_sign.lane.extend(draw(st.lists(st.integers(0, 10**6), max_size=3)))
+        if draw(st.booleans()):
+            f.stop_sign.position.x = draw(st.floats(-1e4, 1e4))
+    elif kind is not None:
+        msg = getattr(f, kind)
+        for x, y, z in draw(points):
+            msg.polygon.add(x=x, y=y, z=z)
+
+
+def _dynamic_states(draw, s, steps: int) -> None:
+    """0-``steps`` steps of signals, each with 0-3 lane states, some with a stop point."""
+    for _ in range(draw(st.integers(0, steps))):
+        d = s.dynamic_map_states.add()
+        for _ in range(draw(st.integers(0, 3))):
+            ls = d.lane_states.add(lane=draw(st.integers(0, 10**6)), state=draw(st.integers(0, 8)))
+            if draw(st.booleans()):
+                ls.stop_point.x, ls.stop_point.y = draw(st.floats(-1e4, 1e4)), 1.5
+
+
+@st.composite
+def scenarios(draw):
+    """Small random Scenarios, with fields left out at random so that odd layouts appear."""
+    s = protos().Scenario()
+    s.scenario_id = draw(st.text("0123456789abcdef", min_size=1, max_size=16))
+    steps = draw(st.integers(1, 5))
+    s.timestamps_seconds.extend([0.1 * i for i in range(steps)])
+    s.current_time_index = draw(st.integers(0, steps - 1))
+    _tracks(draw, s, steps)
     s.sdc_track_index = draw(st.integers(-1, max(len(s.tracks) - 1, 0)))
     for i in range(draw(st.integers(0, len(s.tracks)))):
         p = s.tracks_to_predict.add()
@@ -406,65 +477,8 @@ def scenarios(draw):
         p.difficulty = draw(st.integers(0, 2))
     s.objects_of_interest.extend(draw(st.lists(ints, max_size=3)))
     for _ in range(draw(st.integers(0, 5))):
-        f = s.map_features.add()
-        f.id = draw(st.integers(-5, 10**12))
-        kind = draw(
-            st.sampled_from(
-                ["lane", "road_line", "road_edge", "stop_sign", "crosswalk", "speed_bump", "driveway", None]
-            )
-        )
-        if kind == "lane":
-            lane = f.lane
-            lane.speed_limit_mph = draw(st.floats(0, 80))
-            lane.type = draw(st.integers(0, 3))
-            lane.interpolating = draw(st.booleans())
-            for x, y, z in draw(points):
-                lane.polyline.add(x=x, y=y, z=z)
-            lane.entry_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
-            lane.exit_lanes.extend(draw(st.lists(st.integers(-3, 10**9), max_size=3)))
-            for group in (lane.left_boundaries, lane.right_boundaries):
-                for _ in range(draw(st.integers(0, 2))):
-                    group.add(
-                        lane_start_index=draw(ints),
-                        lane_end_index=draw(st.integers(0, 300)),
-                        boundary_feature_id=draw(st.integers(0, 10**9)),
-                        boundary_type=draw(st.integers(0, 8)),
-                    )
-            for group in (lane.left_neighbors, lane.right_neighbors):
-                for _ in range(draw(st.integers(0, 2))):
-                    n = group.add(
-                        feature_id=draw(st.integers(0, 10**9)),
-                        self_start_index=draw(ints),
-                        self_end_index=draw(st.integers(0, 500)),
-                        neighbor_start_index=0,
-                        neighbor_end_index=draw(st.integers(0, 500)),
-                    )
-                    for _ in range(draw(st.integers(0, 2))):
-                        n.boundaries.add(
-                            lane_start_index=1,
-                            lane_end_index=draw(st.integers(0, 300)),
-                            boundary_feature_id=draw(st.integers(0, 10**9)),
-                            boundary_type=2,
-                        )
-        elif kind in ("road_line", "road_edge"):
-            msg = getattr(f, kind)
-            msg.type = draw(st.integers(0, 2))
-            for x, y, z in draw(points):
-                msg.polyline.add(x=x, y=y, z=z)
-        elif kind == "stop_sign":
-            f.stop_sign.lane.extend(draw(st.lists(st.integers(0, 10**6), max_size=3)))
-            if draw(st.booleans()):
-                f.stop_sign.position.x = draw(st.floats(-1e4, 1e4))
-        elif kind is not None:
-            msg = getattr(f, kind)
-            for x, y, z in draw(points):
-                msg.polygon.add(x=x, y=y, z=z)
-    for _ in range(draw(st.integers(0, steps))):
-        d = s.dynamic_map_states.add()
-        for _ in range(draw(st.integers(0, 3))):
-            ls = d.lane_states.add(lane=draw(st.integers(0, 10**6)), state=draw(st.integers(0, 8)))
-            if draw(st.booleans()):
-                ls.stop_point.x, ls.stop_point.y = draw(st.floats(-1e4, 1e4)), 1.5
+        _map_feature(draw, s.map_features.add())
+    _dynamic_states(draw, s, steps)
     if draw(st.booleans()):
         _undecoded_fields(draw, s)
     return s
