@@ -86,7 +86,8 @@ class _Chains(NamedTuple):
     diagonal: np.ndarray
     """``(M,)``: each box's half diagonal, the radius of its circumcircle."""
     corner: np.ndarray
-    """From the clockwise-most silhouette corner counter-clockwise to the other, padded with the near corner."""
+    """``(M, 4)`` complex: from the clockwise-most silhouette corner counter-clockwise to the other, padded with
+    the near corner."""
     vertex: np.ndarray
     """``(M, 4)`` bool: which corners are vertices of the chain."""
     bearing: np.ndarray
