@@ -16,8 +16,9 @@ fields it does not decode lie: ``compressed_frame_laser_data`` (12),
 ``frame_camera_tokens`` (13) and any field number ``scenario.proto`` does not
 define, whose bytes the caller keeps as they are.
 
-It reads the wire format as protobuf's own parser does: the bytes it refuses
-are refused here (with the position of the field at fault), a singular
+It reads the wire format with ``occsim.womd.wire``'s compiled reader, as
+protobuf's own parser does: the bytes it refuses are refused here (with the
+position of the field at fault), a singular
 message that comes twice is merged, a later member of a oneof replaces an
 earlier one, and int32 fields keep the low 32 bits of their varint. It is
 stricter in four ways, none of which WOMD's writers produce: a known field of
@@ -38,8 +39,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from occsim.types import Difficulty, LaneType, ObjectType, RoadEdgeType, RoadLineType, SignalState
-from occsim.womd.wire import FIXED32, FIXED64, LEN, VARINT
+from occsim.types import Difficulty, LaneType, MapKind, ObjectType, RoadEdgeType, RoadLineType, SignalState
+from occsim.womd.wire import E_NONE, E_TRUNCATED, FIXED32, FIXED64, LEN, VARINT, WIRE_ERRORS, read_field, read_varint
 
 # what the counts array holds; a map feature's own records (N_POINT .. N_STOP_LANE) are contiguous,
 # so that a oneof member that a later one replaces can be taken back in one loop
@@ -60,21 +61,14 @@ SCALARS = S_PEAK + FEATURE_RECORDS
 SET_CURRENT, SET_SDC = 1, 2
 """S_SET's bits: current_time_index, sdc_track_index (scenario_id is always set: a record without one is refused)."""
 
-# why a walk stopped; S_ERROR_AT is where the field at fault starts
-E_NONE, E_TRUNCATED, E_WIRE_TYPE, E_VARINT, E_GROUP, E_END_GROUP = 0, 1, 2, 3, 4, 5
-E_UNDEFINED_WIRE, E_FIELD_NUMBER, E_LONG_KEY, E_LONG_LENGTH, E_PACKED = 6, 7, 8, 9, 10
+# why a walk stopped, past the field reader's own reasons (occsim.womd.wire's E_*); S_ERROR_AT is where the
+# field at fault starts
+E_WIRE_TYPE, E_PACKED = 9, 10
 E_OBJECT_TYPE, E_DIFFICULTY, E_LANE_TYPE, E_ROAD_LINE_TYPE, E_ROAD_EDGE_TYPE, E_SIGNAL_STATE = 11, 12, 13, 14, 15, 16
 E_UNKNOWN_FIELD = 17
 ERRORS = {
-    E_TRUNCATED: "a field runs past the end of its message",
+    **WIRE_ERRORS,
     E_WIRE_TYPE: "a field has a wire type its proto does not allow",
-    E_VARINT: "a varint is longer than 10 bytes",
-    E_GROUP: "the record uses protobuf groups, which WOMD's protos do not",
-    E_END_GROUP: "a group ends that never started",
-    E_UNDEFINED_WIRE: "a field has wire type 6 or 7, which protobuf does not define",
-    E_FIELD_NUMBER: "a field number is 0 or above 2^29 - 1, outside what protobuf allows",
-    E_LONG_KEY: "a field key is longer than 5 bytes",
-    E_LONG_LENGTH: "a length is longer than 5 bytes",
     E_PACKED: "a packed field's length is not a whole number of its elements",
     E_OBJECT_TYPE: "an unknown object type code (not a Track.ObjectType)",
     E_DIFFICULTY: "an unknown difficulty code (not a RequiredPrediction.DifficultyLevel)",
@@ -106,9 +100,21 @@ MESSAGES = (
 """The messages the walk decodes, by code (M_*): an unknown field is reported with its message's name."""
 M_TRACK, M_STATE, M_PREDICT, M_FEATURE, M_LANE = 1, 2, 3, 4, 5
 M_POINT, M_BOUNDARY, M_NEIGHBOR, M_DYNAMIC, M_LANE_STATE = 12, 13, 14, 15, 16
-"""A map feature's member of kind k (``occsim.types.MapKind``) is message M_LANE + k - 1."""
-_MAX_KEY = 0xFFFFFFFF
-"""The largest key protobuf reads: field number 2^29 - 1, wire type 7. A key and a length take at most 5 bytes."""
+"""A map feature's member of kind k (``occsim.types.MapKind``) is message M_LANE + k - KIND_LANE."""
+KIND_NONE, KIND_LANE, KIND_ROAD_LINE, KIND_ROAD_EDGE, KIND_STOP_SIGN, KIND_CROSSWALK, KIND_SPEED_BUMP, KIND_DRIVEWAY = (
+    int(kind)
+    for kind in (
+        MapKind.NONE,
+        MapKind.LANE,
+        MapKind.ROAD_LINE,
+        MapKind.ROAD_EDGE,
+        MapKind.STOP_SIGN,
+        MapKind.CROSSWALK,
+        MapKind.SPEED_BUMP,
+        MapKind.DRIVEWAY,
+    )
+)
+"""``occsim.types.MapKind``'s codes, as the compiled walk reads them."""
 
 I64, I32 = -2, -1
 """How an integer field is read: whole (int64), or cut to its low 32 bits (int32). A spec n >= 0 is a closed
@@ -174,85 +180,29 @@ for _name, _fields in UNREAD.items():
 _LIDAR_ROW, _CAMERA_TOKENS_ROW = _UNREAD_ROWS["CompressedFrameLaserData"], _UNREAD_ROWS["FrameCameraTokens"]
 
 FEATURE_KINDS = {
-    FEATURE_LANE: 1,
-    FEATURE_ROAD_LINE: 2,
-    FEATURE_ROAD_EDGE: 3,
-    FEATURE_STOP_SIGN: 4,
-    FEATURE_CROSSWALK: 5,
-    FEATURE_SPEED_BUMP: 6,
-    FEATURE_DRIVEWAY: 7,
+    FEATURE_LANE: KIND_LANE,
+    FEATURE_ROAD_LINE: KIND_ROAD_LINE,
+    FEATURE_ROAD_EDGE: KIND_ROAD_EDGE,
+    FEATURE_STOP_SIGN: KIND_STOP_SIGN,
+    FEATURE_CROSSWALK: KIND_CROSSWALK,
+    FEATURE_SPEED_BUMP: KIND_SPEED_BUMP,
+    FEATURE_DRIVEWAY: KIND_DRIVEWAY,
 }
 """MapFeature's oneof: field number -> ``occsim.types.MapKind`` code."""
 _KIND_OF = np.zeros(16, np.int64)
 for _number, _kind in FEATURE_KINDS.items():
     _KIND_OF[_number] = _kind
-POINTS_OF = np.array([-1, LANE_POLYLINE, LINE_POLYLINE, LINE_POLYLINE, STOP_POSITION, POLYGON, POLYGON, POLYGON])
+_POINTS = {
+    KIND_LANE: LANE_POLYLINE,
+    KIND_ROAD_LINE: LINE_POLYLINE,
+    KIND_ROAD_EDGE: LINE_POLYLINE,
+    KIND_STOP_SIGN: STOP_POSITION,
+    KIND_CROSSWALK: POLYGON,
+    KIND_SPEED_BUMP: POLYGON,
+    KIND_DRIVEWAY: POLYGON,
+}
+POINTS_OF = np.array([_POINTS.get(kind, -1) for kind in range(len(MapKind))])
 """Each kind's field of MapPoints (its polyline, polygon or position), by kind code."""
-
-
-@njit(cache=True, inline="always")
-def _varint(data, pos, end):
-    """``(value, next position, error)`` of the varint at ``pos``: int64, two's complement, E_NONE when sound.
-
-    Bits past the 64th are dropped, as protobuf drops them; an 11th byte is an error. The loop has
-    one exit inside it and is a ``while``: a ``range`` loop or a second exit, inlined at every field,
-    made the whole walk three to seven times slower on the real scene.
-    """
-    if pos < end and data[pos] < 0x80:  # the common case: keys, small lengths and values
-        return np.int64(data[pos]), pos + 1, E_NONE
-    start = pos
-    result = 0
-    shift = 0
-    while pos < end and shift < 70:
-        b = np.int64(data[pos])
-        pos += 1
-        result |= (b & 0x7F) << (shift & 63)
-        shift += 7
-        if b < 0x80:
-            return result, pos, E_NONE
-    return 0, start, E_VARINT if shift == 70 else E_TRUNCATED
-
-
-@njit(cache=True, inline="always")
-def _field(data, pos, end):
-    """The field at ``pos``: ``(number, wire type, a, b, next position)``.
-
-    For a varint ``a`` is its value; otherwise ``data[a:b]`` holds the value.
-    On malformed bytes the number is -1, the wire type slot holds the reason,
-    and the position is where the field starts.
-    """
-    start = pos
-    key, pos, error = _varint(data, pos, end)
-    if error != E_NONE:
-        return -1, error, 0, 0, start
-    if key < 8 or key > _MAX_KEY:
-        return -1, E_FIELD_NUMBER, 0, 0, start
-    if pos - start > 5:
-        return -1, E_LONG_KEY, 0, 0, start
-    number, wire = key >> 3, key & 7
-    if wire == VARINT:
-        value, after, error = _varint(data, pos, end)
-        if error != E_NONE:
-            return -1, error, 0, 0, start
-        return number, wire, value, after, after
-    if wire == LEN:
-        n, after, error = _varint(data, pos, end)
-        if error != E_NONE:
-            return -1, error, 0, 0, start
-        if after - pos > 5:
-            return -1, E_LONG_LENGTH, 0, 0, start
-        if n > end - after:  # not after + n > end, which a length near 2^63 would overflow
-            return -1, E_TRUNCATED, 0, 0, start
-        return number, wire, after, after + n, after + n
-    if wire == FIXED64:
-        if pos + 8 > end:
-            return -1, E_TRUNCATED, 0, 0, start
-        return number, wire, pos, pos + 8, pos + 8
-    if wire == FIXED32:
-        if pos + 4 > end:
-            return -1, E_TRUNCATED, 0, 0, start
-        return number, wire, pos, pos + 4, pos + 4
-    return -1, E_GROUP if wire == 3 else E_END_GROUP if wire == 4 else E_UNDEFINED_WIRE, 0, 0, start
 
 
 @njit(cache=True, inline="always")
@@ -418,7 +368,7 @@ def _point(data, a, b, sc, out, row):
     pos = a
     while pos < b:
         start = pos
-        number, wire, c, d, pos = _field(data, pos, b)
+        number, wire, c, d, pos = read_field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos), held
         if POINT_X <= number < POINT_X + 3:
@@ -447,7 +397,7 @@ def _ints(data, a, b, sc, out, row, specs, unknown, message):
     pos = a
     while pos < b:
         start = pos
-        number, wire, c, d, pos = _field(data, pos, b)
+        number, wire, c, d, pos = read_field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos)
         if 1 <= number <= n:
@@ -477,7 +427,7 @@ def _repeated_ints(data, wire, c, d, start, sc, fill, cnt, slot, values, owners,
         return _fail(sc, E_WIRE_TYPE, start)
     p = c
     while p < d:
-        value, p, error = _varint(data, p, d)
+        value, p, error = read_varint(data, p, d)
         if error != E_NONE:
             return _fail(sc, E_PACKED if error == E_TRUNCATED else error, start)
         if fill and cnt[slot] < len(values):
@@ -501,7 +451,7 @@ def _unread(data, a, b, sc, row):
             depth -= 1  # the message ends; its parent goes on after it
             continue
         start = pos
-        number, wire, c, d, pos = _field(data, pos, ends[depth])
+        number, wire, c, d, pos = read_field(data, pos, ends[depth])
         if number < 0:
             return _fail(sc, wire, pos)
         check = _UNREAD[rows[depth], number] if wire == LEN and number < _UNREAD.shape[1] else 0
@@ -515,7 +465,7 @@ def _unread(data, a, b, sc, row):
         elif check == PACKED_VARINTS:
             p = c
             while p < d:
-                _, p, error = _varint(data, p, d)
+                _, p, error = read_varint(data, p, d)
                 if error != E_NONE:
                     return _fail(sc, E_PACKED if error == E_TRUNCATED else error, start)
     return True
@@ -523,7 +473,7 @@ def _unread(data, a, b, sc, row):
 
 @njit(cache=True)
 def _track(data, a, b, sc, fill, cnt, out):
-    """A Track: id (1), object type (2), and its states (3).
+    """A Track: id (1), object type (2), and its states (3), into ``out`` (:class:`TrackArrays`).
 
     An ObjectState holds center x, y, z (2-4), sizes, heading and velocity (5-10)
     and valid (11). Its fields are read here, not in a call: a call that takes
@@ -540,57 +490,65 @@ def _track(data, a, b, sc, fill, cnt, out):
     pos = a
     while pos < b:
         start = pos
-        number, wire, c, d, pos = _field(data, pos, b)
+        number, wire, c, d, pos = read_field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos)
-        if number == TRACK_STATES:
-            at = cnt[N_STATE]
-            cnt[N_STATE] = at + 1
-            if wire != LEN:
-                ok = _fail(sc, E_WIRE_TYPE, start)
+        if number != TRACK_STATES:
+            ok &= _track_scalar(number, wire, c, start, sc, tracks, row, here)
+            continue
+        at = cnt[N_STATE]
+        cnt[N_STATE] = at + 1
+        if wire != LEN:
+            ok = _fail(sc, E_WIRE_TYPE, start)
+            continue
+        if not fill or at >= len(valid):
+            continue
+        for i in range(3):
+            xyz[at, i] = 0.0
+        for i in range(6):
+            f32[at, i] = 0.0
+        valid[at] = 0
+        owner[at] = row
+        held = 0
+        p = c
+        while p < d:
+            q = p
+            k, w, e, f, p = read_field(data, p, d)
+            if k < 0:
+                return _fail(sc, w, p)
+            if STATE_CENTER_X <= k < STATE_CENTER_X + 3 and w == FIXED64:
+                xyz[at, k - STATE_CENTER_X] = _f64(data, e)
+            elif STATE_LENGTH <= k <= STATE_HEADING_LAST and w == FIXED32:
+                f32[at, k - STATE_LENGTH] = _f32(data, e)
+            elif k == STATE_VALID and w == VARINT:
+                valid[at] = 1 if e != 0 else 0
+            elif STATE_CENTER_X <= k <= STATE_VALID:
+                ok = _fail(sc, E_WIRE_TYPE, q)
                 continue
-            if not fill or at >= len(valid):
+            else:
+                ok = _unknown(sc, M_STATE, k, q)
                 continue
-            for i in range(3):
-                xyz[at, i] = 0.0
-            for i in range(6):
-                f32[at, i] = 0.0
-            valid[at] = 0
-            owner[at] = row
-            held = 0
-            p = c
-            while p < d:
-                q = p
-                k, w, e, f, p = _field(data, p, d)
-                if k < 0:
-                    return _fail(sc, w, p)
-                if STATE_CENTER_X <= k < STATE_CENTER_X + 3 and w == FIXED64:
-                    xyz[at, k - STATE_CENTER_X] = _f64(data, e)
-                elif STATE_LENGTH <= k <= STATE_HEADING_LAST and w == FIXED32:
-                    f32[at, k - STATE_LENGTH] = _f32(data, e)
-                elif k == STATE_VALID and w == VARINT:
-                    valid[at] = 1 if e != 0 else 0
-                elif STATE_CENTER_X <= k <= STATE_VALID:
-                    ok = _fail(sc, E_WIRE_TYPE, q)
-                    continue
-                else:
-                    ok = _unknown(sc, M_STATE, k, q)
-                    continue
-                held |= 1 << (k - STATE_CENTER_X)
-            state_set[at] = held
-        elif number == TRACK_ID or number == TRACK_TYPE:
-            value, known = _integer(c, I32 if number == TRACK_ID else MAX_OBJECT_TYPE)
-            if wire != VARINT:
-                ok = _fail(sc, E_WIRE_TYPE, start)
-            elif not known:
-                ok = _fail(sc, E_OBJECT_TYPE, start)
-            elif here:
-                tracks[row, number - TRACK_ID] = value
-                tracks[row, 2] |= 1 << (number - TRACK_ID)
-        else:
-            ok = _unknown(sc, M_TRACK, number, start)
+            held |= 1 << (k - STATE_CENTER_X)
+        state_set[at] = held
     cnt[N_TRACK] += 1
     return ok
+
+
+@njit(cache=True, inline="always")
+def _track_scalar(number, wire, c, start, sc, tracks, row, here):
+    """The Track's field ``number`` (at ``start``) other than its states: its id or object type, into ``tracks``
+    where ``here``; False where it is wrong or unknown."""
+    if number != TRACK_ID and number != TRACK_TYPE:
+        return _unknown(sc, M_TRACK, number, start)
+    value, known = _integer(c, I32 if number == TRACK_ID else MAX_OBJECT_TYPE)
+    if wire != VARINT:
+        return _fail(sc, E_WIRE_TYPE, start)
+    if not known:
+        return _fail(sc, E_OBJECT_TYPE, start)
+    if here:
+        tracks[row, number - TRACK_ID] = value
+        tracks[row, 2] |= 1 << (number - TRACK_ID)
+    return True
 
 
 @njit(cache=True)
@@ -605,7 +563,7 @@ def _neighbor(data, a, b, sc, fill, cnt, out, owner):
     pos = a
     while pos < b:
         start = pos
-        number, wire, c, d, pos = _field(data, pos, b)
+        number, wire, c, d, pos = read_field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos)
         if 1 <= number <= 5:
@@ -654,13 +612,13 @@ def _feature(data, a, b, sc, fill, cnt, out):
         cnt[N_EXIT],
         cnt[N_STOP_LANE],
     )
-    current = 0  # the kind the feature holds so far
+    current = KIND_NONE  # the kind the feature holds so far
     position_at = -1  # a stop sign's position, once it has one
     ok = True
     pos = a
     while pos < b:
         start = pos
-        number, wire, c, d, pos = _field(data, pos, b)
+        number, wire, c, d, pos = read_field(data, pos, b)
         if number < 0:
             return _fail(sc, wire, pos)
         if number == FEATURE_ID:
@@ -670,15 +628,15 @@ def _feature(data, a, b, sc, fill, cnt, out):
                 feat_i[row, 0] = c
                 feat_i[row, 4] |= 1
             continue
-        kind = _KIND_OF[number] if number < len(_KIND_OF) else 0
-        if kind == 0:
+        kind = _KIND_OF[number] if number < len(_KIND_OF) else KIND_NONE
+        if kind == KIND_NONE:
             ok = _unknown(sc, M_FEATURE, number, start)
             continue
         if wire != LEN:
             ok = _fail(sc, E_WIRE_TYPE, start)
             continue
         if kind != current:
-            if current != 0:  # protobuf keeps only the last member of a oneof, and nothing of the others
+            if current != KIND_NONE:  # protobuf keeps only the last member of a oneof, and nothing of the others
                 for i in range(FEATURE_RECORDS):
                     sc[S_PEAK + i] = max(sc[S_PEAK + i], cnt[N_POINT + i])
                     cnt[N_POINT + i] = marks[i]
@@ -691,19 +649,19 @@ def _feature(data, a, b, sc, fill, cnt, out):
             current = kind
             if here:
                 feat_i[row, 1] = kind
-        member = M_LANE + kind - 1
+        member = M_LANE + kind - KIND_LANE
         points_field = POINTS_OF[kind]
         inner = c
         while inner < d:
             q = inner
-            k, w, e, f, inner = _field(data, inner, d)
+            k, w, e, f, inner = read_field(data, inner, d)
             if k < 0:
                 return _fail(sc, w, inner)
             if k == points_field:
                 if w != LEN:
                     ok = _fail(sc, E_WIRE_TYPE, q)
                     continue
-                if kind == 4:  # a stop sign's one position: a second occurrence merges into the first
+                if kind == KIND_STOP_SIGN:  # a stop sign's one position: a second occurrence merges into the first
                     if position_at < 0:
                         position_at = cnt[N_POINT]
                         cnt[N_POINT] += 1
@@ -732,7 +690,7 @@ def _feature(data, a, b, sc, fill, cnt, out):
                     point_owner[at] = row
                 cnt[N_POINT] = at + 1
                 continue
-            if kind == 1:  # LaneCenter
+            if kind == KIND_LANE:
                 if k == LANE_SPEED:
                     if w != FIXED64:
                         ok = _fail(sc, E_WIRE_TYPE, q)
@@ -786,19 +744,19 @@ def _feature(data, a, b, sc, fill, cnt, out):
                         ok = _fail(sc, E_WIRE_TYPE, q)
                 else:
                     ok = _unknown(sc, member, k, q)
-            elif kind == 2 or kind == 3:  # RoadLine, RoadEdge
+            elif kind == KIND_ROAD_LINE or kind == KIND_ROAD_EDGE:
                 if k == LINE_TYPE:
-                    code, known = _integer(e, MAX_ROAD_LINE_TYPE if kind == 2 else MAX_ROAD_EDGE_TYPE)
+                    code, known = _integer(e, MAX_ROAD_LINE_TYPE if kind == KIND_ROAD_LINE else MAX_ROAD_EDGE_TYPE)
                     if w != VARINT:
                         ok = _fail(sc, E_WIRE_TYPE, q)
                     elif not known:
-                        ok = _fail(sc, E_ROAD_LINE_TYPE if kind == 2 else E_ROAD_EDGE_TYPE, q)
+                        ok = _fail(sc, E_ROAD_LINE_TYPE if kind == KIND_ROAD_LINE else E_ROAD_EDGE_TYPE, q)
                     elif here:
                         feat_i[row, 2] = code
                         feat_i[row, 4] |= 1 << LINE_TYPE
                 else:
                     ok = _unknown(sc, member, k, q)
-            elif kind == 4 and k == STOP_LANE:
+            elif kind == KIND_STOP_SIGN and k == STOP_LANE:
                 lanes = N_STOP_LANE - N_ENTRY
                 ok &= _repeated_ints(
                     data, w, e, f, q, sc, fill, cnt, N_STOP_LANE, out.lists[lanes], out.list_owner[lanes], row, I64
@@ -818,7 +776,7 @@ def _dynamic(data, a, b, sc, fill, cnt, out):
     inner = a
     while inner < b:
         q = inner
-        k, w, e, f, inner = _field(data, inner, b)
+        k, w, e, f, inner = read_field(data, inner, b)
         if k < 0:
             return _fail(sc, w, inner)
         if k != DYNAMIC_LANE_STATES:
@@ -832,7 +790,7 @@ def _dynamic(data, a, b, sc, fill, cnt, out):
             p = e
             while p < f:
                 r = p
-                kk, ww, g, h, p = _field(data, p, f)
+                kk, ww, g, h, p = read_field(data, p, f)
                 if kk < 0:
                     return _fail(sc, ww, p)
                 if kk == LANE_STATE_LANE or kk == LANE_STATE_STATE:
@@ -869,73 +827,96 @@ def walk(data, fill, cnt, sc, out):
     pos = 0
     while pos < end:
         start = pos
-        number, wire, a, b, pos = _field(data, pos, end)
+        number, wire, a, b, pos = read_field(data, pos, end)
         if number < 0:
             return _fail(sc, wire, pos)
         if number == SCENARIO_TRACKS:
-            if _wrong(sc, wire, LEN, start) or not _track(data, a, b, sc, fill, cnt, out.track):
-                return False
+            ok = not _wrong(sc, wire, LEN, start) and _track(data, a, b, sc, fill, cnt, out.track)
         elif number == SCENARIO_MAP:
-            if _wrong(sc, wire, LEN, start) or not _feature(data, a, b, sc, fill, cnt, out.map):
-                return False
+            ok = not _wrong(sc, wire, LEN, start) and _feature(data, a, b, sc, fill, cnt, out.map)
         elif number == SCENARIO_DYNAMIC:
-            if _wrong(sc, wire, LEN, start) or not _dynamic(data, a, b, sc, fill, cnt, out.signal):
-                return False
-        elif number == SCENARIO_TIMESTAMPS:  # unpacked or packed doubles
-            timestamps = out.timestamps
-            if wire == FIXED64:
-                if fill and cnt[N_TIMESTAMP] < len(timestamps):
-                    timestamps[cnt[N_TIMESTAMP]] = _f64(data, a)
-                cnt[N_TIMESTAMP] += 1
-            elif wire != LEN:
-                return _fail(sc, E_WIRE_TYPE, start)
-            elif (b - a) % 8 != 0:
-                return _fail(sc, E_PACKED, start)
-            else:
-                for q in range(a, b, 8):
-                    if fill and cnt[N_TIMESTAMP] < len(timestamps):
-                        timestamps[cnt[N_TIMESTAMP]] = _f64(data, q)
-                    cnt[N_TIMESTAMP] += 1
-        elif number == SCENARIO_ID:
-            if _wrong(sc, wire, LEN, start):
-                return False
-            sc[S_ID_START] = a
-            sc[S_ID_END] = b
-        elif number == SCENARIO_CURRENT or number == SCENARIO_SDC:
-            if _wrong(sc, wire, VARINT, start):
-                return False
-            current = number == SCENARIO_CURRENT
-            sc[S_CURRENT if current else S_SDC] = _integer(a, I32)[0]
-            sc[S_SET] |= SET_CURRENT if current else SET_SDC
+            ok = not _wrong(sc, wire, LEN, start) and _dynamic(data, a, b, sc, fill, cnt, out.signal)
+        elif number == SCENARIO_TIMESTAMPS:
+            ok = _timestamps(data, wire, a, b, start, sc, fill, cnt, out.timestamps)
+        elif number == SCENARIO_ID or number == SCENARIO_CURRENT or number == SCENARIO_SDC:
+            ok = _scenario_scalar(number, wire, a, b, start, sc)
         elif number == SCENARIO_PREDICT:
-            if _wrong(sc, wire, LEN, start):
-                return False
-            at = cnt[N_PREDICT]
-            if (
-                fill
-                and at < len(out.predict)
-                and not _ints(data, a, b, sc, out.predict, at, _PREDICT_INTS, E_DIFFICULTY, M_PREDICT)
-            ):
-                return False
-            cnt[N_PREDICT] += 1
+            ok = _prediction(data, wire, a, b, start, sc, fill, cnt, out.predict)
         elif number == SCENARIO_INTEREST:
-            if not _repeated_ints(
+            ok = _repeated_ints(
                 data, wire, a, b, start, sc, fill, cnt, N_INTEREST, out.interest, out.interest_owner, 0, I32
-            ):
-                return False
+            )
         else:
-            # kept as it is: fields 12 and 13 once checked as protobuf parses them, and any other whole
-            if number == SCENARIO_LIDAR or number == SCENARIO_CAMERA_TOKENS:
-                row = _LIDAR_ROW if number == SCENARIO_LIDAR else _CAMERA_TOKENS_ROW
-                if _wrong(sc, wire, LEN, start) or not _unread(data, a, b, sc, row):
-                    return False
-                first = a
-            else:
-                first = start
-            at = cnt[N_KEPT]
-            if fill and at < len(out.kept):
-                out.kept[at, 0] = number
-                out.kept[at, 1] = first
-                out.kept[at, 2] = pos
-            cnt[N_KEPT] += 1
+            ok = _kept(data, number, wire, a, b, start, pos, sc, fill, cnt, out.kept)
+        if not ok:
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _timestamps(data, wire, a, b, start, sc, fill, cnt, timestamps):
+    """The Scenario's timestamps_seconds (the field at ``start``), unpacked or packed doubles; False if wrong."""
+    if wire == FIXED64:
+        if fill and cnt[N_TIMESTAMP] < len(timestamps):
+            timestamps[cnt[N_TIMESTAMP]] = _f64(data, a)
+        cnt[N_TIMESTAMP] += 1
+        return True
+    if wire != LEN:
+        return _fail(sc, E_WIRE_TYPE, start)
+    if (b - a) % 8 != 0:
+        return _fail(sc, E_PACKED, start)
+    for q in range(a, b, 8):
+        if fill and cnt[N_TIMESTAMP] < len(timestamps):
+            timestamps[cnt[N_TIMESTAMP]] = _f64(data, q)
+        cnt[N_TIMESTAMP] += 1
+    return True
+
+
+@njit(cache=True, inline="always")
+def _scenario_scalar(number, wire, a, b, start, sc):
+    """The Scenario's scenario_id (where its bytes lie), current_time_index or sdc_track_index, into ``sc``;
+    False if wrong."""
+    if number == SCENARIO_ID:
+        if _wrong(sc, wire, LEN, start):
+            return False
+        sc[S_ID_START] = a
+        sc[S_ID_END] = b
+        return True
+    if _wrong(sc, wire, VARINT, start):
+        return False
+    current = number == SCENARIO_CURRENT
+    sc[S_CURRENT if current else S_SDC] = _integer(a, I32)[0]
+    sc[S_SET] |= SET_CURRENT if current else SET_SDC
+    return True
+
+
+@njit(cache=True, inline="always")
+def _prediction(data, wire, a, b, start, sc, fill, cnt, predict):
+    """A RequiredPrediction (the field at ``start``), into ``predict``; False if wrong."""
+    if _wrong(sc, wire, LEN, start):
+        return False
+    at = cnt[N_PREDICT]
+    if fill and at < len(predict) and not _ints(data, a, b, sc, predict, at, _PREDICT_INTS, E_DIFFICULTY, M_PREDICT):
+        return False
+    cnt[N_PREDICT] += 1
+    return True
+
+
+@njit(cache=True, inline="always")
+def _kept(data, number, wire, a, b, start, end, sc, fill, cnt, kept):
+    """A Scenario field kept as it is, ``data[start:end]``, into ``kept``: fields 12 and 13 once checked as
+    protobuf parses them, and any other whole; False if wrong."""
+    if number == SCENARIO_LIDAR or number == SCENARIO_CAMERA_TOKENS:
+        row = _LIDAR_ROW if number == SCENARIO_LIDAR else _CAMERA_TOKENS_ROW
+        if _wrong(sc, wire, LEN, start) or not _unread(data, a, b, sc, row):
+            return False
+        first = a
+    else:
+        first = start
+    at = cnt[N_KEPT]
+    if fill and at < len(kept):
+        kept[at, 0] = number
+        kept[at, 1] = first
+        kept[at, 2] = end
+    cnt[N_KEPT] += 1
     return True

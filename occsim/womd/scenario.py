@@ -139,6 +139,7 @@ def compile_decoder(announce: bool = True) -> None:
         _walk(np.frombuffer(b"\x2a\x01a", np.uint8))  # scenario_id "a": the walk's types, not a scene
     except WireError:
         pass
+    looks_like_tf_example(b"")  # the wire reader called from Python, which describes a record that is not a scene
 
 
 def _ragged(values: np.ndarray, owners: np.ndarray, rows: int) -> Ragged:
@@ -261,7 +262,7 @@ def looks_like_tf_example(buf: bytes) -> bool:
         k2, _, _, _ = next_field(buf, after, d)
         buf[e:f].decode("utf-8")
         return k1 == (1 << 3 | LEN) and k2 == (2 << 3 | LEN)
-    except (WireError, UnicodeDecodeError, IndexError):
+    except (WireError, UnicodeDecodeError):
         return False
 
 
