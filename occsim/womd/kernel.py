@@ -588,8 +588,11 @@ def _neighbor(data, a, b, sc, fill, cnt, out, owner):
 
 
 @njit(cache=True)
-def _feature(data, a, b, sc, fill, cnt, out):
+def _feature(data, a, b, sc, fill, cnt, out):  # noqa: C901 (one loop per kind, kept whole: see below)
     """A MapFeature: its id, which kind it is, and everything the kind holds.
+
+    It stays one function: every split into helpers measured slowed the whole walk 1.6 to 1.9
+    times on the real scene, since each call passes the map's tuple of arrays again.
 
     A field of the wrong wire type is recorded (``_fail``), clears ``ok`` and is
     skipped rather than read; the walk goes on (its framing is sound), which
