@@ -53,7 +53,7 @@ def _server_env(monkeypatch: pytest.MonkeyPatch, values: dict[str, str]) -> None
 @pytest.fixture(scope="session")
 def s3():
     """moto's S3 server on 127.0.0.1; s3fs finds it, and its credentials, in the environment."""
-    server_module = pytest.importorskip("moto.server", reason="moto[server] is not installed")
+    server_module = pytest.importorskip("moto.server", reason="moto's S3 server (moto[s3] and flask) is not installed")
     pytest.importorskip("s3fs", reason="s3fs (occsim[cloud]) is not installed")
     try:
         server = server_module.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
