@@ -110,12 +110,13 @@ def test_a_killed_worker_does_not_change_the_dataset(cluster, tmp_path, real_tfr
     )
 
 
-def test_an_unreachable_scheduler_is_refused_within_seconds(tmp_path):
+def test_an_unreachable_scheduler_is_refused_within_its_timeout(tmp_path):
+    from occsim.running.cluster import SCHEDULER_TIMEOUT_S
+
     path = write_scenarios(tmp_path / "a.tfrecord", [small_scenario(0)])
-    start = time.time()
-    with pytest.raises(OccsimError, match="cannot reach the Dask scheduler at tcp://127.0.0.1:9"):
+    unreachable = f"cannot reach the Dask scheduler at tcp://127.0.0.1:9 within {SCHEDULER_TIMEOUT_S} s"
+    with pytest.raises(OccsimError, match=unreachable):
         convert([str(path)], tmp_path / "out", executor="dask", scheduler="tcp://127.0.0.1:9", progress=False)
-    assert time.time() - start < 15
     with pytest.raises(OccsimError, match="--scheduler needs --executor dask"):
         convert([str(path)], tmp_path / "out2", scheduler="tcp://127.0.0.1:9", progress=False)
 

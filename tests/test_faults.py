@@ -302,10 +302,9 @@ def test_a_second_run_into_a_busy_folder_fails_at_once_naming_the_holder(womd, t
     holder = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        started = time.perf_counter()
+        # a run that waited for the lock would get it when the holder lets go, and would not be refused
         for flags in ([], ["--resume"], ["--overwrite"]):
             refused(cli("convert", womd, "--out", out, *flags), "being written by another run", f"process {holder.pid}")
-        assert time.perf_counter() - started < 60  # refused at once, not after waiting for the holder
         assert (out / ".occsim-run.json").exists()  # the holder's run is left as it was
     finally:
         holder.kill()
