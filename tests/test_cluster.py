@@ -128,5 +128,7 @@ def test_synth_on_dask_writes_the_same_bytes(cluster, tmp_path):
     synthesize(
         tmp_path / "dask", 6, shards=3, seed=5, executor="dask", scheduler=cluster.scheduler_address, progress=False
     )
-    for path in sorted((tmp_path / "local").iterdir()):
+    shards = sorted((tmp_path / "local").glob("*.tfrecord"))
+    assert [p.name for p in shards] == [f"synth-0000{i}-of-00003.tfrecord" for i in range(3)]
+    for path in shards:
         assert path.read_bytes() == (tmp_path / "dask" / path.name).read_bytes()
