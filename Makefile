@@ -23,7 +23,7 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest -q
 
-# Everything but the tests marked slow (TensorFlow, Dask, processes of their own, long reference comparisons).
+# Everything but the tests marked slow (TensorFlow, Dask, processes or servers of their own, long reference comparisons).
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow"
 

@@ -22,6 +22,8 @@ from occsim.occlusion.occlude import occlude
 from occsim.womd.convert import convert
 from tests.factories import small_scenario, write_scenarios
 
+pytestmark = pytest.mark.slow  # S3 and GCS servers of their own, a Dask cluster, TensorFlow
+
 WOMD_PREFIX = "uncompressed/scenario/training"
 """Where WOMD's bucket keeps its training shards, named training.tfrecord-00000-of-01000 and so on."""
 
