@@ -34,7 +34,7 @@ from occsim.occlusion.config import Interest, OccludeConfig
 from occsim.occlusion.egos import egos_of, times_of
 from occsim.occlusion.samples import make_samples
 from occsim.running.local import Executor, Kind, report
-from occsim.running.stage import ShardResult, run_stage
+from occsim.running.stage import ShardResult, run_stage, total
 from occsim.sample import Sample
 from occsim.scene import Scene
 
@@ -281,7 +281,7 @@ def occlude(
             config=config.as_dict(),
             inputs=[{"scenes": storage.absolute(scenes), "scenes_created": source.created}] + inputs,
             shards=[r.entry for r in results],
-            counts=asdict(_total(results)),
+            counts=asdict(total(results, SampleTally())),
         )
 
     run = run_stage(
@@ -301,15 +301,8 @@ def occlude(
         read_ahead=True,
     )
     seconds = time.perf_counter() - started
-    return OccludeSummary(str(out), _total(run.results), run.bytes_out, len(run.results), run.resumed, seconds, config)
-
-
-def _total(results: list[ShardResult]) -> SampleTally:
-    """The counts of a whole samples dataset: its shards' tallies."""
-    tally = SampleTally()
-    for result in results:
-        tally.merge(result.tally)
-    return tally
+    tally = total(run.results, SampleTally())
+    return OccludeSummary(str(out), tally, run.bytes_out, len(run.results), run.resumed, seconds, config)
 
 
 def _kept_shard(task: OccludeTask) -> ShardResult:

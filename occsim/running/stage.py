@@ -53,6 +53,13 @@ class StageRun:
         return sum(r.entry["bytes"] for r in self.results)
 
 
+def total(results: list[ShardResult], into):
+    """``into`` (an empty tally, or one holding the plan's own counts) with every shard's tally added."""
+    for result in results:
+        into.merge(result.tally)
+    return into
+
+
 def run_stage(
     out,
     plan: dict,

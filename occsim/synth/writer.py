@@ -31,7 +31,7 @@ from occsim.datasets.manifest import Manifest, add_counts, file_digest
 from occsim.datasets.output import Written
 from occsim.errors import ArgumentError, OccsimError
 from occsim.running.local import Executor, Kind, report, run_tasks
-from occsim.running.stage import ShardResult, run_stage
+from occsim.running.stage import ShardResult, run_stage, total
 from occsim.synth.layouts import VARIANTS, Layout, layout
 from occsim.synth.traffic import SIGNAL_CAUTION, SIGNAL_GO, SIGNAL_STOP, Traffic, simulate
 from occsim.types import SignalState
@@ -133,10 +133,8 @@ def synthesize(
         config = {"seed": seed, "scenarios": scenarios, "shards": shards}
 
         def record(made: list[ShardResult]) -> Manifest:
-            total = SynthTally()
-            for result in made:
-                total.merge(result.tally)
-            return Manifest("synth", SYNTH_VERSION, config, [], [r.entry for r in made], asdict(total))
+            counts = asdict(total(made, SynthTally()))
+            return Manifest("synth", SYNTH_VERSION, config, [], [r.entry for r in made], counts)
 
         run = run_stage(
             out,

@@ -31,7 +31,7 @@ from occsim.datasets.scenes import (
 )
 from occsim.errors import OccsimError, OnError, RecordError
 from occsim.running.local import Executor, Kind, report
-from occsim.running.stage import ShardResult, run_stage
+from occsim.running.stage import ShardResult, run_stage, total
 from occsim.scene import Scene, Undecoded
 from occsim.types import MapKind, ObjectType
 from occsim.womd.scenario import compile_decoder, decode_scenario, describe_bad_record
@@ -388,7 +388,7 @@ def convert(
     plan = {"config": config, "inputs": described}
 
     def record(results: list[ShardResult]) -> Manifest:
-        shards, tally = [r.entry for r in results], _total(results, skipped)
+        shards, tally = [r.entry for r in results], total(results, Tally(skipped=list(skipped)))
         return Manifest(
             kind="scenes",
             schema_version=SCENES_SCHEMA_VERSION,
@@ -416,15 +416,8 @@ def convert(
         read_ahead=True,
     )
     seconds = time.perf_counter() - started
-    return ConvertSummary(str(out), _total(run.results, skipped), run.bytes_out, len(run.results), run.resumed, seconds)
-
-
-def _total(results: list[ShardResult], skipped: list[dict]) -> Tally:
-    """The counts of a whole dataset: its shards' tallies, and the records skipped while planning."""
-    tally = Tally(skipped=list(skipped))
-    for result in results:
-        tally.merge(result.tally)
-    return tally
+    tally = total(run.results, Tally(skipped=list(skipped)))
+    return ConvertSummary(str(out), tally, run.bytes_out, len(run.results), run.resumed, seconds)
 
 
 def _input_entry(planned: dict, shards: list[dict], skipped: list[dict]) -> dict:
