@@ -5,7 +5,8 @@ official ``Scenario.FromString`` parses them. ``occsim convert`` runs with one
 and with two workers on the same records (the corpus of ``corpus.py``). With
 ``--source s3`` it converts, with one worker, the same files from disk and from a
 bucket on a local S3 server (moto, on 127.0.0.1, in this process), and prints
-the two rates side by side. Each
+the two rates side by side, the plain transfer's beside them, and the peak memory
+of converting from the bucket half the files against all of them. Each
 measurement runs in a fresh process so that its peak RSS is its own, ``--runs``
 times in turn with the others; the fastest run of each counts, and the spread
 (slowest over fastest) shows how noisy the machine was, and so do the cores
@@ -98,7 +99,8 @@ def local_s3(paths: list[Path]) -> Iterator[list[str]]:
 
 
 def compare_sources(args, paths: list[Path], out: Path) -> None:
-    """Convert's rate from disk and from a bucket on a local S3 server, one worker each, same files."""
+    """Convert's rate from disk and from a bucket on a local S3 server, one worker each, same files; and its
+    peak memory from the bucket, on these files and on a quarter of them."""
     bytes_in = sum(p.stat().st_size for p in paths)
     with local_s3(paths) as urls:
         runs = fastest_of(
@@ -109,6 +111,7 @@ def compare_sources(args, paths: list[Path], out: Path) -> None:
                 "fetch": lambda: measure("fetch", urls, out),
             },
         )
+        half = measure("convert1", urls[: len(urls) // 2], out)
     print(f"corpus: {runs['disk']['scenarios']} scenarios, {bytes_in / 1e6:.0f} MB in {len(paths)} files")
     print(f"fastest of {args.runs} runs each, 1 worker, output on disk")
     print(f"{'':34}{'scenarios/s':>12}{'MB/s':>8}{'peak RSS MB':>13}{'spread':>8}")
@@ -122,7 +125,12 @@ def compare_sources(args, paths: list[Path], out: Path) -> None:
     fetch = runs["fetch"]["seconds"]
     print(
         f"the bytes alone, streamed once from the bucket: {bytes_in / 1e6 / fetch:.0f} MB/s; convert from the bucket "
-        f"takes {runs['s3']['seconds'] / fetch:.2f}x that (it reads each file twice: to plan, and to convert)"
+        f"takes {runs['s3']['seconds'] / fetch:.2f}x that (target: little more)"
+    )
+    print(
+        f"peak RSS from the bucket, {len(urls) // 2} vs {len(urls)} files ({half['scenarios']} vs "
+        f"{runs['s3']['scenarios']} scenarios): {half['peak_rss_mb']:.0f} vs {runs['s3']['peak_rss_mb']:.0f} MB "
+        "(target: flat)"
     )
 
 

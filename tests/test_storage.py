@@ -205,9 +205,13 @@ def test_train_and_eval_read_samples_and_scenes_from_a_bucket(s3, local_scenes, 
     assert train_on_samples(f"{root}/scenes", tmp_path / "drawn", draw_workers=0, **options).steps == 2
 
 
+@pytest.mark.parametrize(("interrupted_at", "kept", "decoded_again"), [(7, 2, 4), (9, 3, 1)])
 def test_a_run_interrupted_on_a_bucket_resumes_to_the_rows_of_an_uninterrupted_one(
-    s3, womd_files, local_scenes, monkeypatch
+    s3, womd_files, local_scenes, monkeypatch, interrupted_at, kept, decoded_again
 ):
+    """Files of 5 and 4 records, in shards of 3. Stopped at the 7th record, the first file's two shards are
+    kept and it is not read again; stopped at the 9th, the second file's first shard is kept too, and
+    only its last record is decoded again."""
     import occsim.womd.convert as module
 
     training = _upload_womd(s3, womd_files)
@@ -215,27 +219,90 @@ def test_a_run_interrupted_on_a_bucket_resumes_to_the_rows_of_an_uninterrupted_o
     inputs = [f"{training}/training.tfrecord-0000?-of-00002"]
     real, calls = module.decode_scenario, []
 
-    def interrupt_on_the_seventh(data):
+    def interrupting(data):
         calls.append(1)
-        if len(calls) == 7:
+        if len(calls) == interrupted_at:
             raise KeyboardInterrupt
         return real(data)
 
-    monkeypatch.setattr(module, "decode_scenario", interrupt_on_the_seventh)
+    monkeypatch.setattr(module, "decode_scenario", interrupting)
     with pytest.raises(KeyboardInterrupt):
         convert(inputs, out, shard_size=3, workers=1, progress=False)
-    monkeypatch.setattr(module, "decode_scenario", real)
-    kept = storage.names(out)
-    assert ".occsim-run.json" in kept and "manifest.json" not in kept and LOCK_FILE not in kept
+    left = storage.names(out)
+    assert ".occsim-run.json" in left and "manifest.json" not in left and LOCK_FILE not in left
     with pytest.raises(OccsimError, match="--resume"):
         convert(inputs, out, shard_size=3, workers=1, progress=False)
+    calls.clear()
+    monkeypatch.setattr(module, "decode_scenario", lambda data: calls.append(1) or real(data))
     summary = convert(inputs, out, shard_size=3, workers=1, progress=False, resume=True)
-    assert summary.shards_resumed == 2
+    assert (summary.shards_resumed, len(calls)) == (kept, decoded_again)
     assert table_of(out).equals(table_of(local_scenes))
     with pytest.raises(OccsimError, match="--overwrite"):
         convert(inputs, out, shard_size=3, workers=1, progress=False)
     convert(inputs, out, shard_size=3, workers=1, progress=False, overwrite=True)
     assert table_of(out).equals(table_of(local_scenes))
+
+
+def test_convert_streams_each_bucket_input_once_into_the_shards_of_a_local_run(
+    s3, womd_files, local_scenes, monkeypatch
+):
+    import occsim.womd.convert as module
+
+    training = _upload_womd(s3, womd_files)
+    out = f"{training.split('/uncompressed')[0]}/scenes"
+    monkeypatch.setattr(module, "scan_records", lambda path: pytest.fail(f"{path} was read through to plan"))
+    fetched: dict[str, int] = {}
+    real_open = storage.open_read
+
+    def counting(place, block=None):
+        f = real_open(place, block)
+        read = f.read
+
+        def counted(*args):
+            data = read(*args)
+            fetched[place] = fetched.get(place, 0) + len(data)
+            return data
+
+        f.read = counted
+        return f
+
+    monkeypatch.setattr(storage, "open_read", counting)
+    convert([f"{training}/training.tfrecord-*"], out, shard_size=3, workers=1, progress=False)
+    for file in womd_files:
+        url = f"{training}/{file.name}"
+        assert file.stat().st_size <= fetched[url] <= file.stat().st_size + storage.HEAD_BLOCK
+
+    def shards(dataset) -> list[tuple]:
+        manifest = json.loads(storage.read_bytes(storage.join(str(dataset), "manifest.json")))
+        return [(s["file"], s["rows"], s["sha256"], s["first_record"], s["records"]) for s in manifest["shards"]]
+
+    assert shards(out) == shards(local_scenes)
+    local, remote = (json.loads(storage.read_bytes(storage.join(str(d), "manifest.json"))) for d in (local_scenes, out))
+    assert [{**i, "path": None} for i in remote["inputs"]] == [{**i, "path": None} for i in local["inputs"]]
+
+
+def test_damaged_and_empty_files_in_a_bucket_are_skipped_past_as_on_disk(s3, tmp_path):
+    from occsim.womd.tfrecord import frame
+
+    good = [small_scenario(i).SerializeToString() for i in range(4)]
+    data = bytearray(b"".join(frame(r) for r in good))
+    data[sum(len(frame(r)) for r in good[:2]) + 3] ^= 0xFF  # the third record's length header
+    damaged, empty = tmp_path / "training.tfrecord-00000-of-00002", tmp_path / "training.tfrecord-00001-of-00002"
+    damaged.write_bytes(bytes(data))
+    empty.write_bytes(b"")
+    root = s3.new()
+    urls = [s3.put(path, f"{root}/{path.name}") for path in (damaged, empty)]
+    with pytest.raises(OccsimError, match=re.escape(f"{urls[0]}, record 2")):
+        convert(urls[:1], f"{root}/failed", workers=1, progress=False)
+    sources = {"disk": ([str(damaged), str(empty)], tmp_path / "out"), "bucket": (urls, f"{root}/out")}
+    runs = {where: convert(i, out, workers=1, on_error="skip", progress=False) for where, (i, out) in sources.items()}
+    assert table_of(f"{root}/out").equals(table_of(tmp_path / "out"))
+    for summary in runs.values():
+        inputs = json.loads(storage.read_bytes(storage.join(summary.out, "manifest.json")))["inputs"]
+        counts = [(i["records"], i["used"], i["skipped"], i["unreadable_from"]) for i in inputs]
+        assert counts == [(2, 2, 0, 2), (0, 0, 0, 0)]
+        assert [(s["record"], s["rest_of_file"]) for s in summary.tally.skipped] == [(2, True), (0, True)]
+        assert summary.tally.skipped[1]["reason"].startswith("the file is empty")
 
 
 def test_a_bucket_folder_held_by_a_live_run_is_refused_and_a_stale_lock_is_taken_over(s3, womd_files):

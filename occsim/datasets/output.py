@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import fnmatch
 import json
 import os
+import re
 import socket
 import sys
 import threading
@@ -125,8 +127,16 @@ def _locked_remote(folder: str) -> Iterator[None]:
         storage.remove(lock)
 
 
+def _matching(names: list[str], listed: set[str]) -> list[str]:
+    """The ``names`` that ``listed`` holds, as names or as patterns (``*``) of a task's shards."""
+    patterns = [fnmatch.translate(p) for p in listed if "*" in p]
+    matches = re.compile("|".join(patterns)).match if patterns else lambda _: False
+    return [n for n in names if n in listed or matches(n)]
+
+
 def _listed(folder: str, names: list[str]) -> set[str]:
-    """The files of ``folder`` that occsim wrote: its bookkeeping, and the shards its manifest or run file lists."""
+    """The files of ``folder`` that occsim wrote: its bookkeeping, and the shards (or patterns of a task's
+    shards) that its manifest or run file lists."""
     shards: set[str] = set()
     if MANIFEST in names:
         shards |= {s["file"] for s in Manifest.read(folder).shards}
@@ -149,6 +159,8 @@ def claim_output(
     folder: str | os.PathLike, plan: dict, shard_names: list[str], resume: bool, overwrite: bool
 ) -> Iterator[set[str]]:
     """Hold ``folder`` for a run that follows ``plan`` and writes ``shard_names``; yield the shards already done.
+
+    A name may be a pattern (``*``), for a task that makes as many shards as its input holds.
 
     The folder is locked for the run. Only files occsim wrote are ever removed:
     those its manifest or run file lists. Anything else makes the folder refused,
@@ -179,7 +191,8 @@ def claim_output(
 
 def _prepare(folder: str, plan: dict, shard_names: list[str], resume: bool, overwrite: bool) -> set[str]:
     names = [n for n in storage.names(folder) if n != LOCK_FILE]
-    foreign = [n for n in names if n not in _listed(folder, names)]
+    owned = set(_matching(names, _listed(folder, names)))
+    foreign = [n for n in names if n not in owned]
     if foreign:
         raise OccsimError(
             f"{folder} holds files that occsim did not write ({', '.join(foreign[:3])}"
@@ -211,7 +224,7 @@ def _prepare(folder: str, plan: dict, shard_names: list[str], resume: bool, over
     _write_json(storage.join(folder, RUN_FILE), {"plan": plan, "shards": shard_names})
     storage.remove(storage.join(folder, MANIFEST))
     done = set()
-    for name in sorted(set(names) & set(shard_names)):
+    for name in sorted(_matching(names, set(shard_names))):
         path = storage.join(folder, name)
         damage = _damage(path) if name.endswith(".parquet") else None  # others are whole once named
         if damage:

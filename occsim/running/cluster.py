@@ -35,7 +35,7 @@ def _client(executor):
     return Client(cluster), cluster
 
 
-def run_on_dask(fn, tasks: Sequence[Any], sizes: Sequence[int], executor, bar) -> list[Any]:
+def run_on_dask(fn, tasks: Sequence[Any], sizes: Sequence[int | None], executor, bar) -> list[Any]:
     """Submit one Dask task per task, update ``bar`` as they finish, return the results in order."""
     from distributed import as_completed
 
@@ -48,7 +48,7 @@ def run_on_dask(fn, tasks: Sequence[Any], sizes: Sequence[int], executor, bar) -
             for future in as_completed(futures):
                 i = index[future.key]
                 results[i] = future.result()
-                bar.update(sizes[i])
+                bar.update(sizes[i] or 0)
         except BaseException:
             client.cancel(futures)
             raise

@@ -111,7 +111,7 @@ class Executor:
 def run_tasks(
     fn: Callable[[Any], Any],
     tasks: Sequence[Any],
-    sizes: Sequence[int],
+    sizes: Sequence[int | None],
     executor: Executor,
     desc: str,
     unit: str,
@@ -119,12 +119,23 @@ def run_tasks(
 ) -> list[Any]:
     """Run ``fn`` on every task and return the results in task order.
 
-    ``sizes`` gives each task's units of work, for the progress bar. The first
+    ``sizes`` gives each task's units of work, for the progress bar (``None``: not known before it runs;
+    the bar then has no total). A ``unit`` of ``"B"`` counts bytes, shown as kB, MB and GB. The first
     task to raise stops the run: the others are cancelled and the error
     propagates, so a stage never carries on past a failure it was told to stop at.
     """
+
     def new_bar():
-        return tqdm(total=sum(sizes), desc=desc, unit=unit, disable=not progress, dynamic_ncols=True, smoothing=0.1)
+        total = None if None in sizes else sum(sizes)
+        return tqdm(
+            total=total,
+            desc=desc,
+            unit=unit,
+            unit_scale=unit == "B",
+            disable=not progress,
+            dynamic_ncols=True,
+            smoothing=0.1,
+        )
 
     if executor.kind == Kind.dask:
         with new_bar() as bar:

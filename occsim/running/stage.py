@@ -77,6 +77,7 @@ def run_stage(
     progress: bool,
     before: Callable[[], None] | None = None,
     read_ahead: bool = False,
+    pending: Callable[[Any, set[str]], Any | None] | None = None,
 ) -> StageRun:
     """Run a stage's ``tasks`` into ``out`` and write the manifest that ``record`` makes of their results.
 
@@ -86,15 +87,24 @@ def run_stage(
     progress bar. ``before`` runs once when there is work to do (compiling a decoder). With
     ``read_ahead``, when this process runs the tasks one after the other, each task is told the
     input of the next (``then``, from the next task's ``source``), so that its reading begins early.
+
+    A task whose ``shard`` is a pattern (``*``) makes several shards, as many as its input holds, and
+    its ``work`` and ``kept`` give a list of results. ``pending`` says what is left of a task, given the
+    shards already done: the task to run (told which of its shards to keep), or ``None`` when
+    nothing is; without it a task is done when its shard is.
     """
     with claim_output(out, plan, [t.shard for t in tasks], resume, overwrite) as done:
-        todo = [t for t in tasks if t.shard not in done]
+        left = {t.shard: pending(t, done) if pending else (None if t.shard in done else t) for t in tasks}
+        todo = [t for t in left.values() if t is not None]
         if todo and before is not None:
             before()
         if read_ahead and executor.kind == Kind.local and executor.count == 1:
             todo = [replace(t, then=following.source) for t, following in zip(todo, todo[1:])] + todo[-1:]
         made = run_tasks(work, todo, [size(t) for t in todo], executor, desc, unit, progress)
-        by_shard = {r.entry["file"]: r for r in made}
-        results = [by_shard[t.shard] if t.shard in by_shard else kept(t) for t in tasks]
+        by_task = {t.shard: result for t, result in zip(todo, made)}
+        results = []
+        for task in tasks:
+            result = by_task[task.shard] if task.shard in by_task else kept(task)
+            results.extend(result if isinstance(result, list) else [result])
         finish(out, record(results))
     return StageRun(results, len(done))

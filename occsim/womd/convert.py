@@ -14,7 +14,7 @@ import os
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
@@ -92,11 +92,11 @@ class Tally:
 
 @dataclass(frozen=True)
 class ShardTask:
-    """Records ``start <= index < stop`` of one input file, into one shard."""
+    """Records ``start <= index < stop`` of one input file, into one shard; or, with ``parts``, the whole file."""
 
     path: str
     start: int
-    stop: int
+    stop: int | None
     shard: str
     out: str
     on_error: str
@@ -106,11 +106,21 @@ class ShardTask:
     then: tuple[str, int] | None = None
     """The input file, and offset, that this process reads next when it runs the tasks in turn: its transfer
     begins early."""
+    parts: int = 0
+    """When not 0, the task is its whole file, read once and cut into shards of ``parts`` records as it goes
+    (``shard`` is their pattern, and the file's record count is not known before): a file in a bucket,
+    which planning does not read."""
+    kept: tuple[str, ...] = ()
+    """The shards of a whole-file task that an earlier run finished, which it takes back instead of making."""
 
     @property
     def source(self) -> tuple[str, int]:
         """Where this task's reading begins: its input file, and the byte offset of its first record."""
         return self.path, self.offset
+
+    def part(self, index: int, start: int) -> ShardTask:
+        """Shard ``index`` of a whole-file task, from record ``start`` on."""
+        return replace(self, start=start, shard=self.shard.replace("*", f"{index:05d}"), parts=0, kept=())
 
 
 @dataclass
@@ -199,63 +209,137 @@ def resolve_inputs(inputs: list[str]) -> list[str]:
     return list(dict.fromkeys(storage.absolute(p) for p in files))
 
 
-def _convert_shard(task: ShardTask) -> ShardResult:
-    """Decode one shard's records and write them; the unit of work of ``convert``."""
-    tally = Tally()
-    writer = ShardWriter(storage.join(task.out, task.shard), SCENES_SCHEMA, SPLIT_COLUMNS)
+class _Records:
+    """The records a task reads, taken a shard at a time: each with the CRC it carries (for the shard's
+    fingerprint), and what stopped the file's reading under ``--on-error skip``."""
+
+    def __init__(self, task: ShardTask):
+        self.task = task
+        self.stopped: RecordError | None = None
+        self._crc = b""
+        self._ahead: tuple | None = None
+        recover = task.on_error == OnError.skip
+        self._items = read_records(task.path, task.start, task.stop, recover=recover, digest=self, offset=task.offset)
+
+    def update(self, crc: bytes) -> None:
+        """What :func:`read_records` calls with each record's stored CRC, just before it yields the record."""
+        self._crc = crc
+
+    def _pull(self) -> tuple | None:
+        try:
+            index, data = next(self._items)
+        except StopIteration:
+            return None
+        except RecordError as error:
+            if self.task.on_error == OnError.fail or error.index < self.task.start:
+                raise
+            self.stopped = error  # the file cannot be read past this record: what came before is kept
+            return None
+        return index, data, self._crc
+
+    def more(self) -> bool:
+        """Whether a record is left to take (reading it ahead)."""
+        if self._ahead is None:
+            self._ahead = self._pull()
+        return self._ahead is not None
+
+    def take(self, count: int) -> Iterator[tuple[int, bytes | RecordError, bytes]]:
+        """Up to ``count`` records, as ``(index, data or the error of a record whose CRC fails, stored CRC)``."""
+        for _ in range(count):
+            if not self.more():
+                return
+            item, self._ahead = self._ahead, None
+            yield item
+
+
+def _convert_shard(task: ShardTask) -> ShardResult | list[ShardResult]:
+    """Decode a shard's records and write them, or a whole file's into its shards; the unit of work of
+    ``convert``."""
     if task.then is not None:
         storage.start_stream(*task.then)
+    records = _Records(task)
+    if not task.parts:
+        return _write_shard(task, records, task.stop - task.start)
+    results: list[ShardResult] = []
+    while True:
+        last = results[-1].entry if results else {"first_record": 0, "records": 0}
+        part = task.part(len(results), last["first_record"] + last["records"])
+        if part.shard in task.kept:
+            results.append(_kept_shard(part))
+            report(sum(len(data) + 16 for _, data, _ in records.take(results[-1].entry["records"])))
+        else:
+            results.append(_write_shard(part, records, task.parts, count_bytes=True))
+        if not records.more():
+            return results
+
+
+def _write_shard(task: ShardTask, records: _Records, count: int, count_bytes: bool = False) -> ShardResult:
+    """The next ``count`` of ``records`` (fewer where the file ends), decoded into ``task``'s shard.
+
+    Progress counts scenarios, or input bytes with ``count_bytes`` (a whole-file task, whose records
+    are not counted before).
+    """
+    tally = Tally()
+    writer = ShardWriter(storage.join(task.out, task.shard), SCENES_SCHEMA, SPLIT_COLUMNS)
     batch: list[Scene] = []
     crcs = hashlib.sha256()
+    taken = reported = 0
 
     def flush():
-        nonlocal batch
+        nonlocal batch, reported
         writer.write(scenes_to_table(batch, task.exact_positions))
-        report(len(batch))
-        batch = []
+        report(tally.bytes_in - reported if count_bytes else len(batch))
+        batch, reported = [], tally.bytes_in
 
     def skip(error: RecordError):
-        if task.on_error == "fail":
+        if task.on_error == OnError.fail:
             raise error
         tally.skipped.append({"path": error.path, "record": error.index, "reason": error.reason})
 
     try:
-        try:
-            records = read_records(
-                task.path, task.start, task.stop, recover=task.on_error == "skip", digest=crcs, offset=task.offset
-            )
-            for index, data in records:
-                if isinstance(data, RecordError):
-                    skip(data)
-                    continue
-                tally.bytes_in += len(data) + 16
-                try:
-                    scene = decode_scenario(data)
-                    scene.validate()
-                    check_positions(scene)
-                except WireError as exc:
-                    skip(RecordError(task.path, index, describe_bad_record(data, exc)))
-                    continue
-                except ValueError as exc:  # an unknown type code, a position beyond millimetre storage
-                    skip(RecordError(task.path, index, str(exc)))
-                    continue
-                tally.add_scene(scene)
-                batch.append(scene)
-                if len(batch) == STORAGE.rows_per_group:
-                    flush()
-        except RecordError as error:
-            if task.on_error == "fail" or error.index < task.start:
-                raise
-            # the file cannot be read past this record: count it, keep what came before
-            tally.skipped.append({"path": error.path, "record": error.index, "reason": error.reason})
+        for index, data, crc in records.take(count):
+            taken += 1
+            crcs.update(crc)
+            if isinstance(data, RecordError):
+                skip(data)
+                continue
+            tally.bytes_in += len(data) + 16
+            try:
+                scene = decode_scenario(data)
+                scene.validate()
+                check_positions(scene)
+            except WireError as exc:
+                skip(RecordError(task.path, index, describe_bad_record(data, exc)))
+                continue
+            except ValueError as exc:  # an unknown type code, a position beyond millimetre storage
+                skip(RecordError(task.path, index, str(exc)))
+                continue
+            tally.add_scene(scene)
+            batch.append(scene)
+            if len(batch) == STORAGE.rows_per_group:
+                flush()
+        if not records.more() and records.stopped is not None:
+            tally.skipped.append(_rest_skipped(records.stopped))
         if batch:
             flush()
         rows = writer.rows
-        written = writer.close({"occsim.tally": json.dumps(asdict(tally)), "occsim.crc_digest": crcs.hexdigest()})
+        footer = {
+            "occsim.tally": json.dumps(asdict(tally)),
+            "occsim.crc_digest": crcs.hexdigest(),
+            "occsim.records": str(taken),
+        }
+        written = writer.close(footer)
     except BaseException:
         writer.abort()
         raise
+    task = replace(task, stop=task.start + taken)
     return ShardResult.of(task.shard, rows, written, tally, **_entry_fields(task, crcs.hexdigest()))
+
+
+def _rest_skipped(error: RecordError) -> dict:
+    """The skipped entry of a file that cannot be read past the record ``error`` names."""
+    reason = f"{error.reason}; the file cannot be read past it"
+    return {"path": error.path, "record": error.index, "reason": reason, "rest_of_file": True}
 
 
 def _entry_fields(task: ShardTask, crc_digest: str) -> dict:
@@ -275,8 +359,12 @@ def plan_convert(
 
     Under ``on_error="skip"`` a file that cannot be read to its end (empty, not a
     TFRecord, a damaged length header or GZIP stream) gives the records before the
-    damage, and the rest of it is listed as skipped, with the reason. Files in a bucket are
-    scanned several at a time, since each is streamed through.
+    damage, and the rest of it is listed as skipped, with the reason.
+
+    Each file is scanned for its records' framing, and cut into shards of ``shard_size``
+    records. When the inputs include a file in a bucket, which would have to be streamed through
+    to be scanned, each file is instead one task that reads it once and cuts it as it goes, into
+    the same shards (with ``limit``, which needs the counts, bucket files are scanned, several at a time).
     """
     if shard_size < 1:
         raise OccsimError(f"--shard-size must be at least 1 (got {shard_size})")
@@ -284,9 +372,11 @@ def plan_convert(
         raise OccsimError(f"--limit must be at least 1 (got {limit})")
     if on_error not in tuple(OnError):
         raise OccsimError(f"--on-error must be one of {', '.join(OnError)} (got {on_error!r})")
+    paths = resolve_inputs(inputs)
+    if limit is None and any(map(storage.is_remote, paths)):
+        return _plan_files(paths, out, shard_size, on_error, exact_positions)
     tasks, described, skipped = [], [], []
     remaining = limit
-    paths = resolve_inputs(inputs)
     for i, (path, (records, error, starts)) in enumerate(zip(paths, _scanned(paths))):
         if remaining is not None and remaining <= 0:
             break
@@ -294,23 +384,32 @@ def plan_convert(
             raise error
         take = records if remaining is None else min(records, remaining)
         if error is not None and take == records:
-            skipped.append(
-                {
-                    "path": error.path,
-                    "record": error.index,
-                    "reason": f"{error.reason}; the file cannot be read past it",
-                    "rest_of_file": True,
-                }
-            )
+            skipped.append(_rest_skipped(error))
         if remaining is not None:
             remaining -= take
-        described.append({"path": path, "bytes": storage.size(path), "records": records, "taken": take})
+        described.append({"path": path, "bytes": storage.size(path), "records": records})
         for part, start in enumerate(range(0, take, shard_size)):
             stop = min(start + shard_size, take)
-            shard = f"scenes-{i:05d}-{part:05d}.parquet"
             offset = starts[start] if starts else 0
-            tasks.append(ShardTask(path, start, stop, shard, out, on_error, exact_positions, offset))
+            tasks.append(ShardTask(path, start, stop, _shard(i, part), out, on_error, exact_positions, offset))
     return tasks, described, skipped
+
+
+def _plan_files(
+    paths: list[str], out: str, shard_size: int, on_error: str, exact_positions: bool
+) -> tuple[list[ShardTask], list[dict], list[dict]]:
+    """A task for each whole file, which reads it once: the plan when the inputs include a file in a bucket,
+    whose reading through only to count its records would double the transfer."""
+    tasks = [
+        ShardTask(path, 0, None, _shard(i, "*"), out, on_error, exact_positions, parts=shard_size)
+        for i, path in enumerate(paths)
+    ]
+    return tasks, [{"path": path, "bytes": storage.size(path), "records": None} for path in paths], []
+
+
+def _shard(file: int, part: int | str) -> str:
+    """The name of shard ``part`` of input file ``file`` (or, with ``"*"``, the pattern of all its shards)."""
+    return f"scenes-{file:05d}-{part if part == '*' else f'{part:05d}'}.parquet"
 
 
 _SCANS = 16
@@ -398,22 +497,40 @@ def convert(
             counts=asdict(tally),
         )
 
+    whole: dict[str, list[ShardTask]] = {}
+    """The whole-file tasks that an earlier run finished: their shards."""
+
+    def pending(task: ShardTask, done: set[str]) -> ShardTask | None:
+        if not task.parts:
+            return None if task.shard in done else task
+        parts, complete = _finished_parts(task, done)
+        if complete:
+            whole[task.shard] = parts
+            return None
+        return replace(task, kept=tuple(p.shard for p in parts))
+
+    def kept(task: ShardTask) -> ShardResult | list[ShardResult]:
+        return [_kept_shard(p) for p in whole[task.shard]] if task.parts else _kept_shard(task)
+
+    by_bytes = any(t.parts for t in tasks)  # whole files: their records are not counted before
+    file_bytes = {entry["path"]: entry["bytes"] for entry in described}
     run = run_stage(
         out,
         plan,
         tasks,
         _convert_shard,
-        _kept_shard,
+        kept,
         record,
         runner,
-        size=lambda t: t.stop - t.start,
+        size=lambda t: file_bytes[t.path] if t.parts else t.stop - t.start,
         desc="convert",
-        unit=" scenarios",
+        unit="B" if by_bytes else " scenarios",
         resume=resume,
         overwrite=overwrite,
         progress=progress,
         before=lambda: compile_decoder(announce=progress),
         read_ahead=True,
+        pending=pending,
     )
     seconds = time.perf_counter() - started
     tally = total(run.results, Tally(skipped=list(skipped)))
@@ -427,10 +544,11 @@ def _input_entry(planned: dict, shards: list[dict], skipped: list[dict]) -> dict
     h = hashlib.sha256()  # the fingerprint of its records: its shards' digests of record CRCs, in order
     for shard in mine:
         h.update(bytes.fromhex(shard["crc_digest"]))
+    records = planned["records"]
     entry = {
         "path": path,
         "bytes": planned["bytes"],
-        "records": planned["records"],
+        "records": sum(s["records"] for s in mine) if records is None else records,
         "used": sum(s["rows"] for s in mine),
         "skipped": sum(s["path"] == path and not s.get("rest_of_file") for s in skipped),
         "crc_digest": h.hexdigest(),
@@ -444,10 +562,26 @@ def _input_entry(planned: dict, shards: list[dict], skipped: list[dict]) -> dict
 def _kept_shard(task: ShardTask) -> ShardResult:
     """The result of a shard a previous run finished, from its own footer."""
     path = storage.join(task.out, task.shard)
-    meta = parquet_file(path).metadata
-    tally = json.loads(meta.metadata[b"occsim.tally"]) if meta.metadata and b"occsim.tally" in meta.metadata else None
-    if tally is None or b"occsim.crc_digest" not in meta.metadata:
+    footer = parquet_file(path).metadata
+    meta = footer.metadata or {}
+    if not {b"occsim.tally", b"occsim.crc_digest", b"occsim.records"} <= meta.keys():
         raise OccsimError(f"{path} was not written by this version of occsim; pass --overwrite to start again")
     written = Written(storage.size(path), file_digest(path))
-    fields = _entry_fields(task, meta.metadata[b"occsim.crc_digest"].decode())
-    return ShardResult.of(task.shard, meta.num_rows, written, Tally(**tally), **fields)
+    task = replace(task, stop=task.start + int(meta[b"occsim.records"]))
+    fields = _entry_fields(task, meta[b"occsim.crc_digest"].decode())
+    tally = Tally(**json.loads(meta[b"occsim.tally"]))
+    return ShardResult.of(task.shard, footer.num_rows, written, tally, **fields)
+
+
+def _finished_parts(task: ShardTask, done: set[str]) -> tuple[list[ShardTask], bool]:
+    """Of a whole-file task, the shards an earlier run finished, from the first on, and whether they are all
+    of its file: the last holds fewer records than a shard takes, or the file could not be read past it."""
+    parts: list[ShardTask] = []
+    while (part := task.part(len(parts), 0)).shard in done:
+        meta = parquet_file(storage.join(task.out, part.shard)).metadata.metadata
+        records, tally = int(meta[b"occsim.records"]), json.loads(meta[b"occsim.tally"])
+        start = parts[-1].stop if parts else 0
+        parts.append(replace(part, start=start, stop=start + records))
+        if records < task.parts or any(s.get("rest_of_file") for s in tally["skipped"]):
+            return parts, True
+    return parts, False
