@@ -23,6 +23,7 @@ import glob as local_glob
 import io
 import os
 import queue
+import shutil
 import tempfile
 import threading
 from collections.abc import Iterator
@@ -98,6 +99,18 @@ def name_of(place: Location) -> str:
     return location(place).rstrip("/").rsplit("/", 1)[-1]
 
 
+def parent(place: Location) -> str:
+    """The folder that holds ``place``."""
+    place = location(place)
+    return place.rsplit("/", 1)[0] if is_remote(place) else os.path.dirname(place) or "."
+
+
+def as_path(place: Location) -> str | Path:
+    """What occsim returns for a location it wrote: a Path on disk, the URL (a string) in a bucket."""
+    place = location(place)
+    return place if is_remote(place) else Path(place)
+
+
 def _filesystem(scheme: str):
     """fsspec's filesystem for a scheme: its own cache keeps one per process, and makes a new one in a forked
     worker, whose parent's connections it must not share."""
@@ -107,9 +120,7 @@ def _filesystem(scheme: str):
         # listings are not cached: several processes write into one prefix, and each must see the others' objects
         return fsspec.filesystem(scheme, use_listings_cache=False)
     except ImportError:
-        raise OccsimError(
-            f"{scheme}:// needs {REMOTE[scheme]}: pip install 'occsim[cloud]'"
-        ) from None
+        raise OccsimError(f"{scheme}:// needs {REMOTE[scheme]}: pip install 'occsim[cloud]'") from None
 
 
 def _remote(url: str):
@@ -242,6 +253,20 @@ def remove(place: Location) -> None:
         fs.rm_file(path)
 
 
+def remove_tree(place: Location) -> None:
+    """Delete a file, or a folder and everything below it, if it is there."""
+    place = location(place)
+    if not is_remote(place):
+        if os.path.isdir(place):
+            shutil.rmtree(place)
+        else:
+            Path(place).unlink(missing_ok=True)
+        return
+    fs, path = _remote(place)
+    with naming(place), contextlib.suppress(FileNotFoundError):
+        fs.rm(path, recursive=True)
+
+
 def read_bytes(place: Location) -> bytes:
     place = location(place)
     if not is_remote(place):
@@ -305,6 +330,55 @@ def written(place: Location) -> Iterator[str]:
         upload(tmp, place)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def local_copy(folder: Location, parts: tuple[str, ...] = ()) -> Iterator[str]:
+    """A local folder holding the files of ``folder`` (with ``parts``, only those of these files and folders
+    in it): ``folder`` itself on disk; for a bucket, a temporary folder they are downloaded into, removed
+    when the block ends."""
+    folder = location(folder)
+    if not is_remote(folder):
+        yield folder
+        return
+    with tempfile.TemporaryDirectory(prefix="occsim-") as tmp:
+        fs, root = _remote(folder)
+        with naming(folder):
+            for path in [p for part in parts or ("",) for p in fs.find(f"{root}/{part}".rstrip("/"))]:
+                target = os.path.join(tmp, path[len(root) + 1 :])
+                os.makedirs(os.path.dirname(target), exist_ok=True)
+                fs.get_file(path, target)
+        yield tmp
+
+
+@contextlib.contextmanager
+def worked_in(folder: Location, last: tuple[str, ...] = ()) -> Iterator[str]:
+    """A local folder to make and change the files of ``folder`` in: ``folder`` itself on disk; for a
+    bucket, a :func:`local_copy` of it, whose new and changed files are uploaded when the block ends,
+    however it ends (so that work done is kept, as on disk), those named in ``last`` after the others,
+    and whose files removed in the block are then removed from the bucket. A writer's partial files
+    (named ``.*``) stay local."""
+    folder = location(folder)
+    if not is_remote(folder):
+        yield folder
+        return
+    with local_copy(folder) as tmp:
+        before = _versions(tmp)
+        try:
+            yield tmp
+        finally:
+            now = _versions(tmp)
+            for name in sorted((n for n in now if now[n] != before.get(n)), key=lambda n: (n in last, n)):
+                upload(os.path.join(tmp, name), f"{folder}/{name}")
+            for name in sorted(set(before) - set(now)):
+                remove(f"{folder}/{name}")
+
+
+def _versions(root: str) -> dict[str, tuple]:
+    """The :func:`version` of each file below a local folder but a writer's partial ones, by its path in it."""
+    return {
+        Path(p).relative_to(root).as_posix(): version(p) for p in files_below(root) if not name_of(p).startswith(".")
+    }
 
 
 def spool(place: Location) -> str:
