@@ -29,7 +29,7 @@ from occsim.errors import OccsimError
 from occsim.model import backend, metrics
 from occsim.model.config import Variant
 from occsim.model.draws import SceneDraws
-from occsim.model.prior import OccupancyPrior
+from occsim.model.prior import PRIOR_FILE, OccupancyPrior
 from occsim.occlusion.config import OccludeConfig
 from occsim.sample import Sample
 from occsim.types import ObjectType
@@ -51,10 +51,11 @@ def model_config_of(config: str, variant: str):
 
     from occsim.model.config import ModelConfig
 
-    path = Path(config)
     try:
         base = (
-            ModelConfig.from_dict(json.loads(path.read_text())) if path.suffix == ".json" else ModelConfig.named(config)
+            ModelConfig.from_dict(json.loads(storage.read_bytes(config)))
+            if config.endswith(".json")
+            else ModelConfig.named(config)
         )
     except (OSError, ValueError, json.JSONDecodeError) as exc:
         raise OccsimError(f"--config {config}: {exc}") from None
@@ -140,6 +141,10 @@ def train_on_samples(
     """Train a variant into the run folder ``out`` on a samples dataset, streaming it, or on a scenes
     dataset, drawing its samples afresh every epoch.
 
+    A run folder in a bucket is worked on in a local copy (:func:`occsim.storage.worked_in`), uploaded
+    when the call ends, however it ends: its rules are those of a folder on disk, and its run file is
+    uploaded last, so that a run whose upload was cut off is not taken for one.
+
     ``samples`` is a samples dataset (``occsim occlude``), or a scenes dataset (``occsim
     convert``) whose samples are made while training, with the options of ``draw`` (default:
     occlude's) by ``draw_workers`` processes (:class:`~occsim.model.draws.SceneDraws`).
@@ -149,25 +154,26 @@ def train_on_samples(
     """
     if variant not in tuple(Variant):
         raise OccsimError(f"--variant must be one of {', '.join(Variant)} (got {variant!r})")
-    out = Path(out)
-    if out.exists() and not out.is_dir():
+    out = storage.location(out)
+    if storage.is_file(out):
         raise OccsimError(f"{out} is a file; --out takes a folder for the run")
     examples, info = _training_examples(samples, variant, occupancy_pos_weight, draw, draw_workers, train_options)
     info = {"variant": variant, "samples": storage.absolute(samples), "config": config, **info}
-    _claim_run(out, samples, info, resume)
-    weight = _occupancy_pos_weight(samples, occupancy_pos_weight)
-    if weight is not None:
-        train_options["occupancy_pos_weight"] = weight
-    if variant == Variant.prior:
-        OccupancyPrior.fit(examples.dataset).save(out)
-        return TrainSummary(str(out), variant, 0, len(examples.dataset), 0.0, {})
     try:
-        model_config = model_config_of(config, variant)
-        result = _train_network(examples, out, model_config, train_options, steps, epochs, resume, progress)
+        with storage.worked_in(out, last=(RUN_INFO,)) as local:
+            _claim_run(out, Path(local), samples, info, resume)
+            weight = _occupancy_pos_weight(samples, occupancy_pos_weight)
+            if weight is not None:
+                train_options["occupancy_pos_weight"] = weight
+            if variant == Variant.prior:
+                OccupancyPrior.fit(examples.dataset).save(Path(local))
+                return TrainSummary(out, variant, 0, len(examples.dataset), 0.0, {})
+            model_config = model_config_of(config, variant)
+            result = _train_network(examples, out, local, model_config, train_options, steps, epochs, resume, progress)
     finally:
         if isinstance(examples, SceneDraws):
             examples.close()
-    return TrainSummary(str(out), variant, result.steps, result.samples, result.samples_per_second, result.loss)
+    return TrainSummary(out, variant, result.steps, result.samples, result.samples_per_second, result.loss)
 
 
 class _Stream:
@@ -205,24 +211,33 @@ def _training_examples(
     return _Stream(dataset), {}
 
 
-def _claim_run(out: Path, samples: str | Path, info: dict, resume: bool) -> None:
-    """Make ``out`` the run folder of ``info``: a new one, or the same run resumed."""
-    if (out / RUN_INFO).exists():
+def _claim_run(out: str, local: Path, samples: str | Path, info: dict, resume: bool) -> None:
+    """Make ``out``, worked on in the folder ``local``, the run folder of ``info``: a new one, or the same run
+    resumed."""
+    if (local / RUN_INFO).exists():
         if not resume:
             raise OccsimError(f"{out} already holds a run; pass --resume to continue it, or train into a new folder")
-        changed = differences(json.loads((out / RUN_INFO).read_text()), info)
+        changed = differences(json.loads((local / RUN_INFO).read_text()), info)
         if changed:
             raise OccsimError(
                 f"{out} was trained otherwise ({'; '.join(changed)}); resume it with the same samples, "
                 "--variant and --config, or train into a new folder"
             )
-    out.mkdir(parents=True, exist_ok=True)
-    (out / SAMPLES_MANIFEST).write_bytes(storage.read_bytes(storage.join(samples, MANIFEST)))
-    (out / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
+    local.mkdir(parents=True, exist_ok=True)
+    (local / SAMPLES_MANIFEST).write_bytes(storage.read_bytes(storage.join(samples, MANIFEST)))
+    (local / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
 
 
-def _train_network(examples, out: Path, model_config, train_options: dict, steps, epochs, resume: bool, progress: bool):
-    """Train the network on ``examples`` into ``out``; the training's result."""
+def _named(exc: Exception, local: str | Path, place: str) -> str:
+    """The message of an error about a local copy of ``place``, naming ``place`` instead."""
+    return str(exc).replace(str(local), place)
+
+
+def _train_network(
+    examples, out: str, local: str, model_config, train_options: dict, steps, epochs, resume: bool, progress: bool
+):
+    """Train the network on ``examples`` into the run folder ``out``, worked on in ``local``; the training's
+    result."""
     backend.load()
     from occsim.model.config import TrainConfig
     from occsim.model.training import train
@@ -234,7 +249,7 @@ def _train_network(examples, out: Path, model_config, train_options: dict, steps
     try:
         return train(
             examples,
-            out,
+            local,
             model_config,
             train_config,
             steps=steps,
@@ -244,9 +259,9 @@ def _train_network(examples, out: Path, model_config, train_options: dict, steps
             new_each_epoch=isinstance(examples, SceneDraws),
         )
     except FileExistsError as exc:
-        raise OccsimError(f"{exc}; pass --resume to continue it") from None
+        raise OccsimError(f"{_named(exc, local, out)}; pass --resume to continue it") from None
     except ValueError as exc:
-        raise OccsimError(str(exc)) from None
+        raise OccsimError(_named(exc, local, out)) from None
 
 
 def _occluded_query(sample: Sample) -> dict:
@@ -281,10 +296,10 @@ def variant_of(run: str | Path) -> str:
     Raises:
         OccsimError: ``run`` is not a run folder.
     """
-    info = Path(run) / RUN_INFO
-    if not info.exists():
+    info = storage.join(run, RUN_INFO)
+    if not storage.exists(info):
         raise OccsimError(f"{run} is not an occsim run folder (occsim train writes one)")
-    return json.loads(info.read_text())["variant"]
+    return json.loads(storage.read_bytes(info))["variant"]
 
 
 def evaluate(
@@ -296,6 +311,9 @@ def evaluate(
 ) -> dict:
     """The metrics of a run on each samples dataset, keyed by the dataset's path.
 
+    A run in a bucket is read from a local copy of its model (:func:`occsim.storage.local_copy`), and
+    ``save_predictions`` may be a bucket folder too.
+
     The datasets stream through one prediction function, and only each anchor's scores are
     kept, so memory does not grow with the datasets (``save_predictions`` aside, which keeps
     what it writes). Each entry also gives the dataset's ``interest`` and ``protocol`` (its
@@ -303,7 +321,7 @@ def evaluate(
     """
     from tqdm import tqdm
 
-    run = Path(run)
+    run = storage.location(run)
     variant = variant_of(run)
     opened = [_samples(path) for path in datasets]
     scores = [_Scores(variant) for _ in opened]
@@ -333,26 +351,28 @@ def evaluate(
             "protocol": config.get("protocol"),
         }
         if keep:
-            Path(save_predictions).mkdir(parents=True, exist_ok=True)
+            storage.make_folder(save_predictions)
             columns = [list(c) for c in zip(*rows)] if rows else [[], [], []]
-            write_predictions(Path(save_predictions) / f"{storage.name_of(path)}.npz", *columns)
+            write_predictions(storage.join(save_predictions, f"{storage.name_of(path)}.npz"), *columns)
     return results
 
 
-def _outputs(run: Path, variant: str, examples: Iterable[tuple[Sample, dict]], batch_size: int) -> Iterator[dict]:
+def _outputs(run: str, variant: str, examples: Iterable[tuple[Sample, dict]], batch_size: int) -> Iterator[dict]:
     """A run's outputs for each ``(sample, example)``, in order: the model's predictions, or the prior's ``p_occ``."""
     if variant == "prior":
-        prior = OccupancyPrior.load(run)
+        with storage.local_copy(run, (PRIOR_FILE,)) as local:
+            prior = OccupancyPrior.load(Path(local))
         for sample, example in examples:
             yield {"p_occ": prior.p_occ(sample, example["anchors"])}
         return
     backend.load()
-    from occsim.model.training import load_run, predict
+    from occsim.model.training import CHECKPOINT_DIR, CONFIG_FILE, load_run, predict
 
-    try:
-        model = load_run(run)
-    except FileNotFoundError as exc:
-        raise OccsimError(str(exc)) from None
+    with storage.local_copy(run, (CONFIG_FILE, CHECKPOINT_DIR)) as local:
+        try:
+            model = load_run(local)
+        except FileNotFoundError as exc:
+            raise OccsimError(_named(exc, local, run)) from None
     yield from predict(model, (example for _, example in examples), batch_size)
 
 
@@ -361,8 +381,8 @@ def non_paper_occlusions(results: dict) -> list[str]:
     return [path for path, r in results.items() if r.get("interest") == "union"]
 
 
-def write_predictions(path: Path, samples: list[Sample], examples: list[dict], outputs: list[dict]) -> None:
-    """The arrays ``occsim render --predictions`` reads (docs/format.md, "Predictions")."""
+def write_predictions(place: str | Path, samples: list[Sample], examples: list[dict], outputs: list[dict]) -> None:
+    """The arrays ``occsim render --predictions`` reads (docs/format.md, "Predictions"), into a file or a bucket."""
     counts = [len(e["anchors"]) for e in examples]
     k = outputs[0]["mode_probs"].shape[1] if outputs else 1
 
@@ -370,8 +390,7 @@ def write_predictions(path: Path, samples: list[Sample], examples: list[dict], o
         parts = [o[name] for o in outputs]
         return np.concatenate(parts).astype(np.float32) if parts else np.zeros(shape, np.float32)
 
-    np.savez_compressed(
-        path,
+    arrays = dict(
         scenario_id=np.array([s.scenario_id for s in samples], dtype=str),
         ego_id=np.array([s.ego_id for s in samples], np.int64),
         t=np.array([s.t for s in samples], np.int32),
@@ -383,6 +402,8 @@ def write_predictions(path: Path, samples: list[Sample], examples: list[dict], o
         mode_probs=joined("mode_probs", (0, k)),
         trajectories=joined("trajectories", (0, k, TIMING.future_steps, 5)),
     )
+    with storage.written(place) as local, open(local, "wb") as f:  # a file, so that numpy adds no .npz
+        np.savez_compressed(f, **arrays)
 
 
 def _mean(values: np.ndarray) -> float | None:
@@ -520,7 +541,7 @@ def _level(prob) -> str:
     return {0.0: "Full", 1.0: "Limited"}.get(float(prob), f"{100 * float(prob):.0f}%")
 
 
-def plot_metrics(results: dict, out: str | Path, name: str) -> Path:
+def plot_metrics(results: dict, out: str | Path, name: str) -> str | Path:
     """Each metric against observability, one panel per metric."""
     import matplotlib
 
@@ -546,18 +567,23 @@ def plot_metrics(results: dict, out: str | Path, name: str) -> Path:
         ax.set_xticks([0, 0.25, 0.5, 0.75, 1.0])
     axes[0, 0].legend(fontsize=8)
     fig.tight_layout()
-    out = Path(out)
-    fig.savefig(out, dpi=120)
+    with storage.written(out) as local:
+        fig.savefig(local, format="png", dpi=120)
     plt.close(fig)
-    return out
+    return storage.as_path(out)
 
 
-def write_report(results: dict, out: str | Path, name: str) -> dict[str, Path]:
-    """metrics.json, table.md and metrics.png in ``out``."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"json": out / "metrics.json", "table": out / "table.md", "plot": out / "metrics.png"}
-    paths["json"].write_text(json.dumps(results, indent=2) + "\n")
-    paths["table"].write_text(markdown_table(results, name))
+def report_folder(run: str | Path) -> str:
+    """Where ``occsim eval`` writes a run's report unless told otherwise: the run folder's ``eval``."""
+    return storage.join(run, "eval")
+
+
+def write_report(results: dict, out: str | Path, name: str) -> dict[str, str | Path]:
+    """metrics.json, table.md and metrics.png in the folder ``out``, on disk or in a bucket."""
+    storage.make_folder(out)
+    files = {"json": "metrics.json", "table": "table.md", "plot": "metrics.png"}
+    paths = {key: storage.join(out, file) for key, file in files.items()}
+    storage.write_bytes(paths["json"], (json.dumps(results, indent=2) + "\n").encode())
+    storage.write_bytes(paths["table"], markdown_table(results, name).encode())
     plot_metrics(results, paths["plot"], name)
-    return paths
+    return {key: storage.as_path(path) for key, path in paths.items()}
