@@ -13,18 +13,20 @@ validation split, and from them:
 It trains every row (:data:`ROWS`), scores each on every validation set, and writes
 ``table.md`` laid out like Table I with the paper's WOMD numbers beside it, ``metrics.json``
 and ``metrics.png``. Every stage resumes: a finished samples set, model or evaluation is not
-redone, and the same scenes, options and seed give the same table.
+redone, and the same scenes, options and seed give the same table. The scenes and the table
+folder may be in a bucket: the samples sets are written there as occlude writes them, each run
+as train writes one (marked finished once its upload is complete), and the other files whole.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from occsim import storage
 from occsim.config import RUNS
 from occsim.datasets.manifest import MANIFEST, Manifest
 from occsim.errors import OccsimError
@@ -117,17 +119,18 @@ PAPER = {
 
 @dataclass
 class TableSummary:
-    """Where a table's files are, its metrics, and how long each stage took (s)."""
+    """Where a table's files are (Paths, or URLs in a bucket), its metrics, and how long each stage took (s)."""
 
-    out: Path
-    table: Path
-    metrics: Path
-    plot: Path
+    out: str | Path
+    table: str | Path
+    metrics: str | Path
+    plot: str | Path
     results: dict
     seconds: dict[str, float] = field(default_factory=dict)
 
     def describe(self) -> str:
-        return f"\n{self.table.read_text()}\nwrote {self.table}, {self.metrics} and {self.plot}"
+        text = storage.read_bytes(self.table).decode()
+        return f"\n{text}\nwrote {self.table}, {self.metrics} and {self.plot}"
 
 
 def build_table(
@@ -156,11 +159,11 @@ def build_table(
     from occsim.model.pipeline import evaluate, train_on_samples
     from occsim.occlusion.occlude import occlude
 
-    scenes, out = Path(scenes), Path(out)
+    scenes, out = storage.location(scenes), storage.location(out)
     if not 0.0 < val_share < 1.0:
         raise OccsimError(f"--val-share must lie strictly between 0 and 1 (got {val_share})")
     options = {
-        "scenes": str(scenes.resolve()),
+        "scenes": storage.absolute(scenes),
         "config": config,
         "steps": steps,
         "seed": seed,
@@ -175,8 +178,8 @@ def build_table(
     started = time.perf_counter()
     sets = sample_sets(seed, val_share, ego, tuple(times))
     for name, occlude_config in sets.items():
-        path = out / "samples" / name
-        if (path / MANIFEST).exists() and Manifest.read(path).config == occlude_config.as_dict():
+        path = storage.join(out, f"samples/{name}")
+        if storage.exists(storage.join(path, MANIFEST)) and Manifest.read(path).config == occlude_config.as_dict():
             continue  # finished by an earlier run of the same table: not even its inputs are hashed again
         _say(progress, f"samples {name}: {_describe(occlude_config)}")
         occlude(scenes, path, occlude_config, workers=workers, resume=True, progress=progress)
@@ -185,11 +188,11 @@ def build_table(
     results: dict[str, dict[str, dict]] = {}
     for row in ROWS:
         started = time.perf_counter()
-        run = out / "runs" / row.run
-        if not (run / FINISHED).exists():
+        run = storage.join(out, f"runs/{row.run}")
+        if not storage.exists(storage.join(run, FINISHED)):
             _say(progress, f"train {row.run}: {row.name}, on {row.train_set}")
             train_on_samples(
-                out / "samples" / row.train_set,
+                storage.join(out, f"samples/{row.train_set}"),
                 run,
                 config=config,
                 variant=row.variant,
@@ -199,52 +202,53 @@ def build_table(
                 seed=seed,
                 **train_options,
             )
-            (run / FINISHED).write_text("")
+            storage.write_bytes(storage.join(run, FINISHED), b"")
         summary_seconds[f"train {row.run}"] = time.perf_counter() - started
         started = time.perf_counter()
-        scored = run / "eval.json"
-        if not scored.exists():
+        scored = storage.join(run, "eval.json")
+        if not storage.exists(scored):
             _say(progress, f"eval {row.run} on the validation sets")
             names = [FULL, *(sweep_set(p) for p in SWEEP)]
-            found = evaluate(run, [out / "samples" / n for n in names], progress=progress)
-            tmp = scored.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(dict(zip(names, found.values())), indent=2) + "\n")
-            tmp.replace(scored)
-        results[row.run] = json.loads(scored.read_text())
+            found = evaluate(run, [storage.join(out, f"samples/{n}") for n in names], progress=progress)
+            storage.write_bytes(scored, _json(dict(zip(names, found.values()))))
+        results[row.run] = json.loads(storage.read_bytes(scored))
         summary_seconds[f"eval {row.run}"] = time.perf_counter() - started
 
-    paths = {"table": out / "table.md", "metrics": out / "metrics.json", "plot": out / "metrics.png"}
-    paths["metrics"].write_text(json.dumps(results, indent=2) + "\n")
-    paths["table"].write_text(table_markdown(results, config, steps))
-    plot_table(results, paths["plot"])
-    return TableSummary(out, paths["table"], paths["metrics"], paths["plot"], results, summary_seconds)
+    paths = {name: storage.join(out, name) for name in ("table.md", "metrics.json", "metrics.png")}
+    storage.write_bytes(paths["metrics.json"], _json(results))
+    storage.write_bytes(paths["table.md"], table_markdown(results, config, steps).encode())
+    plot_table(results, paths["metrics.png"])
+    table, metrics, plot = (storage.as_path(paths[n]) for n in ("table.md", "metrics.json", "metrics.png"))
+    return TableSummary(storage.as_path(out), table, metrics, plot, results, summary_seconds)
 
 
-def _claim(out: Path, options: dict, overwrite: bool) -> None:
+def _claim(out: str, options: dict, overwrite: bool) -> None:
     """Make ``out`` a table folder for ``options``; an earlier table's finished stages stay if they match."""
-    record = out / TABLE_FILE
-    if out.exists() and not out.is_dir():
+    record = storage.join(out, TABLE_FILE)
+    if storage.is_file(out):
         raise OccsimError(f"{out} is a file; --out takes a folder for the table")
-    if out.exists() and any(out.iterdir()):
-        foreign = sorted(p.name for p in out.iterdir() if p.name not in OWN)
-        if foreign or not record.exists():
+    held = storage.names(out)
+    if held:
+        foreign = [name for name in held if name not in OWN]
+        if foreign or TABLE_FILE not in held:
             raise OccsimError(
                 f"{out} holds files that are not an occsim table's ({', '.join(foreign[:3]) or 'no ' + TABLE_FILE}); "
                 "occsim removes none of them: write the table to an empty or new folder"
             )
-        if json.loads(record.read_text()) != options:
+        if json.loads(storage.read_bytes(record)) != options:
             if not overwrite:
                 raise OccsimError(
                     f"{out} holds a table built with other scenes or options; rerun with the same ones to resume "
                     "it, or pass --overwrite to start again"
                 )
-            for entry in out.iterdir():
-                if entry.is_dir():
-                    shutil.rmtree(entry)
-                else:
-                    entry.unlink()
-    out.mkdir(parents=True, exist_ok=True)
-    record.write_text(json.dumps(options, indent=2) + "\n")
+            for name in held:
+                storage.remove_tree(storage.join(out, name))
+    storage.make_folder(out)
+    storage.write_bytes(record, _json(options))
+
+
+def _json(data: dict) -> bytes:
+    return (json.dumps(data, indent=2) + "\n").encode()
 
 
 def _describe(config: OccludeConfig) -> str:
@@ -339,7 +343,7 @@ def table_markdown(results: dict[str, dict[str, dict]], config: str = "default",
     return "\n".join(lines) + "\n"
 
 
-def plot_table(results: dict[str, dict[str, dict]], out: str | Path) -> Path:
+def plot_table(results: dict[str, dict[str, dict]], out: str | Path) -> str | Path:
     """Each of Table I's metrics against observability, one line per row."""
     import matplotlib
 
@@ -367,10 +371,10 @@ def plot_table(results: dict[str, dict[str, dict]], out: str | Path) -> Path:
         ax.set_xticks(SWEEP)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    out = Path(out)
-    fig.savefig(out, dpi=120)
+    with storage.written(out) as local:
+        fig.savefig(local, format="png", dpi=120)
     plt.close(fig)
-    return out
+    return storage.as_path(out)
 
 
 def _sum(a, b):
