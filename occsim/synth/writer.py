@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from occsim import units
+from occsim import storage, units
 from occsim.config import TIMING
 from occsim.datasets.manifest import Manifest, add_counts, file_digest
 from occsim.datasets.output import Written
@@ -63,14 +63,15 @@ _SIGNAL_CODES = {
 
 @dataclass(frozen=True)
 class SynthSummary:
-    """What ``synthesize`` wrote: where, counts, total size (bytes), wall time (s) and the files."""
+    """What ``synthesize`` wrote: where (Paths, or URLs in a bucket), counts, total size (bytes), wall time (s) and
+    the files."""
 
-    out: Path
+    out: str | Path
     scenarios: int
     tracks: int
     bytes: int
     seconds: float
-    files: tuple[Path, ...]
+    files: tuple[str | Path, ...]
 
     def describe(self) -> str:
         return (
@@ -81,7 +82,7 @@ class SynthSummary:
 
 
 def synthesize(
-    out: Path,
+    out: str | Path,
     scenarios: int,
     shards: int = 1,
     seed: int = 0,
@@ -94,10 +95,11 @@ def synthesize(
 ) -> SynthSummary:
     """Write ``scenarios`` synthetic WOMD scenarios as Scenario-proto TFRecords.
 
-    With ``shards == 1`` and ``out`` ending in ``.tfrecord``, that file is written; otherwise
-    ``out`` is a folder (created if need be) that receives ``synth-{i:05d}-of-{shards:05d}.tfrecord``,
-    scenarios split evenly and in order among the shards. Each file appears under its name only
-    when complete. A folder is written as every sharded stage writes one
+    ``out`` is a path, or a ``gs://``, ``s3://`` URL. With ``shards == 1`` and ``out`` ending in
+    ``.tfrecord``, that file is written; otherwise ``out`` is a folder (created if need be) that
+    receives ``synth-{i:05d}-of-{shards:05d}.tfrecord``, scenarios split evenly and in order among
+    the shards. Each file appears under its name only when complete (in a bucket: made in a local
+    temporary file and uploaded). A folder is written as every sharded stage writes one
     (:func:`~occsim.running.stage.run_stage`): locked for the run, its manifest (kind ``synth``)
     written last, an interrupted run continued with ``resume``, a finished one replaced only with
     ``overwrite``, and a folder holding files occsim did not write refused. Shards are made by ``workers``
@@ -117,19 +119,19 @@ def synthesize(
         raise ArgumentError(f"shards ({shards}) cannot exceed scenarios ({scenarios}): a shard would be empty")
     if int(seed) != seed or seed < 0:
         raise ArgumentError(f"seed must be a whole number of at least 0, got {seed!r}")
-    out = Path(out)
+    out = storage.location(out)
     runner = Executor(executor, workers, scheduler)
     start = time.perf_counter()
     cuts = [(i * scenarios // shards, (i + 1) * scenarios // shards) for i in range(shards)]
-    if shards == 1 and out.suffix == ".tfrecord":
+    if shards == 1 and out.endswith(".tfrecord"):
         _claim_file(out, overwrite)
-        tasks = [SynthTask(out.name, str(out.parent), seed, 0, scenarios)]
+        tasks = [SynthTask(storage.name_of(out), storage.parent(out), seed, 0, scenarios)]
         results = run_tasks(_write_shard, tasks, [scenarios], runner, "synth", "scenario", progress)
     else:
-        if out.suffix == ".tfrecord":
+        if out.endswith(".tfrecord"):
             raise ArgumentError(f"{out} names one file but shards is {shards}; give a folder for several shards")
         names = [f"synth-{i:05d}-of-{shards:05d}.tfrecord" for i in range(shards)]
-        tasks = [SynthTask(name, str(out), seed, lo, hi) for name, (lo, hi) in zip(names, cuts)]
+        tasks = [SynthTask(name, out, seed, lo, hi) for name, (lo, hi) in zip(names, cuts)]
         config = {"seed": seed, "scenarios": scenarios, "shards": shards}
 
         def record(made: list[ShardResult]) -> Manifest:
@@ -153,22 +155,22 @@ def synthesize(
         )
         results = run.results
     return SynthSummary(
-        out=out,
+        out=storage.as_path(out),
         scenarios=scenarios,
         tracks=sum(r.tally.tracks for r in results),
         bytes=sum(r.entry["bytes"] for r in results),
         seconds=time.perf_counter() - start,
-        files=tuple(Path(t.out) / t.shard for t in tasks),
+        files=tuple(storage.as_path(storage.join(t.out, t.shard)) for t in tasks),
     )
 
 
-def _claim_file(out: Path, overwrite: bool) -> None:
+def _claim_file(out: str, overwrite: bool) -> None:
     """Check that the one file ``out`` may be written: new, or replaced with ``overwrite``."""
-    if out.is_dir():
+    if storage.is_dir(out):
         raise OccsimError(f"{out} is a folder; give a new .tfrecord file name, or the folder without one")
-    if out.exists() and not overwrite:
+    if storage.exists(out) and not overwrite:
         raise OccsimError(f"{out} exists; pass --overwrite to replace it")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    storage.make_folder(storage.parent(out))
 
 
 @dataclass
@@ -184,7 +186,7 @@ class SynthTally:
 
 @dataclass(frozen=True)
 class SynthTask:
-    """Scenarios ``lo..hi - 1`` of ``seed``, into the file ``shard`` of the folder ``out``."""
+    """Scenarios ``lo..hi - 1`` of ``seed``, into the file ``shard`` of the folder (or bucket prefix) ``out``."""
 
     shard: str
     out: str
@@ -205,8 +207,8 @@ def scenario_id(seed: int, index: int) -> str:
 
 
 def _write_shard(task: SynthTask) -> ShardResult:
-    """Make one shard's scenarios into its file."""
-    path = Path(task.out) / task.shard
+    """Make one shard's scenarios into its file: in a bucket, made locally and uploaded when complete."""
+    path = storage.join(task.out, task.shard)
     tracks = 0
 
     def records():
@@ -218,20 +220,23 @@ def _write_shard(task: SynthTask) -> ShardResult:
                 yield scenario.SerializeToString()
             report(len(batch))
 
-    size = write_records(path, records())
+    with storage.written(path) as local:
+        size = write_records(local, records())
+        digest = file_digest(local)
     tally = SynthTally(task.hi - task.lo, tracks)
-    return ShardResult.of(task.shard, tally.scenarios, Written(size, file_digest(path)), tally, first=task.lo)
+    return ShardResult.of(task.shard, tally.scenarios, Written(size, digest), tally, first=task.lo)
 
 
 def _kept_shard(task: SynthTask) -> ShardResult:
     """The result of a shard an interrupted run finished: its scenarios are counted again from the file."""
     from occsim.womd.scenario import decode_scenario
 
-    path = Path(task.out) / task.shard
+    path = storage.join(task.out, task.shard)
     tracks = sum(len(decode_scenario(record).tracks) for _, record in read_records(path))
     tally = SynthTally(task.hi - task.lo, tracks)
-    return ShardResult.of(task.shard, tally.scenarios, Written(path.stat().st_size, file_digest(path)), tally,
-                          first=task.lo)
+    return ShardResult.of(
+        task.shard, tally.scenarios, Written(storage.size(path), file_digest(path)), tally, first=task.lo
+    )
 
 
 def _scenarios(seed: int, lo: int, hi: int) -> list:
