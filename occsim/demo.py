@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from occsim import storage
 from occsim.config import RUNS
 from occsim.errors import OccsimError
 
@@ -80,7 +81,7 @@ def run_demo(
     overwrite: bool = True,
     progress: bool = True,
 ) -> DemoSummary:
-    """Run every stage into ``out`` and return where the results are.
+    """Run every stage into the local folder ``out`` and return where the results are.
 
     Each scenario gives samples from every ego at ``times`` times drawn in 10..50.
     """
@@ -90,7 +91,12 @@ def run_demo(
     from occsim.synth import synthesize
     from occsim.womd.convert import convert
 
-    out = Path(out)
+    if storage.is_remote(storage.location(out)):
+        raise OccsimError(
+            f"{out}: occsim demo writes to a local folder, which it clears on each run; for a bucket, run synth, "
+            "convert and table with URLs"
+        )
+    out = Path(storage.location(out))
     _claim(out, overwrite)
     summary = DemoSummary(out)
     total = 4
