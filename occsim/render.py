@@ -9,6 +9,7 @@ mode's probability in :data:`MODE_CMAP`; the legend and the colorbar say what ea
 
 from __future__ import annotations
 
+import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -420,7 +421,7 @@ def render(
             local, format=suffix[1:], dpi=dpi, facecolor=COLORS["background"], bbox_inches="tight", pad_inches=0.05
         )
     plt.close(fig)
-    return place if storage.is_remote(place) else Path(place)
+    return storage.as_path(place)
 
 
 PANELS = (
@@ -452,9 +453,9 @@ PREDICTION_KEYS = ("scenario_id", "ego_id", "t", "offsets", "anchors", "p_occ", 
 
 
 def load_predictions(path: str | Path) -> dict[tuple[str, int, int], Prediction]:
-    """Predictions saved by ``occsim eval --save-predictions``, by (scenario_id, ego_id, t)."""
+    """Predictions saved by ``occsim eval --save-predictions`` (a file or URL), by (scenario_id, ego_id, t)."""
     try:
-        data = np.load(path, allow_pickle=False)
+        data = np.load(io.BytesIO(storage.read_bytes(path)), allow_pickle=False)
     except (OSError, ValueError) as exc:
         raise OccsimError(f"{path}: not a predictions file ({exc})") from None
     missing = [n for n in PREDICTION_KEYS if n not in data.files]
