@@ -14,7 +14,6 @@ import inspect
 import json
 import sys
 import typing
-from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -300,7 +299,8 @@ def render(
     ] = False,
     grid: Annotated[int | None, typer.Option(min=1, help="A contact sheet of the first N rows.")] = None,
     predictions: Annotated[
-        Path | None, typer.Option(help="A .npz of predictions from `occsim eval --save-predictions` to draw.")
+        str | None,
+        typer.Option(help="A .npz (a path or URL) of predictions from `occsim eval --save-predictions` to draw."),
     ] = None,
     range_m: Annotated[
         float, typer.Option("--range", min=1.0, help="Half the width of the view (m).")
@@ -336,9 +336,17 @@ def train(
             show_default=False,
         ),
     ] = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder: configs, checkpoints, logs.")] = None,
+    out: Annotated[
+        str | None,
+        typer.Option(
+            "--out",
+            "-o",
+            help="Run folder: configs, checkpoints, logs. A gs://, s3:// URL is trained in a local copy, uploaded "
+            "as the run ends (however it ends).",
+        ),
+    ] = None,
     config: Annotated[
-        str, typer.Option(help="Model size: default (the paper's, 11.3M), tiny, or a JSON file.")
+        str, typer.Option(help="Model size: default (the paper's, 11.3M), tiny, or a JSON file (a path or URL).")
     ] = "default",
     variant: Annotated[
         Variant, typer.Option(help="scene-informer, vanilla (no occlusion anchors), occ-only, or prior (non-learned).")
@@ -416,22 +424,24 @@ def train(
 
 @app.command("eval")
 def evaluate(
-    run: Annotated[Path, typer.Argument(help="A run folder (occsim train).")],
+    run: Annotated[str, typer.Argument(help="A run folder (occsim train): a path or URL.")],
     samples: Annotated[
         list[str], typer.Argument(help="Samples datasets (folders or URLs), one per observability level.")
     ],
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as one JSON object.")] = False,
     out: Annotated[
-        Path | None, typer.Option("--out", "-o", help="Folder for metrics.json, table.md, metrics.png [RUN/eval].")
+        str | None,
+        typer.Option("--out", "-o", help="Folder (or URL) for metrics.json, table.md, metrics.png [RUN/eval]."),
     ] = None,
     save_predictions: Annotated[
-        Path | None, typer.Option(help="Folder to write each dataset's predictions to (DATASET.npz), for render.")
+        str | None,
+        typer.Option(help="Folder (or URL) to write each dataset's predictions to (DATASET.npz), for render."),
     ] = None,
     batch_size: Annotated[int, typer.Option(min=1, help="Samples per forward pass.")] = RUNS.predict_batch_size,
 ):
     """Report ACC_OCC, ACC_FREE, minADE and minFDE (and more) on each observability level, as in Table I."""
     from occsim.model.pipeline import evaluate as run_eval
-    from occsim.model.pipeline import markdown_table, non_paper_occlusions, variant_of, write_report
+    from occsim.model.pipeline import markdown_table, non_paper_occlusions, report_folder, variant_of, write_report
 
     results = _run(
         run_eval, run, samples, save_predictions=save_predictions, batch_size=batch_size, progress=not as_json
@@ -444,7 +454,7 @@ def evaluate(
             err=True,
         )
     name = variant_of(run)
-    paths = write_report(results, out or run / "eval", name)
+    paths = write_report(results, out or report_folder(run), name)
     if as_json:
         typer.echo(json.dumps(results, indent=2))
         return
@@ -458,9 +468,12 @@ def evaluate(
 @app.command()
 def table(
     scenes: Annotated[
-        Path, typer.Argument(help="A scenes dataset (occsim convert); split by scenario for validation.")
+        str,
+        typer.Argument(help="A scenes dataset (occsim convert), a folder or URL; split by scenario for validation."),
     ],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the samples sets, runs, table.md and plots.")],
+    out: Annotated[
+        str, typer.Option("--out", "-o", help="Folder (or URL) for the samples sets, runs, table.md and plots.")
+    ],
     config: Annotated[
         str, typer.Option(help="Model size of every learned row: default (the paper's, 11.3M), tiny, or a JSON file.")
     ] = "default",
@@ -521,7 +534,9 @@ def table(
 
 @app.command()
 def synth(
-    out: Annotated[Path, typer.Option("--out", "-o", help="A .tfrecord file, or a folder for several shards.")],
+    out: Annotated[
+        str, typer.Option("--out", "-o", help="A .tfrecord file, or a folder for several shards (a path or URL).")
+    ],
     scenarios: Annotated[int, typer.Option(min=1, help="How many scenarios to generate.")] = 100,
     shards: Annotated[int, typer.Option(min=1, help="TFRecord files to spread them over.")] = 1,
     seed: Annotated[int, typer.Option(min=0, help="Seed: the same seed gives the same bytes.")] = 0,
@@ -554,7 +569,7 @@ def synth(
 
 @app.command()
 def demo(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for everything the demo makes.")] = Path("demo"),
+    out: Annotated[str, typer.Option("--out", "-o", help="Local folder for everything the demo makes.")] = "demo",
     scenarios: Annotated[
         int, typer.Option(min=10, help="Generated scenarios, a fifth of them held out to score on.")
     ] = RUNS.demo_scenarios,

@@ -26,6 +26,8 @@ pytestmark = pytest.mark.slow  # S3 and GCS servers of their own, a Dask cluster
 
 WOMD_PREFIX = "uncompressed/scenario/training"
 """Where WOMD's bucket keeps its training shards, named training.tfrecord-00000-of-01000 and so on."""
+TINY = dict(config="tiny", steps=2, progress=False, batch_size=2, grad_accumulation=1, warmup_steps=1)
+"""A model that trains in seconds."""
 
 
 class Bucket:
@@ -199,10 +201,9 @@ def test_train_and_eval_read_samples_and_scenes_from_a_bucket(s3, local_scenes, 
     for name in storage.names(local_scenes):
         s3.put(local_scenes / name, f"{root}/scenes/{name}")
     occlude(f"{root}/scenes", f"{root}/samples", OccludeConfig(prob=1.0), workers=1, progress=False)
-    options = dict(config="tiny", steps=2, progress=False, batch_size=2, grad_accumulation=1, warmup_steps=1)
-    assert train_on_samples(f"{root}/samples", tmp_path / "run", **options).steps == 2
+    assert train_on_samples(f"{root}/samples", tmp_path / "run", **TINY).steps == 2
     assert set(evaluate(tmp_path / "run", [f"{root}/samples"], progress=False)) == {f"{root}/samples"}
-    assert train_on_samples(f"{root}/scenes", tmp_path / "drawn", draw_workers=0, **options).steps == 2
+    assert train_on_samples(f"{root}/scenes", tmp_path / "drawn", draw_workers=0, **TINY).steps == 2
 
 
 def test_a_run_interrupted_on_a_bucket_resumes_to_the_rows_of_an_uninterrupted_one(
@@ -306,3 +307,169 @@ def test_convert_and_read_scenes_work_on_gcs(gcs, womd_files, local_scenes):
     convert([f"{training}/training.tfrecord-*"], out, shard_size=3, workers=1, progress=False)
     assert table_of(out).equals(table_of(local_scenes))
     assert read_scenes(out).ids() == read_scenes(local_scenes).ids()
+
+
+@pytest.fixture(scope="module")
+def bucket_samples(s3, local_scenes) -> str:
+    """A samples dataset in a bucket of its own, from the local scenes at limited observability."""
+    out = f"{s3.new()}/samples"
+    occlude(local_scenes, out, OccludeConfig(prob=1.0), workers=1, progress=False)
+    return out
+
+
+def test_train_writes_its_run_folder_into_a_bucket_and_eval_reads_it_from_there(s3, bucket_samples, tmp_path):
+    pytest.importorskip("tensorflow")
+    from occsim.model.pipeline import evaluate, train_on_samples
+    from occsim.render import load_predictions
+    from tests.factories import run_cli
+
+    run = f"{s3.new()}/runs/r1"
+    summary = train_on_samples(bucket_samples, run, checkpoint_every=1, **TINY)
+    assert summary.steps == 2 and summary.out == run
+    assert storage.names(run) == ["checkpoints", "config.json", "logs", "run.json", "samples-manifest.json"]
+    assert storage.names(f"{run}/checkpoints") == ["ckpt-00000001.npz", "ckpt-00000002.npz"]
+    with pytest.raises(OccsimError, match=re.escape(f"{run} already holds a run; pass --resume")):
+        train_on_samples(bucket_samples, run, **TINY)
+    assert train_on_samples(bucket_samples, run, checkpoint_every=1, resume=True, **TINY).steps == 2  # done already
+
+    # eval from the bucket scores what the same run downloaded by hand scores
+    s3.fs.get(run.split("://")[1], str(tmp_path / "r1"), recursive=True)
+    remote = evaluate(run, [bucket_samples], save_predictions=f"{run}/predictions", progress=False)
+    local = evaluate(tmp_path / "r1", [bucket_samples], progress=False)
+    assert remote == local and remote[bucket_samples]["samples"] == len(read_samples(bucket_samples)) > 0
+    assert len(load_predictions(f"{run}/predictions/samples.npz")) == len(read_samples(bucket_samples))
+
+    # the command line takes the URLs: a prior trained into a bucket, scored with its report beside it
+    prior = f"{run.rsplit('/', 1)[0]}/prior"
+    done = run_cli("train", bucket_samples, "--out", prior, "--variant", "prior")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "prior.json" in storage.names(prior)
+    done = run_cli("eval", prior, bucket_samples, "--json")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads(storage.read_bytes(f"{prior}/eval/metrics.json")) == json.loads(done.stdout)
+    assert storage.names(f"{prior}/eval") == ["metrics.json", "metrics.png", "table.md"]
+
+
+def test_a_bucket_run_cut_off_is_not_taken_for_a_finished_one_and_resumes(s3, bucket_samples, monkeypatch):
+    pytest.importorskip("tensorflow")
+    import occsim.model.training as training
+    from occsim.model.pipeline import evaluate, train_on_samples
+
+    root = s3.new()
+    real_save, saved = training._save_checkpoint, []
+
+    def cut_off_after_the_first(*args, **kwargs):
+        if saved:
+            raise KeyboardInterrupt
+        saved.append(real_save(*args, **kwargs))
+        return saved[-1]
+
+    monkeypatch.setattr(training, "_save_checkpoint", cut_off_after_the_first)
+    with pytest.raises(KeyboardInterrupt):
+        train_on_samples(bucket_samples, f"{root}/run", checkpoint_every=1, **{**TINY, "steps": 3})
+    monkeypatch.setattr(training, "_save_checkpoint", real_save)
+    # what the run had done is in the bucket, as it would be on disk, and nothing half-written
+    assert storage.names(f"{root}/run/checkpoints") == ["ckpt-00000001.npz"]
+    assert "run.json" in storage.names(f"{root}/run")
+    with pytest.raises(OccsimError, match=re.escape(f"{root}/run already holds a run; pass --resume")):
+        train_on_samples(bucket_samples, f"{root}/run", checkpoint_every=1, **{**TINY, "steps": 3})
+    resumed = train_on_samples(bucket_samples, f"{root}/run", checkpoint_every=1, resume=True, **{**TINY, "steps": 3})
+    assert resumed.steps == 3 and resumed.samples == 2 * TINY["batch_size"]  # steps 2 and 3 only
+    assert storage.names(f"{root}/run/checkpoints") == [f"ckpt-0000000{i}.npz" for i in (1, 2, 3)]
+
+    # an upload cut off before the run file, which goes last, leaves no run folder to score
+    real_upload = storage.upload
+
+    def cut_off_at_the_run_file(local, place):
+        if str(place).endswith("/run.json"):
+            raise KeyboardInterrupt
+        real_upload(local, place)
+
+    monkeypatch.setattr(storage, "upload", cut_off_at_the_run_file)
+    with pytest.raises(KeyboardInterrupt):
+        train_on_samples(bucket_samples, f"{root}/cut", **TINY)
+    monkeypatch.setattr(storage, "upload", real_upload)
+    assert "run.json" not in storage.names(f"{root}/cut") and storage.names(f"{root}/cut/checkpoints")
+    with pytest.raises(OccsimError, match=re.escape(f"{root}/cut is not an occsim run folder")):
+        evaluate(f"{root}/cut", [bucket_samples], progress=False)
+    with pytest.raises(OccsimError, match=re.escape(f"{root}/cut already holds a run with checkpoints")):
+        train_on_samples(bucket_samples, f"{root}/cut", **TINY)
+
+
+def test_a_table_built_from_a_bucket_into_a_bucket_resumes_a_cut_off_row_and_redoes_nothing_done(
+    s3, local_scenes, monkeypatch
+):
+    pytest.importorskip("tensorflow")
+    import occsim.model.pipeline as pipeline
+    import occsim.model.training as training
+    import occsim.occlusion.occlude as occlude_module
+    from occsim.model.table import ROWS, build_table
+
+    root = s3.new()
+    for name in storage.names(local_scenes):
+        s3.put(local_scenes / name, f"{root}/scenes/{name}")
+    out = f"{root}/table"
+    options = dict(workers=1, checkpoint_every=1, lr=1e-3, **TINY)
+    real_save, saved = training._save_checkpoint, []
+
+    def cut_off_in_the_second_row(*args, **kwargs):
+        saved.append(1)
+        if len(saved) == 4:  # two checkpoints a row: the second row's last
+            raise KeyboardInterrupt
+        return real_save(*args, **kwargs)
+
+    monkeypatch.setattr(training, "_save_checkpoint", cut_off_in_the_second_row)
+    with pytest.raises(KeyboardInterrupt):
+        build_table(f"{root}/scenes", out, **options)
+    monkeypatch.setattr(training, "_save_checkpoint", real_save)
+    first, second = (f"{out}/runs/{row.run}" for row in ROWS[:2])
+    assert {"finished", "eval.json"} <= set(storage.names(first))
+    assert "finished" not in storage.names(second) and storage.names(f"{second}/checkpoints") == ["ckpt-00000001.npz"]
+    assert storage.names(out) == ["runs", "samples", "table.json"]
+
+    table = build_table(f"{root}/scenes", out, **options)
+    assert table.table == f"{out}/table.md" and storage.read_bytes(table.table).startswith(b"Table I")
+    assert json.loads(storage.read_bytes(table.metrics)) == table.results
+    assert set(table.results) == {row.run for row in ROWS}
+    assert storage.names(f"{second}/checkpoints") == ["ckpt-00000001.npz", "ckpt-00000002.npz"]
+    assert storage.read_bytes(table.plot).startswith(b"\x89PNG")
+
+    def redone(*args, **kwargs):
+        raise AssertionError("a finished stage ran again")
+
+    monkeypatch.setattr(pipeline, "train_on_samples", redone)
+    monkeypatch.setattr(pipeline, "evaluate", redone)
+    monkeypatch.setattr(occlude_module, "occlude", redone)
+    assert build_table(f"{root}/scenes", out, **options).results == table.results
+
+
+def test_synth_into_a_bucket_writes_the_bytes_of_a_local_synth(s3, tmp_path):
+    from occsim.synth import synthesize
+
+    root = s3.new()
+    synthesize(tmp_path / "womd", 6, shards=2, seed=5, workers=1, progress=False)
+    summary = synthesize(f"{root}/womd", 6, shards=2, seed=5, workers=1, progress=False)
+    names = [f"synth-0000{i}-of-00002.tfrecord" for i in range(2)]
+    assert summary.files == tuple(f"{root}/womd/{n}" for n in names)
+    for name in names:
+        assert storage.read_bytes(f"{root}/womd/{name}") == (tmp_path / "womd" / name).read_bytes()
+    assert (
+        json.loads(storage.read_bytes(f"{root}/womd/manifest.json"))["shards"]
+        == json.loads((tmp_path / "womd" / "manifest.json").read_text())["shards"]
+    )
+    with pytest.raises(OccsimError, match=re.escape(f"{root}/womd")):
+        synthesize(f"{root}/womd", 6, shards=2, seed=5, workers=1, progress=False)
+
+    one = synthesize(f"{root}/one.tfrecord", 6, seed=5, workers=1, progress=False)
+    synthesize(tmp_path / "one.tfrecord", 6, seed=5, workers=1, progress=False)
+    assert one.files == (f"{root}/one.tfrecord",)
+    assert storage.read_bytes(f"{root}/one.tfrecord") == (tmp_path / "one.tfrecord").read_bytes()
+    with pytest.raises(OccsimError, match=re.escape(f"{root}/one.tfrecord exists; pass --overwrite")):
+        synthesize(f"{root}/one.tfrecord", 6, seed=5, workers=1, progress=False)
+
+
+def test_demo_refuses_a_bucket_with_its_url():
+    from occsim.demo import run_demo
+
+    with pytest.raises(OccsimError, match=re.escape("s3://my-bucket/demo: occsim demo writes to a local folder")):
+        run_demo("s3://my-bucket/demo")
