@@ -351,27 +351,42 @@ def local_copy(folder: Location, parts: tuple[str, ...] = ()) -> Iterator[str]:
         yield tmp
 
 
+class WorkFolder:
+    """A local folder in which the files of ``folder`` are made and changed (see :func:`worked_in`)."""
+
+    def __init__(self, folder: str, path: str, last: tuple[str, ...]):
+        self.folder, self.path, self.last = folder, path, last
+        self._sent = _versions(path) if is_remote(folder) else {}
+
+    def sync(self) -> None:
+        """Upload to the bucket the files new or changed since the last sync (those named in ``last`` after
+        the others), and remove from it those removed here; nothing for a folder on disk."""
+        if not is_remote(self.folder):
+            return
+        now = _versions(self.path)
+        for name in sorted((n for n in now if now[n] != self._sent.get(n)), key=lambda n: (n in self.last, n)):
+            upload(os.path.join(self.path, name), f"{self.folder}/{name}")
+        for name in sorted(set(self._sent) - set(now)):
+            remove(f"{self.folder}/{name}")
+        self._sent = now
+
+
 @contextlib.contextmanager
-def worked_in(folder: Location, last: tuple[str, ...] = ()) -> Iterator[str]:
+def worked_in(folder: Location, last: tuple[str, ...] = ()) -> Iterator[WorkFolder]:
     """A local folder to make and change the files of ``folder`` in: ``folder`` itself on disk; for a
-    bucket, a :func:`local_copy` of it, whose new and changed files are uploaded when the block ends,
-    however it ends (so that work done is kept, as on disk), those named in ``last`` after the others,
-    and whose files removed in the block are then removed from the bucket. A writer's partial files
-    (named ``.*``) stay local."""
+    bucket, a :func:`local_copy` of it, which :meth:`WorkFolder.sync` puts back in the bucket when the
+    block ends, however it ends (so that work done is kept, as on disk), and whenever the caller has
+    work to keep (a checkpoint). A writer's partial files (named ``.*``) stay local."""
     folder = location(folder)
     if not is_remote(folder):
-        yield folder
+        yield WorkFolder(folder, folder, last)
         return
     with local_copy(folder) as tmp:
-        before = _versions(tmp)
+        work = WorkFolder(folder, tmp, last)
         try:
-            yield tmp
+            yield work
         finally:
-            now = _versions(tmp)
-            for name in sorted((n for n in now if now[n] != before.get(n)), key=lambda n: (n in last, n)):
-                upload(os.path.join(tmp, name), f"{folder}/{name}")
-            for name in sorted(set(before) - set(now)):
-                remove(f"{folder}/{name}")
+            work.sync()
 
 
 def _versions(root: str) -> dict[str, tuple]:

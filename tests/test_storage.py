@@ -423,10 +423,12 @@ def test_a_bucket_run_cut_off_is_not_taken_for_a_finished_one_and_resumes(s3, bu
     from occsim.model.pipeline import evaluate, train_on_samples
 
     root = s3.new()
-    real_save, saved = training._save_checkpoint, []
+    real_save, saved, in_bucket = training._save_checkpoint, [], []
 
     def cut_off_after_the_first(*args, **kwargs):
         if saved:
+            # a run killed outright here, with no chance to upload, would leave this in the bucket
+            in_bucket.extend([*storage.names(f"{root}/run"), *storage.names(f"{root}/run/checkpoints")])
             raise KeyboardInterrupt
         saved.append(real_save(*args, **kwargs))
         return saved[-1]
@@ -435,6 +437,7 @@ def test_a_bucket_run_cut_off_is_not_taken_for_a_finished_one_and_resumes(s3, bu
     with pytest.raises(KeyboardInterrupt):
         train_on_samples(bucket_samples, f"{root}/run", checkpoint_every=1, **{**TINY, "steps": 3})
     monkeypatch.setattr(training, "_save_checkpoint", real_save)
+    assert {"run.json", "config.json", "ckpt-00000001.npz"} <= set(in_bucket)
     # what the run had done is in the bucket, as it would be on disk, and nothing half-written
     assert storage.names(f"{root}/run/checkpoints") == ["ckpt-00000001.npz"]
     assert "run.json" in storage.names(f"{root}/run")

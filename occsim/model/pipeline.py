@@ -142,7 +142,8 @@ def train_on_samples(
     dataset, drawing its samples afresh every epoch.
 
     A run folder in a bucket is worked on in a local copy (:func:`occsim.storage.worked_in`), uploaded
-    when the call ends, however it ends: its rules are those of a folder on disk, and its run file is
+    after each checkpoint and when the call ends, however it ends: its rules are those of a folder on
+    disk, a run killed outright keeps its last checkpoint there as on disk, and its run file is
     uploaded last, so that a run whose upload was cut off is not taken for one.
 
     ``samples`` is a samples dataset (``occsim occlude``), or a scenes dataset (``occsim
@@ -160,16 +161,17 @@ def train_on_samples(
     examples, info = _training_examples(samples, variant, occupancy_pos_weight, draw, draw_workers, train_options)
     info = {"variant": variant, "samples": storage.absolute(samples), "config": config, **info}
     try:
-        with storage.worked_in(out, last=(RUN_INFO,)) as local:
-            _claim_run(out, Path(local), samples, info, resume)
+        with storage.worked_in(out, last=(RUN_INFO,)) as work:
+            local = Path(work.path)
+            _claim_run(out, local, samples, info, resume)
             weight = _occupancy_pos_weight(samples, occupancy_pos_weight)
             if weight is not None:
                 train_options["occupancy_pos_weight"] = weight
             if variant == Variant.prior:
-                OccupancyPrior.fit(examples.dataset).save(Path(local))
+                OccupancyPrior.fit(examples.dataset).save(local)
                 return TrainSummary(out, variant, 0, len(examples.dataset), 0.0, {})
             model_config = model_config_of(config, variant)
-            result = _train_network(examples, out, local, model_config, train_options, steps, epochs, resume, progress)
+            result = _train_network(examples, out, work, model_config, train_options, steps, epochs, resume, progress)
     finally:
         if isinstance(examples, SceneDraws):
             examples.close()
@@ -234,10 +236,10 @@ def _named(exc: Exception, local: str | Path, place: str) -> str:
 
 
 def _train_network(
-    examples, out: str, local: str, model_config, train_options: dict, steps, epochs, resume: bool, progress: bool
+    examples, out: str, work: storage.WorkFolder, model_config, train_options, steps, epochs, resume, progress
 ):
-    """Train the network on ``examples`` into the run folder ``out``, worked on in ``local``; the training's
-    result."""
+    """Train the network on ``examples`` into the run folder ``out``, worked on in ``work`` (and kept there
+    after each checkpoint); the training's result."""
     backend.load()
     from occsim.model.config import TrainConfig
     from occsim.model.training import train
@@ -249,7 +251,7 @@ def _train_network(
     try:
         return train(
             examples,
-            local,
+            work.path,
             model_config,
             train_config,
             steps=steps,
@@ -257,11 +259,12 @@ def _train_network(
             resume=resume,
             progress=progress,
             new_each_epoch=isinstance(examples, SceneDraws),
+            on_checkpoint=work.sync,
         )
     except FileExistsError as exc:
-        raise OccsimError(f"{_named(exc, local, out)}; pass --resume to continue it") from None
+        raise OccsimError(f"{_named(exc, work.path, out)}; pass --resume to continue it") from None
     except ValueError as exc:
-        raise OccsimError(_named(exc, local, out)) from None
+        raise OccsimError(_named(exc, work.path, out)) from None
 
 
 def _occluded_query(sample: Sample) -> dict:

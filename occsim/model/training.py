@@ -316,6 +316,7 @@ def train(
     resume: bool = False,
     progress: bool = True,
     new_each_epoch: bool = False,
+    on_checkpoint: Callable[[], None] | None = None,
 ) -> TrainResult:
     """Train a Scene Informer on the examples of ``example_factory()`` and write a run directory.
 
@@ -333,6 +334,9 @@ def train(
     dropout seeds and the position in the (seeded, shuffled) example stream are restored, so
     the steps that follow are those of an uninterrupted run, up to floating-point reduction
     order. Reaching the position replays the stream up to it.
+
+    ``on_checkpoint`` is called after each checkpoint is written (to keep it elsewhere: a run folder
+    in a bucket).
 
     Seeds Python's, numpy's and the backend's global generators with ``train_config.seed``.
     """
@@ -410,6 +414,8 @@ def train(
                 logged, interval = interval.means(), _Meter()
             if step % train_config.checkpoint_every == 0 and not last:
                 _save_checkpoint(out_dir, step, model, optimizer, train_config.keep_checkpoints)
+                if on_checkpoint is not None:
+                    on_checkpoint()
             if last:
                 break
     bar.close()
