@@ -569,7 +569,12 @@ def synth(
 
 @app.command()
 def demo(
-    out: Annotated[str, typer.Option("--out", "-o", help="Local folder for everything the demo makes.")] = "demo",
+    out: Annotated[
+        str,
+        typer.Option(
+            "--out", "-o", help="Folder (or bucket URL) for everything the demo makes; an earlier demo is replaced."
+        ),
+    ] = "demo",
     scenarios: Annotated[
         int, typer.Option(min=10, help="Generated scenarios, a fifth of them held out to score on.")
     ] = RUNS.demo_scenarios,

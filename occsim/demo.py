@@ -9,7 +9,6 @@ infer.
 
 from __future__ import annotations
 
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,10 +22,11 @@ from occsim.errors import OccsimError
 class DemoSummary:
     """Where the demo put things, and how long each stage took (s)."""
 
-    out: Path
-    images: list[Path] = field(default_factory=list)
-    table: Path | None = None
-    metrics: Path | None = None
+    out: str | Path
+    """A Path, or a URL in a bucket; so are the others."""
+    images: list[str | Path] = field(default_factory=list)
+    table: str | Path | None = None
+    metrics: str | Path | None = None
     seconds: dict[str, float] = field(default_factory=dict)
     table_seconds: dict[str, float] = field(default_factory=dict)
     """Where the table's time went: making the samples sets, training the rows, scoring them."""
@@ -37,7 +37,7 @@ class DemoSummary:
         return "\n".join(
             [
                 "",
-                self.table.read_text(),
+                storage.read_bytes(self.table).decode(),
                 f"time per stage: {stages} (the table's: {parts})",
                 "images:  " + "\n         ".join(str(p) for p in self.images),
                 f"metrics: {self.table} (table), {self.metrics} (JSON)",
@@ -58,18 +58,20 @@ MARKER = ".occsim-demo"
 """The file that marks a folder as the demo's own, which a later demo may clear."""
 
 
-def _claim(out: Path, overwrite: bool) -> None:
+def _claim(out: str, overwrite: bool) -> None:
     """Make ``out`` an empty demo folder: one the demo made before is cleared, any other folder must be empty."""
-    if out.exists() and not out.is_dir():
+    if storage.is_file(out):
         raise OccsimError(f"{out} is a file; --out takes a folder for the demo")
-    if out.exists() and any(out.iterdir()):
-        if not (out / MARKER).exists():
+    if storage.is_dir(out) and storage.names(out):
+        if not storage.exists(storage.join(out, MARKER)):
             raise OccsimError(f"{out} holds files the demo did not make; give the demo an empty or new folder")
         if not overwrite:
             raise OccsimError(f"{out} holds an earlier demo; pass overwrite=True to replace it")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / MARKER).write_text("made by occsim demo, which replaces this folder when it runs again\n")
+        storage.remove_tree(out)
+    storage.make_folder(out)
+    storage.write_bytes(
+        storage.join(out, MARKER), b"made by occsim demo, which replaces this folder when it runs again\n"
+    )
 
 
 def run_demo(
@@ -81,7 +83,7 @@ def run_demo(
     overwrite: bool = True,
     progress: bool = True,
 ) -> DemoSummary:
-    """Run every stage into the local folder ``out`` and return where the results are.
+    """Run every stage into the folder ``out`` (or a bucket prefix) and return where the results are.
 
     Each scenario gives samples from every ego at ``times`` times drawn in 10..50.
     """
@@ -91,31 +93,30 @@ def run_demo(
     from occsim.synth import synthesize
     from occsim.womd.convert import convert
 
-    if storage.is_remote(storage.location(out)):
-        raise OccsimError(
-            f"{out}: occsim demo writes to a local folder, which it clears on each run; for a bucket, run synth, "
-            "convert and table with URLs"
-        )
-    out = Path(storage.location(out))
+    out = storage.location(out)
     _claim(out, overwrite)
-    summary = DemoSummary(out)
+    summary = DemoSummary(storage.as_path(out))
+
+    def at(*names: str) -> str:
+        return storage.join(out, "/".join(names))
+
     total = 4
     name = "synth: generated WOMD-format traffic"
     _stage(summary, name, 1, total)
-    synthesize(out / "womd", scenarios, shards=2, seed=0, workers=workers or 2, progress=progress)
+    synthesize(at("womd"), scenarios, shards=2, seed=0, workers=workers or 2, progress=progress)
     _done(summary, name)
 
     name = "convert: TFRecords to scenes"
     _stage(summary, name, 2, total)
-    convert([str(out / "womd")], out / "scenes", shard_size=scenarios // 4 or 1, workers=workers, progress=progress)
+    convert([at("womd")], at("scenes"), shard_size=scenarios // 4 or 1, workers=workers, progress=progress)
     _done(summary, name)
 
     name = f"table: every row of Table I, the tiny model, {steps} steps each"
     _stage(summary, name, 3, total)
     # the tiny model learns in hundreds of steps at a larger rate than the paper's 1e-4 over 10k
     table = build_table(
-        out / "scenes",
-        out / "table",
+        at("scenes"),
+        at("table"),
         config="tiny",
         steps=steps,
         times=(f"random:{times}",),
@@ -135,17 +136,18 @@ def run_demo(
 
     name = "render: previews"
     _stage(summary, name, 4, total)
-    images, samples = out / "images", out / "table" / "samples"
-    limited = samples / sweep_set(1.0)
-    run = out / "table" / "runs" / "scene-informer"
-    evaluate(run, [limited], save_predictions=run / "predictions", progress=progress)
+    limited, run = at("table", "samples", sweep_set(1.0)), at("table", "runs", "scene-informer")
+    predictions = storage.join(run, "predictions")
+    evaluate(run, [limited], save_predictions=predictions, progress=progress)
     summary.images += [
-        render_dataset(out / "scenes", images / "scene.png"),
-        render_dataset(limited, images / "sample-limited.png"),
-        render_dataset(out / "scenes", images / "observability.png", compare=True),
-        render_dataset(samples / sweep_set(0.5), images / "contact-sheet.png", grid=9, dpi=80),
+        render_dataset(at("scenes"), at("images", "scene.png")),
+        render_dataset(limited, at("images", "sample-limited.png")),
+        render_dataset(at("scenes"), at("images", "observability.png"), compare=True),
+        render_dataset(at("table", "samples", sweep_set(0.5)), at("images", "contact-sheet.png"), grid=9, dpi=80),
         render_dataset(
-            limited, images / "predictions-limited.png", predictions=run / "predictions" / f"{limited.name}.npz"
+            limited,
+            at("images", "predictions-limited.png"),
+            predictions=storage.join(predictions, f"{sweep_set(1.0)}.npz"),
         ),
     ]
     _done(summary, name)

@@ -538,8 +538,21 @@ def test_synth_into_a_bucket_writes_the_bytes_of_a_local_synth(s3, tmp_path):
         synthesize(f"{root}/one.tfrecord", 6, seed=5, workers=1, progress=False)
 
 
-def test_demo_refuses_a_bucket_with_its_url():
-    from occsim.demo import run_demo
+def test_the_demo_runs_into_a_bucket_and_replaces_only_its_own_prefix(s3):
+    pytest.importorskip("tensorflow")
+    from occsim.demo import MARKER, run_demo
 
-    with pytest.raises(OccsimError, match=re.escape("s3://my-bucket/demo: occsim demo writes to a local folder")):
-        run_demo("s3://my-bucket/demo")
+    root = s3.new()
+    options = dict(scenarios=10, steps=2, times=1, workers=1, progress=False)
+    summary = run_demo(f"{root}/demo", **options)
+    assert summary.out == f"{root}/demo" and str(summary.table) == f"{root}/demo/table/table.md"
+    assert "Scene Informer" in summary.describe()
+    for image in summary.images:
+        assert str(image).startswith(f"{root}/demo/") and storage.read_bytes(image).startswith(b"\x89PNG")
+    assert {MARKER, "womd", "scenes", "table", "images"} <= set(storage.names(f"{root}/demo"))
+    again = run_demo(f"{root}/demo", **options)  # an earlier demo's prefix is cleared and made again
+    assert storage.read_bytes(again.table) == storage.read_bytes(summary.table)
+    storage.write_bytes(f"{root}/mine/notes.txt", b"mine")
+    with pytest.raises(OccsimError, match=re.escape(f"{root}/mine holds files the demo did not make")):
+        run_demo(f"{root}/mine", **options)
+    assert storage.names(f"{root}/mine") == ["notes.txt"]
