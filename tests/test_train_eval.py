@@ -54,6 +54,7 @@ def test_train_then_eval_reports_every_metric(sweep, tmp_path):
         assert result["duplicates"] is None or result["duplicates"] >= 0.0
         assert set(result["occluded_by_type"]) == {"vehicle", "pedestrian", "cyclist"}
         assert sum(t["agents"] for t in result["occluded_by_type"].values()) == result["occluded"]["agents"]
+        assert sum(h["agents"] for h in result["occluded_by_history"].values()) == result["occluded"]["agents"]
         assert result["protocol"] == "paper"
         for group in ("occluded", "observed"):
             assert set(result[group]) >= {"min_ade", "min_fde", "miss_rate_2m", "brier_min_fde"}
@@ -114,3 +115,35 @@ def test_eval_warns_of_occluded_rows_off_the_papers_protocol(sweep, tmp_path):
     assert done.returncode == 0, done.stderr
     assert f"warning: {sweep / 'union'} was made with --interest union" in done.stderr
     assert str(sweep / "eval-1.0") not in done.stderr
+
+
+def test_occluded_agents_are_scored_apart_by_whether_the_ego_saw_them_before():
+    """Agent 1, hidden at t, was observed at the first history step; agent 2 never was. Their anchors'
+    predictions are 1 m and 3 m off their futures, so each group's minADE is its own agent's."""
+    from types import SimpleNamespace
+
+    from occsim.model.pipeline import _Scores
+
+    steps, modes = 40, 3
+    observed = np.zeros((3, 11), bool)
+    observed[0], observed[1, 0] = True, True
+    sample = SimpleNamespace(
+        agent_type=np.array([1, 2, 1]), observed=observed, history=np.zeros((3, 11, 5)), valid=observed
+    )
+    example = {
+        "anchors": np.array([[0.0, 0.0], [5.0, 0.0], [9.0, 0.0], [20.0, 0.0]], np.float32),
+        "anchor_is_occlusion": np.array([False, True, True, True]),
+        "occupied": np.array([True, True, True, False]),
+        "anchor_agent": np.array([0, 1, 2, -1]),
+        "target": np.zeros((4, steps, 2), np.float32),
+        "target_mask": np.array([[True] * steps] * 3 + [[False] * steps]),
+    }
+    trajectories = np.zeros((4, modes, steps, 5), np.float32)
+    trajectories[1, ..., 0], trajectories[2, ..., 1] = 1.0, 3.0
+    output = {"trajectories": trajectories, "mode_probs": np.full((4, modes), 1 / modes), "p_occ": np.full(4, 0.9)}
+    scores = _Scores("scene-informer")
+    scores.add(sample, example, output)
+    result = scores.result(0.0)["occluded_by_history"]
+    assert (result["seen_before"]["agents"], result["never_seen"]["agents"]) == (1, 1)
+    assert result["seen_before"]["min_ade"] == pytest.approx(1.0)
+    assert result["never_seen"]["min_ade"] == pytest.approx(3.0)

@@ -429,7 +429,7 @@ def _trajectory_metrics(ade: np.ndarray, fde: np.ndarray, brier: np.ndarray, sel
 class _Scores:
     """One dataset's per-anchor scores, gathered sample by sample, and the metrics pooled from them."""
 
-    _PARTS = ("is_occ", "occupied", "kind", "p_occ", "ade", "fde", "brier")
+    _PARTS = ("is_occ", "occupied", "kind", "seen", "p_occ", "ade", "fde", "brier")
 
     def __init__(self, variant: str):
         self.variant = variant
@@ -449,8 +449,9 @@ class _Scores:
             fde[sel] = metrics.min_fde(traj, target, mask)
             brier[sel] = metrics.brier_min_fde(traj, output["mode_probs"][sel], target, mask)
         kind = np.where(agent >= 0, sample.agent_type[np.maximum(agent, 0)], -1)
+        seen = (agent >= 0) & sample.observed[np.maximum(agent, 0)].any(axis=1)  # at some step of the history
         p_occ = output["p_occ"] if self.scored else np.zeros(len(is_occ))
-        for name, value in zip(self._PARTS, (is_occ, occupied, kind, p_occ, ade, fde, brier)):
+        for name, value in zip(self._PARTS, (is_occ, occupied, kind, seen, p_occ, ade, fde, brier)):
             self.parts[name].append(value)
         if self.scored:
             hidden_xy = sample.history[agent[is_occ & occupied], -1, :2]
@@ -459,7 +460,8 @@ class _Scores:
 
     def result(self, prob) -> dict:
         """ACC_OCC, ACC_FREE, AUROC and MCC pooled over all occlusion anchors; duplicates over all
-        hidden agents; trajectory metrics over all occluded and all observed agents, and by type."""
+        hidden agents; trajectory metrics over all occluded and all observed agents, and the occluded
+        agents by type and by whether the ego saw them at some earlier step of the history."""
         pooled = {name: np.concatenate(v) if v else np.zeros(0) for name, v in self.parts.items()}
         is_occ, occupied = pooled["is_occ"].astype(bool), pooled["occupied"].astype(bool)
         scores, labels = pooled["p_occ"][is_occ], occupied[is_occ]
@@ -485,6 +487,11 @@ class _Scores:
                 "acc_occ": float(np.mean(found >= 0.5)) if scored and len(found) else None,
                 **_trajectory_metrics(*trajectories, of_kind),
             }
+        seen = pooled["seen"].astype(bool)
+        result["occluded_by_history"] = {
+            "seen_before": _trajectory_metrics(*trajectories, is_occ & occupied & seen),
+            "never_seen": _trajectory_metrics(*trajectories, is_occ & occupied & ~seen),
+        }
         return result
 
 

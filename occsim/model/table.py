@@ -340,6 +340,23 @@ def table_markdown(results: dict[str, dict[str, dict]], config: str = "default",
             + f", {r['occluded_by_type'][kind]['agents']}"
         )
         lines.append(f"| {kind} | " + " | ".join(by_type(results["scene-informer"][s]) for s in levels) + " |")
+    lines += [
+        "",
+        "**Beyond the paper: occluded agents by whether the ego saw them earlier in the history (minADE / minFDE m, "
+        "agents)**",
+        "",
+        header,
+        rule,
+    ]
+    for group, said in (("seen_before", "seen before"), ("never_seen", "never seen")):
+        by_history = lambda r, group=group: (  # noqa: E731
+            _pair(r["occluded_by_history"][group]["min_ade"], r["occluded_by_history"][group]["min_fde"])
+            + f", {r['occluded_by_history'][group]['agents']}"
+        )
+        lines += [
+            f"| {names[run]}, {said} | " + " | ".join(by_history(results[run][s]) for s in levels) + " |"
+            for run in ("vanilla-full", "occ-only", "scene-informer")
+        ]
     return "\n".join(lines) + "\n"
 
 
