@@ -342,7 +342,7 @@ def train(
             "--out",
             "-o",
             help="Run folder: configs, checkpoints, logs. A gs://, s3:// URL is trained in a local copy, uploaded "
-            "as the run ends (however it ends).",
+            "after each checkpoint and as the run ends (however it ends).",
         ),
     ] = None,
     config: Annotated[
