@@ -175,6 +175,12 @@ def test_bad_configs_are_refused_with_the_reason(make, message):
         make()
 
 
+def test_a_run_config_recorded_before_cumulative_offsets_keeps_plain_offsets():
+    recorded = {k: v for k, v in TINY.to_dict().items() if k != "cumulative_offsets"}
+    assert TINY.cumulative_offsets
+    assert ModelConfig.from_dict(recorded) == dataclasses.replace(TINY, cumulative_offsets=False)
+
+
 def test_default_config_has_the_papers_11_3m_parameters():
     model = build_model(ModelConfig.named("default"))
     count = sum(int(np.prod(v.shape)) for v in model.trainable_variables)
@@ -328,6 +334,18 @@ def test_predicted_sigmas_and_correlations_are_valid():
     assert trajectories.shape == (1, 16, TINY.modes, T, 5)
     assert (trajectories[..., 2:4] >= TINY.sigma_min).all()
     assert (np.abs(trajectories[..., 4]) < TINY.rho_limit).all()
+
+
+def test_cumulative_offsets_sum_the_heads_steps_from_the_anchor():
+    inputs = _inputs([synthetic_example(0)])
+    summed = build_model(TINY)
+    plain = build_model(dataclasses.replace(TINY, cumulative_offsets=False))
+    plain.set_weights(summed.get_weights())
+    anchors = np.asarray(inputs["anchors"])[:, :, None, None, :]
+    summed_means = np.asarray(summed(inputs)["trajectories"])[..., :2] - anchors
+    plain_means = np.asarray(plain(inputs)["trajectories"])[..., :2] - anchors
+    assert np.abs(plain_means).max() > 0.01
+    np.testing.assert_allclose(summed_means, np.cumsum(plain_means, axis=-2), rtol=1e-4, atol=1e-4)
 
 
 # ---------------------------------------------------------------- loss

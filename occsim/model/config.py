@@ -85,6 +85,12 @@ class ModelConfig:
     num_map_subtypes: int = len(RoadLineType)
     """Size of the subtype one-hot; the largest WOMD subtype enum (road lines) fits, larger
     codes share the last slot."""
+    cumulative_offsets: bool = True
+    """How the trajectory head gives each mode's means: a displacement per step, summed from the
+    anchor (True), or each step's offset from the anchor directly (False, what runs trained before
+    this field did). Summed steps start the network at smooth, constant-velocity-like paths: at the
+    same steps the tiny model's observed minADE on the demo's data falls from 1.78 to 1.59 m, and
+    with 2400 steps it reaches 1.07 m, below a constant velocity's 1.14."""
     sigma_min: float = 0.05
     """Floor of the predicted standard deviations (metres), so the NLL stays bounded."""
     rho_limit: float = 0.9
@@ -122,8 +128,9 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """The inverse of ``to_dict``; an unknown key is an error, a missing one takes its default."""
-        return cls(**_checked_fields(cls, data))
+        """The inverse of ``to_dict``; an unknown key is an error, a missing one takes its default,
+        except ``cumulative_offsets``: a run recorded before it existed predicted plain offsets."""
+        return cls(**{"cumulative_offsets": False, **_checked_fields(cls, data)})
 
 
 @dataclass(frozen=True)

@@ -195,7 +195,8 @@ class SceneInformer(keras.Model):
     - ``occupancy_logit (B, N)``
     - ``mode_logits (B, N, K)``
     - ``trajectories (B, N, K, T, 5)``: per step (mu_x, mu_y, sigma_x, sigma_y, rho), means in the
-      ego frame (the anchor plus a predicted offset), sigma in metres, |rho| < ``rho_limit``.
+      ego frame (the anchor plus a predicted offset, by default a sum of per-step displacements),
+      sigma in metres, |rho| < ``rho_limit``.
 
     Every axis must have at least one element (``pad_batch`` and ``make_dataset`` see to it):
     some backends refuse reductions over empty axes. Outputs at padded anchors are finite and
@@ -319,6 +320,8 @@ class SceneInformer(keras.Model):
         # One split rather than three slices of the last axis: its gradient is one concatenation,
         # where each strided slice's gradient writes a zero tensor of the whole size.
         offset, sigma, rho = ops.split(raw, [2, 4], axis=-1)
+        if config.cumulative_offsets:
+            offset = ops.cumsum(offset, axis=-2)
         mean = anchors[..., None, None, :] + offset
         sigma = ops.softplus(sigma) + config.sigma_min
         rho = config.rho_limit * ops.tanh(rho)
