@@ -84,7 +84,7 @@ class Runs:
     """Resolution of a PNG preview."""
     demo_scenarios: int = 300
     """Generated scenarios of the demo, a fifth of them held out."""
-    demo_steps: int = 600
+    demo_steps: int = 1200
     """Training steps of each of the demo's tiny models."""
 
 

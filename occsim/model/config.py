@@ -88,9 +88,10 @@ class ModelConfig:
     cumulative_offsets: bool = True
     """How the trajectory head gives each mode's means: a displacement per step, summed from the
     anchor (True), or each step's offset from the anchor directly (False, what runs trained before
-    this field did). Summed steps start the network at smooth, constant-velocity-like paths: at the
-    same steps the tiny model's observed minADE on the demo's data falls from 1.78 to 1.59 m, and
-    with 2400 steps it reaches 1.07 m, below a constant velocity's 1.14."""
+    this field did). A constant output is then a straight path at constant speed, which the network
+    learns from much sooner: tiny trajectory prediction's observed minADE on the demo's data falls
+    from 1.78 to 1.59 m at 600 steps, and at 2400 steps (rate 3e-3) it reaches 1.07 m, below a
+    constant velocity's 1.14 (docs/table.md)."""
     sigma_min: float = 0.05
     """Floor of the predicted standard deviations (metres), so the NLL stays bounded."""
     rho_limit: float = 0.9
