@@ -113,3 +113,48 @@ def test_trajectory_prediction_is_told_the_hidden_agents_position_and_nothing_mo
         assert not vanilla["agent_mask"][rows[seen], -1].any() and not vanilla["agent_history"][rows[seen], -1].any()
         asked, partly_seen = asked + len(agents), partly_seen + len(seen)
     assert asked and partly_seen
+
+
+@pytest.fixture(scope="module")
+def demo_results(tmp_path_factory):
+    """The metrics of the demo's own table: its traffic, its training, its seed (about five minutes)."""
+    from occsim.demo import run_demo
+
+    summary = run_demo(tmp_path_factory.mktemp("demo") / "demo", workers=2, progress=False)
+    return json.loads(summary.metrics.read_text())
+
+
+def _across(results, run, part, metric="min_ade"):
+    return np.array([results[run][sweep_set(p)][part][metric] for p in SWEEP])
+
+
+def test_the_demos_table_shows_the_papers_ordering_where_the_generated_traffic_does(demo_results):
+    """On the demo's data, at every level of the sweep: Scene Informer infers occluded agents' trajectories
+    better than occlusion inference alone, and occupancy better than the prior; its observed agents' minADE
+    grows as observability falls. The paper's other two orderings, Scene Informer against trajectory
+    prediction, do not hold on this traffic (docs/table.md says why); their margins are printed only."""
+    r = demo_results
+    occluded = {run: _across(r, run, "occluded") for run in ("scene-informer", "occ-only", "vanilla-full")}
+    accuracy = {
+        run: np.array([r[run][sweep_set(p)]["acc_occ"] + r[run][sweep_set(p)]["acc_free"] for p in SWEEP])
+        for run in ("scene-informer", "prior")
+    }
+    # the table's observed columns: plain full observability, then the sweep's partial and limited levels
+    shown_levels = ["val-full", *(sweep_set(p) for p in SWEEP[1:])]
+    observed = np.array([r["scene-informer"][level]["observed"]["min_ade"] for level in shown_levels])
+    margins = {
+        "occluded minADE, occlusion inference only - Scene Informer": occluded["occ-only"] - occluded["scene-informer"],
+        "ACC_OCC + ACC_FREE, Scene Informer - prior": accuracy["scene-informer"] - accuracy["prior"],
+        "observed minADE, each level - the one before (Scene Informer)": np.diff(observed),
+        "not asserted: occluded minADE, traj. pred. - Scene Informer": (
+            occluded["vanilla-full"] - occluded["scene-informer"]
+        ),
+        "not asserted: observed minADE at limited, traj. pred. (full obs) - Scene Informer": (
+            r["vanilla-full"][sweep_set(1.0)]["observed"]["min_ade"] - observed[-1]
+        ),
+    }
+    shown = "\n".join(f"{name}: {np.round(value, 3)}" for name, value in margins.items())
+    print(shown)
+    assert (margins["occluded minADE, occlusion inference only - Scene Informer"] > 0.1).all(), shown
+    assert (margins["ACC_OCC + ACC_FREE, Scene Informer - prior"] > 0.2).all(), shown
+    assert (margins["observed minADE, each level - the one before (Scene Informer)"] > 0).all(), shown
