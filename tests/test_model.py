@@ -178,7 +178,8 @@ def test_bad_configs_are_refused_with_the_reason(make, message):
 def test_a_run_config_recorded_before_cumulative_offsets_keeps_plain_offsets():
     recorded = {k: v for k, v in TINY.to_dict().items() if k != "cumulative_offsets"}
     assert TINY.cumulative_offsets
-    assert ModelConfig.from_dict(recorded) == dataclasses.replace(TINY, cumulative_offsets=False)
+    assert ModelConfig.recorded(recorded) == dataclasses.replace(TINY, cumulative_offsets=False)
+    assert ModelConfig.from_dict(recorded) == TINY  # a config file written by hand takes the default
 
 
 def test_default_config_has_the_papers_11_3m_parameters():

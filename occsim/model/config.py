@@ -129,9 +129,14 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """The inverse of ``to_dict``; an unknown key is an error, a missing one takes its default,
-        except ``cumulative_offsets``: a run recorded before it existed predicted plain offsets."""
-        return cls(**{"cumulative_offsets": False, **_checked_fields(cls, data)})
+        """The inverse of ``to_dict``; an unknown key is an error, a missing one takes its default."""
+        return cls(**_checked_fields(cls, data))
+
+    @classmethod
+    def recorded(cls, data: dict[str, Any]) -> ModelConfig:
+        """The config a run (or a saved model) recorded: as ``from_dict``, except that one recorded
+        before ``cumulative_offsets`` existed predicted plain offsets, and keeps them."""
+        return cls.from_dict({"cumulative_offsets": False, **data})
 
 
 @dataclass(frozen=True)

@@ -237,7 +237,7 @@ class SceneInformer(keras.Model):
     @classmethod
     def from_config(cls, config):
         config = dict(config)
-        return cls(ModelConfig.from_dict(config.pop("model_config")), **config)
+        return cls(ModelConfig.recorded(config.pop("model_config")), **config)
 
     def _encode_agents(self, inputs):
         """Agent tokens ``(B, A, D)`` and their mask ``(B, A)`` (observed at any step)."""

@@ -153,7 +153,7 @@ def _read_config(out_dir: Path) -> tuple[ModelConfig, TrainConfig]:
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: {out_dir} is not a training run directory")
     data = json.loads(path.read_text())
-    return ModelConfig.from_dict(data["model"]), TrainConfig.from_dict(data["train"])
+    return ModelConfig.recorded(data["model"]), TrainConfig.from_dict(data["train"])
 
 
 def load_run(out_dir: str | Path) -> SceneInformer:
