@@ -117,7 +117,7 @@ def test_trajectory_prediction_is_told_the_hidden_agents_position_and_nothing_mo
 
 @pytest.fixture(scope="module")
 def demo_results(tmp_path_factory):
-    """The metrics of the demo's own table: its traffic, its training, its seed (about five minutes)."""
+    """The metrics of the demo's own table: its traffic, its training, its seed (about six minutes)."""
     from occsim.demo import run_demo
 
     summary = run_demo(tmp_path_factory.mktemp("demo") / "demo", workers=2, progress=False)
@@ -132,7 +132,7 @@ def test_the_demos_table_shows_the_papers_ordering_where_the_generated_traffic_d
     """On the demo's data, at every level of the sweep: Scene Informer infers occluded agents' trajectories
     better than occlusion inference alone, and occupancy better than the prior; its observed agents' minADE
     grows as observability falls. The paper's other two orderings, Scene Informer against trajectory
-    prediction, do not hold on this traffic (docs/table.md says why); their margins are printed only."""
+    prediction, do not hold at the demo's seed (docs/table.md says why); their margins are printed only."""
     r = demo_results
     occluded = {run: _across(r, run, "occluded") for run in ("scene-informer", "occ-only", "vanilla-full")}
     accuracy = {
