@@ -124,8 +124,9 @@ def demo_results(tmp_path_factory):
     return json.loads(summary.metrics.read_text())
 
 
-def _across(results, run, part, metric="min_ade"):
-    return np.array([results[run][sweep_set(p)][part][metric] for p in SWEEP])
+def _across(results, run, part):
+    """A run's minADE of ``part`` (occluded or observed agents) at each level of the sweep."""
+    return np.array([results[run][sweep_set(p)][part]["min_ade"] for p in SWEEP])
 
 
 def test_the_demos_table_shows_the_papers_ordering_where_the_generated_traffic_does(demo_results):
