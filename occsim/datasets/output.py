@@ -314,6 +314,9 @@ class ShardWriter:
                 column_encoding={_leaf(schema, name): "BYTE_STREAM_SPLIT" for name in split_columns} or None,
                 write_statistics=["scenario_id"] if "scenario_id" in schema.names else False,
                 write_page_checksum=True,
+                # Levels and values are encoded this many at a time: the default 1024 makes the
+                # encoder's per-batch work a tenth of the write for the long list columns
+                write_batch_size=1 << 16,
             )
 
     @contextlib.contextmanager
