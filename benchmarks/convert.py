@@ -12,7 +12,13 @@ times in turn with the others; the fastest run of each counts, and the spread
 (slowest over fastest) shows how noisy the machine was, and so do the cores
 found free before and after (:func:`corpus.free_cores`).
 
-    python benchmarks/convert.py [--scenarios 1000] [--files 4] [--runs 3] [--source disk|s3]
+Every run of convert pays a fixed start, printed on its own (the run of a one-scenario
+corpus): numba loads its registries and the cached decoder, and the inputs are scanned. The
+speed-up of two workers is bounded by that serial part, so the default corpus is 4000
+scenarios (about 8 of WOMD's files), where the start weighs little, as it does in a real run
+over hundreds of files; ``--scenarios 1000`` shows how much it weighs in a short one.
+
+    python benchmarks/convert.py [--scenarios 4000] [--files 4] [--runs 3] [--source disk|s3]
 """
 
 from __future__ import annotations
@@ -136,7 +142,7 @@ def compare_sources(args, paths: list[Path], out: Path) -> None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenarios", type=int, default=1000)
+    parser.add_argument("--scenarios", type=int, default=4000)
     parser.add_argument("--files", type=int, default=4)
     parser.add_argument("--runs", type=int, default=3, help="runs of each measurement; the fastest counts")
     parser.add_argument(
@@ -164,6 +170,7 @@ def main() -> int:
     bytes_out = sum(p.stat().st_size for p in out.glob("*.parquet"))
     small = make_corpus(args.scenarios // 4, 1)
     small_rss = measure("convert1", small, WORK / "convert-out-small")["peak_rss_mb"]
+    start = fastest_of(args.runs, {"one": lambda: measure("convert1", make_corpus(1, 1), WORK / "convert-out-one")})
 
     ms = {k: 1000 * r["seconds"] / r["scenarios"] for k, r in runs.items()}
     print(
@@ -184,6 +191,10 @@ def main() -> int:
         )
     print(f"convert/decode-only, 1 worker:   {ms['convert1'] / ms['decode']:.2f}   (target <= 3)")
     print(f"speed-up of 2 workers over 1:    {ms['convert1'] / ms['convert2']:.2f}   (target >= 1.8)")
+    print(
+        f"fixed start, 1 worker:           {start['one']['seconds']:.2f} s (converting one scenario), "
+        f"{start['one']['seconds'] / runs['convert1']['seconds']:.0%} of the 1-worker run"
+    )
     print(f"cores free, of 2:                {free_before:.2f} before, {free_after:.2f} after (quiet: 2)")
     print(f"output bytes / input bytes:      {bytes_out / bytes_in:.3f}  (target <= 0.5)")
     print(
