@@ -3,7 +3,9 @@
 TensorFlow's C++ core writes log lines to stderr as it loads, before any
 setting can stop them. Only the commands that build a model import it, and
 they do it through :func:`load`, which keeps stderr shut while it loads and
-turns TensorFlow's own Python logger down to errors.
+turns TensorFlow's own Python logger down to errors. It also sets how the C
+library's allocator grows its heaps (:func:`_pad_heaps`) before TensorFlow
+allocates anything.
 """
 
 from __future__ import annotations
@@ -16,10 +18,35 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 
 
+HEAP_PAD_BYTES = 512 << 20
+"""What glibc's malloc adds to each heap it grows, and keeps when it trims one (``M_TOP_PAD``)."""
+
+
+def _pad_heaps() -> None:
+    """Have glibc's malloc grow and trim its heaps by :data:`HEAP_PAD_BYTES`, unless ``MALLOC_TOP_PAD_`` says.
+
+    Each training or prediction step allocates and frees tensors of tens of MB. With glibc's
+    default pad (128 kB) a freed heap top goes back to the kernel and the next step takes it
+    again, page by page: on the 2-core machine the tiny model's training spent a third of its
+    CPU time in the kernel, on ten million page faults in 150 steps. Padded, the memory stays
+    mapped between steps (peak RSS about 15 % higher), and the steps run about 1.8 times as fast.
+    Elsewhere than glibc nothing changes.
+    """
+    if "MALLOC_TOP_PAD_" in os.environ or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
+    if mallopt is not None:
+        m_top_pad = -2
+        mallopt(m_top_pad, HEAP_PAD_BYTES)
+
+
 def load() -> ModuleType:
     """``tensorflow``, imported once, quietly."""
     if "tensorflow" in sys.modules:
         return sys.modules["tensorflow"]
+    _pad_heaps()
     sys.stderr.flush()
     saved = os.dup(2)
     null = os.open(os.devnull, os.O_WRONLY)
