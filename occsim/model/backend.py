@@ -25,11 +25,11 @@ HEAP_PAD_BYTES = 512 << 20
 def _pad_heaps() -> None:
     """Have glibc's malloc grow and trim its heaps by :data:`HEAP_PAD_BYTES`, unless ``MALLOC_TOP_PAD_`` says.
 
-    Each training or prediction step allocates and frees tensors of tens of MB. With glibc's
+    Each training or prediction step allocates its tensors afresh and frees them. With glibc's
     default pad (128 kB) a freed heap top goes back to the kernel and the next step takes it
     again, page by page: on the 2-core machine the tiny model's training spent a third of its
     CPU time in the kernel, on ten million page faults in 150 steps. Padded, the memory stays
-    mapped between steps (peak RSS about 15 % higher), and the steps run about 1.8 times as fast.
+    mapped between steps (peak RSS about 15 % higher), and the steps ran 1.7 times as fast.
     Elsewhere than glibc nothing changes.
     """
     if "MALLOC_TOP_PAD_" in os.environ or not sys.platform.startswith("linux"):
