@@ -481,7 +481,11 @@ def table(
         int | None, typer.Option(min=1, help="Optimizer steps of each learned row (default: one pass over its data).")
     ] = None,
     seed: Annotated[
-        int, typer.Option(help="Seed of every draw and of training: the same seed gives the same table.")
+        int,
+        typer.Option(
+            help="Seed of every draw and of training: the same seed gives the same table on the same machine "
+            "(TensorFlow's CPU kernels round differently on other processors)."
+        ),
     ] = 0,
     val_share: Annotated[float, typer.Option(help="Share of the scenarios held out to score on.")] = RUNS.val_share,
     ego: Annotated[

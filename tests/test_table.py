@@ -133,7 +133,8 @@ def test_the_demos_table_shows_the_papers_ordering_where_the_generated_traffic_d
     """On the demo's data, at every level of the sweep: Scene Informer infers occluded agents' trajectories
     better than occlusion inference alone, and occupancy better than the prior; its observed agents' minADE
     grows as observability falls. The paper's other two orderings, Scene Informer against trajectory
-    prediction, do not hold at the demo's seed (docs/table.md says why); their margins are printed only."""
+    prediction, hold at some levels, seeds and machines and fail at others (docs/table.md says why);
+    their margins are printed only."""
     r = demo_results
     occluded = {run: _across(r, run, "occluded") for run in ("scene-informer", "occ-only", "vanilla-full")}
     accuracy = {
