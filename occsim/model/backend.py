@@ -29,7 +29,8 @@ def _pad_heaps() -> None:
     default pad (128 kB) a freed heap top goes back to the kernel and the next step takes it
     again, page by page: on the 2-core machine the tiny model's training spent a third of its
     CPU time in the kernel, on ten million page faults in 150 steps. Padded, the memory stays
-    mapped between steps (peak RSS about 15 % higher), and the steps ran 1.7 times as fast.
+    mapped between steps (peak RSS 9 % higher for the tiny model, 1 % for the paper's, in
+    benchmarks/train.py), and the steps ran 1.7 times as fast.
     Elsewhere than glibc nothing changes.
     """
     if "MALLOC_TOP_PAD_" in os.environ or not sys.platform.startswith("linux"):
