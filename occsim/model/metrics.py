@@ -89,7 +89,8 @@ def _final_errors(trajectories, target, mask) -> tuple[FloatArray, BoolArray]:
     # The final step is the last valid one, so a track that ends early still has an end point.
     counted = mask.any(axis=1)
     last = mask.shape[1] - 1 - np.argmax(mask[:, ::-1], axis=1)
-    error = displacements(trajectories, target)[np.arange(len(mask)), :, last]
+    rows = np.arange(len(mask))
+    error = displacements(trajectories[rows, :, last][:, :, None], target[rows, last][:, None])[..., 0]
     return np.where(counted[:, None], error, np.nan), counted
 
 
