@@ -16,7 +16,8 @@ Each step runs ``--rounds`` turns of ``--steps`` steps; its fastest turn counts,
 (slowest turn over fastest) shows how noisy the machine was. The first call of each, which traces
 and optimises the graph, is timed on its own. Then ``occsim.model.training.train`` runs
 ``--train-steps`` steps end to end as ``occsim train`` does, reading the samples from Parquet
-(input pipeline, logging, checkpoint; its first step untimed), and prediction throughput is
+(input pipeline, logging, checkpoint; its first step untimed), its batches grouped by anchor
+count as ``--group-batches`` says (1 for the ungrouped baseline), and prediction throughput is
 printed beside.
 
 Last, samples made on the fly (``occsim train SCENES``: :class:`occsim.model.draws.SceneDraws`,
@@ -26,7 +27,8 @@ training step: the cores that would keep a GPU fed at ``--gpu-rate`` samples/s f
 rate per worker.
 
     python benchmarks/train.py [--configs tiny default] [--scenarios 60] [--batch-size 8]
-                               [--steps 10] [--rounds 3] [--train-steps 100] [--gpu-rate 200]
+                               [--steps 10] [--rounds 3] [--train-steps 100] [--group-batches 16]
+                               [--gpu-rate 200]
 """
 
 from __future__ import annotations
@@ -108,12 +110,12 @@ def train_from_parquet(dataset, config, train_config, steps: int):
 
 
 def predict_samples_per_second(model, examples: list, batch_size: int) -> float:
-    """Examples per second of ``occsim.model.training.predict`` over ``examples``, its first batch untimed."""
-    from occsim.model.training import predict
+    """Examples per second of ``occsim.model.training.predict`` over ``examples``, its first window untimed."""
+    from occsim.model.training import PREDICT_GROUPS, predict
 
-    # The clock starts when the first batch, which traces the graph, is out.
+    # The clock starts when the first window of batches, whose first traces the graph, is out.
     outputs = predict(model, examples, batch_size)
-    for _ in range(batch_size):
+    for _ in range(batch_size * PREDICT_GROUPS):
         next(outputs)
     start = time.perf_counter()
     timed = sum(1 for _ in outputs)
@@ -134,7 +136,7 @@ def measure(name: str, samples: Path, args: argparse.Namespace) -> dict:
     from occsim.model.training import make_optimizer, make_train_step
 
     config = ModelConfig.named(name)
-    train_config = TrainConfig(batch_size=args.batch_size, grad_accumulation=1)
+    train_config = TrainConfig(batch_size=args.batch_size, grad_accumulation=1, group_batches=args.group_batches)
     dataset = read_samples(samples)
     examples = [sample.to_example() for sample in dataset]
     spec, batches = held_batches(examples, config, args.batch_size)
@@ -199,6 +201,8 @@ def draw_rates(scenes: Path, workers: tuple[int, ...]) -> dict[int, float]:
 
 
 def main() -> None:
+    from occsim.model.config import TrainConfig
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--configs", nargs="+", default=["tiny", "default"])
     parser.add_argument("--scenarios", type=int, default=60, help="generated scenarios the samples come from")
@@ -206,6 +210,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10, help="optimizer steps per turn")
     parser.add_argument("--rounds", type=int, default=3, help="turns of each step; the fastest counts")
     parser.add_argument("--train-steps", type=int, default=100, help="optimizer steps of train(), the first untimed")
+    parser.add_argument(
+        "--group-batches",
+        type=int,
+        default=TrainConfig().group_batches,
+        help="train()'s batches sorted by anchor count together (1: none, as before occsim grouped them)",
+    )
     parser.add_argument("--gpu-rate", type=float, default=200.0, help="samples/s a GPU trains at, to feed")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     args = parser.parse_args()

@@ -54,7 +54,8 @@ def test_draws_are_the_same_whatever_the_number_of_workers(scenes):
     assert same(made[0], made[1]) and same(made[0], made[2])
 
 
-def test_a_resumed_stream_starts_at_its_epoch_without_drawing_the_earlier_ones():
+@pytest.mark.parametrize("groups", [1, 2])
+def test_a_resumed_stream_starts_at_its_epoch_without_drawing_the_earlier_ones(groups):
     from occsim.model.batching import make_epoch_dataset
     from tests.test_model import TINY, synthetic_example
 
@@ -66,13 +67,14 @@ def test_a_resumed_stream_starts_at_its_epoch_without_drawing_the_earlier_ones()
 
     sizes = []
     whole = [b["anchors"].numpy() for b in make_epoch_dataset(
-        epoch_examples, 2, shuffle_buffer=2, seed=1, epochs=4, model_config=TINY,
+        epoch_examples, 2, shuffle_buffer=2, seed=1, epochs=4, model_config=TINY, group_batches=groups,
         on_epoch_end=lambda e, n: sizes.append(n),
     )]
     assert sizes == [3, 4, 5, 6] and drawn == [0, 1, 2, 3]
     drawn.clear()
     resumed = [b["anchors"].numpy() for b in make_epoch_dataset(
         epoch_examples, 2, shuffle_buffer=2, seed=1, epochs=4, model_config=TINY, skip=8, sizes=sizes[:2],
+        group_batches=groups,
     )]
     assert drawn == [2, 3]  # epoch 2 is drawn again from its start, epochs 0 and 1 not at all
     assert len(resumed) == len(whole) - 4 and all(np.array_equal(a, b) for a, b in zip(resumed, whole[4:]))

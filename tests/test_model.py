@@ -17,6 +17,7 @@ import tensorflow as tf
 from occsim.config import TIMING
 from occsim.model import metrics
 from occsim.model.batching import (
+    grouped,
     limit_scene,
     make_dataset,
     pad_batch,
@@ -292,6 +293,43 @@ def test_make_dataset_replays_a_small_pass_from_memory_with_the_same_batches():
     for a, b in zip(cached, streamed, strict=True):
         for name in a:
             np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_grouped_sorts_each_window_by_anchor_count_and_keeps_every_example():
+    counts = np.random.default_rng(3).integers(1, 50, 23)
+    examples = [{"anchors": np.zeros((n, 2)), "id": i} for i, n in enumerate(counts)]
+    out = list(grouped(examples, 3, 4, np.random.default_rng(0)))
+    assert sorted(ex["id"] for ex in out) == list(range(23))
+    for start, size in ((0, 12), (12, 11)):
+        window = [len(ex["anchors"]) for ex in out[start : start + size]]
+        expected = sorted(window)
+        want = {tuple(expected[i : i + 3]) for i in range(0, size - size % 3, 3)}
+        got = {tuple(sorted(window[i : i + 3])) for i in range(0, size - size % 3, 3)}
+        assert got == want, "a batch mixes examples from apart in its window's anchor order"
+    assert [len(ex["anchors"]) for ex in out[-2:]] == sorted(len(ex["anchors"]) for ex in out[12:])[-2:]
+    first = [len(ex["anchors"]) for ex in out[:12]]
+    assert first != sorted(first), "the batches kept their sorted order"
+    assert [ex["id"] for ex in grouped(examples, 3, 1, np.random.default_rng(0))] == list(range(23))
+
+
+def test_grouped_batches_pad_fewer_anchors_and_resume_as_if_uninterrupted():
+    def factory():
+        for i in range(30):
+            example = synthetic_example(i % 4)
+            yield select_anchors(example, ("scene-informer", "vanilla", "occ-only")[i % 3])
+
+    def batches(groups, skip=0):
+        dataset = make_dataset(
+            factory, batch_size=2, shuffle_buffer=4, seed=1, repeat=2, model_config=TINY, skip=skip,
+            group_batches=groups,
+        )
+        return [batch["anchors"].numpy() for batch in dataset]
+
+    plain, grouped_ = batches(1), batches(4)
+    assert len(plain) == len(grouped_) == 30
+    assert sum(b.shape[0] * b.shape[1] for b in grouped_) < sum(b.shape[0] * b.shape[1] for b in plain)
+    resumed = batches(4, skip=6)  # three batches in: not at a window's edge
+    assert len(resumed) == 27 and all(np.array_equal(a, b) for a, b in zip(resumed, grouped_[3:], strict=True))
 
 
 # ---------------------------------------------------------------- network

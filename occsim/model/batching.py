@@ -19,6 +19,7 @@ varying axis padded to the largest in the batch with zeros (False for masks), an
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
@@ -261,16 +262,18 @@ def make_dataset(
     model_config: ModelConfig | None = None,
     skip: int = 0,
     cache_bytes: int = CACHE_BYTES,
+    group_batches: int = 1,
 ):
     """A ``tf.data.Dataset`` of padded training batches, streamed from a generator.
 
     ``example_iterable_factory()`` is called once per pass over the data and must return a fresh
     iterable of the same examples each time. Each is prepared (``prepare_example``: the variant's
-    anchors, the data limits), shuffled through a buffer of ``shuffle_buffer`` examples (seeded,
-    reshuffled each pass), and batched with padding to the largest in the batch. ``repeat``: False
-    for one pass, True for endless passes, an int for that many. ``skip`` drops that many prepared
-    examples after the shuffle, before batching, which lets a resumed run see the same batches as
-    an uninterrupted one.
+    anchors, the data limits), shuffled through a buffer of ``shuffle_buffer`` examples (seeded by
+    (``seed``, pass), so reshuffled each pass), grouped by anchor count (``grouped``, with
+    ``group_batches``), and batched with padding to the largest in the batch. ``repeat``: False
+    for one pass, True for endless passes, an int for that many. ``skip`` drops that many examples
+    of the stream, before batching, which lets a resumed run see the same batches as an
+    uninterrupted one.
 
     Examples are read one at a time. If a whole pass of prepared examples takes at most
     ``cache_bytes``, it is kept, and later passes replay it instead of calling the factory: reading
@@ -281,37 +284,38 @@ def make_dataset(
     import tensorflow as tf
 
     config = model_config or ModelConfig()
-    signature = tensor_specs(config)
+    passes = None if repeat is True else 1 if repeat is False else int(repeat)
     complete_pass: list[list[dict[str, np.ndarray]]] = []
 
-    def generate():
+    def prepared():
         if complete_pass:
             yield from complete_pass[0]
             return
         held: list[dict[str, np.ndarray]] | None = []
         size = 0
         for example in example_iterable_factory():
-            prepared = prepare_example(example, config)
+            ready = prepare_example(example, config)
             if held is not None:
-                size += sum(value.nbytes for value in prepared.values())
+                size += sum(value.nbytes for value in ready.values())
                 if size <= cache_bytes:
-                    held.append(prepared)
+                    held.append(ready)
                 else:
                     held = None
-            yield prepared
-        if held is not None and not complete_pass:
+            yield ready
+        if held is not None:
             complete_pass.append(held)
 
-    dataset = tf.data.Dataset.from_generator(generate, output_signature=signature)
-    if shuffle_buffer > 1:
-        dataset = dataset.shuffle(shuffle_buffer, seed=seed, reshuffle_each_iteration=True)
-    if repeat is True:
-        dataset = dataset.repeat()
-    elif repeat is not False:
-        dataset = dataset.repeat(int(repeat))
-    if skip:
-        dataset = dataset.skip(skip)
-    return _batched(dataset, batch_size)
+    def stream():
+        number = 0
+        while passes is None or number < passes:
+            rng = np.random.default_rng([seed, number])
+            yield from grouped(shuffled(prepared(), shuffle_buffer, rng), batch_size, group_batches, rng)
+            number += 1
+
+    def generate():
+        yield from itertools.islice(stream(), skip, None)
+
+    return _batched(tf.data.Dataset.from_generator(generate, output_signature=tensor_specs(config)), batch_size)
 
 
 def _batched(dataset, batch_size: int):
@@ -329,6 +333,7 @@ def _batched(dataset, batch_size: int):
 def shuffled(items: Iterable[Any], buffer: int, rng: np.random.Generator) -> Iterator[Any]:
     """``items`` through a shuffle buffer of ``buffer``, as tf.data's shuffle, but seeded by ``rng`` alone."""
     held: list[Any] = []
+    buffer = max(buffer, 1)
     for item in items:
         if len(held) < buffer:
             held.append(item)
@@ -338,6 +343,39 @@ def shuffled(items: Iterable[Any], buffer: int, rng: np.random.Generator) -> Ite
         held[i] = item
     rng.shuffle(held)
     yield from held
+
+
+def chunks(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
+    """``items`` in lists of ``size``, the last one shorter if they run out."""
+    chunk = []
+    for item in items:
+        chunk.append(item)
+        if len(chunk) == size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+def grouped(
+    examples: Iterable[dict[str, np.ndarray]], batch_size: int, group_batches: int, rng: np.random.Generator
+) -> Iterator[dict[str, np.ndarray]]:
+    """Prepared ``examples`` reordered so that each batch of ``batch_size`` holds examples of similar
+    anchor counts, and so pads few anchors.
+
+    Each run of ``group_batches`` batches' worth of examples is sorted by anchor count (stably) and
+    cut into batches, which come out in an order drawn from ``rng``; a short last batch comes
+    last. With ``group_batches`` 1 the examples come out as they are.
+    """
+    if group_batches <= 1:
+        yield from examples
+        return
+    for window in chunks(examples, batch_size * group_batches):
+        window.sort(key=lambda example: len(example["anchors"]))
+        batches = list(chunks(window, batch_size))
+        full = len(window) // batch_size
+        for index in [*rng.permutation(full), *range(full, len(batches))]:
+            yield from batches[index]
 
 
 def make_epoch_dataset(
@@ -350,14 +388,16 @@ def make_epoch_dataset(
     skip: int = 0,
     sizes: list[int] | None = None,
     on_epoch_end: Callable[[int, int], None] | None = None,
+    group_batches: int = 1,
 ):
     """A ``tf.data.Dataset`` of padded training batches whose every epoch is new data: ``epoch_examples(e)``.
 
-    Epoch ``e``'s examples are shuffled through a buffer seeded by (seed, e), so the stream of
-    examples depends on the seed alone. ``epochs``: how many (None: endless). ``skip`` drops that
-    many examples from the stream's start, for a resumed run: ``sizes``, the example counts of
-    the epochs an earlier run finished, let it start at the right epoch instead of drawing the
-    earlier ones again. ``on_epoch_end(e, count)`` is called as each epoch's examples are used up.
+    Epoch ``e``'s examples are prepared, shuffled through a buffer seeded by (seed, e) and grouped
+    by anchor count (``grouped``), so the stream of examples depends on the seed alone.
+    ``epochs``: how many (None: endless). ``skip`` drops that many examples from the stream's
+    start, for a resumed run: ``sizes``, the example counts of the epochs an earlier run finished,
+    let it start at the right epoch instead of drawing the earlier ones again. ``on_epoch_end(e,
+    count)`` is called as each epoch's examples are used up.
     """
     import tensorflow as tf
 
@@ -369,21 +409,21 @@ def make_epoch_dataset(
         skip -= size
         start += 1
 
-    def generate():
-        left = skip
+    def stream():
         epoch = start
         while epochs is None or epoch < epochs:
-            count = 0
             rng = np.random.default_rng([seed, epoch])
-            for example in shuffled(epoch_examples(epoch), shuffle_buffer, rng):
+            drawn = shuffled(epoch_examples(epoch), shuffle_buffer, rng)
+            examples = (prepare_example(example, config) for example in drawn)
+            count = 0
+            for example in grouped(examples, batch_size, group_batches, rng):
                 count += 1
-                if left:
-                    left -= 1
-                    continue
-                yield prepare_example(example, config)
+                yield example
             if on_epoch_end is not None:
                 on_epoch_end(epoch, count)
             epoch += 1
 
-    dataset = tf.data.Dataset.from_generator(generate, output_signature=tensor_specs(config))
-    return _batched(dataset, batch_size)
+    def generate():
+        yield from itertools.islice(stream(), skip, None)
+
+    return _batched(tf.data.Dataset.from_generator(generate, output_signature=tensor_specs(config)), batch_size)

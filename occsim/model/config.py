@@ -161,6 +161,15 @@ class TrainConfig:
     """Optimizer steps between TensorBoard scalars."""
     shuffle_buffer: int = 256
     """Examples held by the streaming shuffle."""
+    group_batches: int = 4
+    """Batches whose examples are sorted by anchor count together (1: none). Each run of
+    ``group_batches * batch_size`` shuffled examples is sorted and cut into batches, which train in
+    a random order, so that a batch pads to fewer anchors: the anchors' attention grows with the
+    square of their count. On the demo's occ. inf. samples (174 anchors an example), batches of 8
+    pad to 405 anchors an example ungrouped, 232 at 4 and 188 at 16. At 16 the demo's Scene
+    Informer and occlusion inference only trained worse in the same steps (observed minADE 1.52 m
+    against 1.38 ungrouped); at 4 they did not (1.32 m), and the demo's four rows trained in 12 %
+    less time (236 s against 268, docs/table.md)."""
     occupancy_pos_weight: float = 50.0
     """Weight of the occupied class in the occupancy BCE. One occlusion anchor in hundreds is
     occupied, and at weight 1 the classifier learns "all free" (ACC_OCC near 0); the paper's code
@@ -170,8 +179,8 @@ class TrainConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.batch_size < 1 or self.grad_accumulation < 1:
-            raise ValueError("batch_size and grad_accumulation must be at least 1")
+        if self.batch_size < 1 or self.grad_accumulation < 1 or self.group_batches < 1:
+            raise ValueError("batch_size, grad_accumulation and group_batches must be at least 1")
         if self.checkpoint_every < 1 or self.log_every < 1 or self.keep_checkpoints < 1:
             raise ValueError("checkpoint_every, log_every and keep_checkpoints must be at least 1")
 

@@ -25,7 +25,14 @@ import numpy as np
 
 from occsim.config import RUNS
 from occsim.datasets.manifest import differences
-from occsim.model.batching import make_dataset, make_epoch_dataset, pad_batch, prepare_example, tensor_specs
+from occsim.model.batching import (
+    chunks,
+    make_dataset,
+    make_epoch_dataset,
+    pad_batch,
+    prepare_example,
+    tensor_specs,
+)
 from occsim.model.config import ModelConfig, TrainConfig
 from occsim.model.loss import LOSS_PARTS, scene_informer_loss
 from occsim.model.network import INPUT_KEYS, SceneInformer, build_model
@@ -370,6 +377,7 @@ def train(
             epochs=epochs,
             model_config=model_config,
             skip=skip,
+            group_batches=train_config.group_batches,
             **_epoch_sizes(out_dir, resume),
         )
     else:
@@ -381,6 +389,7 @@ def train(
             repeat=True if epochs is None else epochs,
             model_config=model_config,
             skip=skip,
+            group_batches=train_config.group_batches,
         )
 
     micro_step = make_train_step(model, optimizer, train_config, dataset.element_spec)
@@ -444,15 +453,10 @@ def _epoch_sizes(out_dir: Path, resume: bool) -> dict:
     return {"sizes": list(sizes), "on_epoch_end": record}
 
 
-def _chunks(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
-    chunk = []
-    for item in items:
-        chunk.append(item)
-        if len(chunk) == size:
-            yield chunk
-            chunk = []
-    if chunk:
-        yield chunk
+PREDICT_GROUPS = 8
+"""Batches of ``predict`` sorted by anchor count together. A window's outputs are held until its
+last batch is out: 128 examples at the default batch of 16, about 120 MB of trajectories with
+170 anchors an example."""
 
 
 def predict(
@@ -484,12 +488,18 @@ def predict(
             "trajectories": outputs["trajectories"],
         }
 
-    for chunk in _chunks(example_iterable, batch_size):
+    # Batches are made of examples of similar anchor counts (as training's, ``group_batches``),
+    # from windows of PREDICT_GROUPS batches, and each window's outputs come out in example order.
+    for window in chunks(example_iterable, batch_size * PREDICT_GROUPS):
         prepared = [
-            prepare_example(ex, model.model_config, select=False, require_labels=False) for ex in chunk
+            prepare_example(ex, model.model_config, select=False, require_labels=False) for ex in window
         ]
-        batch = pad_batch([{name: ex[name] for name in INPUT_KEYS} for ex in prepared])
-        outputs = {name: value.numpy() for name, value in forward(batch).items()}
-        ends = np.cumsum([int(ex["anchor_mask"].sum()) for ex in prepared])
-        for end, count in zip(ends, np.diff(ends, prepend=0), strict=True):
-            yield {name: value[end - count : end] for name, value in outputs.items()}
+        found: list[dict[str, np.ndarray]] = [{} for _ in prepared]
+        by_size = sorted(range(len(prepared)), key=lambda i: len(prepared[i]["anchors"]))
+        for members in chunks(by_size, batch_size):
+            batch = pad_batch([{name: prepared[i][name] for name in INPUT_KEYS} for i in members])
+            outputs = {name: value.numpy() for name, value in forward(batch).items()}
+            ends = np.cumsum([int(prepared[i]["anchor_mask"].sum()) for i in members])
+            for i, end, count in zip(members, ends, np.diff(ends, prepend=0), strict=True):
+                found[i] = {name: value[end - count : end] for name, value in outputs.items()}
+        yield from found
