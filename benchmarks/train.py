@@ -27,7 +27,7 @@ training step: the cores that would keep a GPU fed at ``--gpu-rate`` samples/s f
 rate per worker.
 
     python benchmarks/train.py [--configs tiny default] [--scenarios 60] [--batch-size 8]
-                               [--steps 10] [--rounds 3] [--train-steps 100] [--group-batches 16]
+                               [--steps 10] [--rounds 3] [--train-steps 100] [--group-batches 4]
                                [--gpu-rate 200]
 """
 
@@ -38,6 +38,7 @@ import os
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 import argparse
+import itertools
 import json
 import math
 import resource
@@ -110,12 +111,16 @@ def train_from_parquet(dataset, config, train_config, steps: int):
 
 
 def predict_samples_per_second(model, examples: list, batch_size: int) -> float:
-    """Examples per second of ``occsim.model.training.predict`` over ``examples``, its first window untimed."""
+    """Examples per second of ``occsim.model.training.predict`` over ``examples`` (repeated to fill a
+    whole timed window of its batches), its first window untimed."""
     from occsim.model.training import PREDICT_GROUPS, predict
 
-    # The clock starts when the first window of batches, whose first traces the graph, is out.
-    outputs = predict(model, examples, batch_size)
-    for _ in range(batch_size * PREDICT_GROUPS):
+    # The clock starts when the first window of batches, whose first traces the graph, is out; the
+    # examples repeat so that at least one whole window is timed.
+    window = batch_size * PREDICT_GROUPS
+    count = window * (1 + max(1, math.ceil(len(examples) / window)))
+    outputs = predict(model, itertools.islice(itertools.cycle(examples), count), batch_size)
+    for _ in range(window):
         next(outputs)
     start = time.perf_counter()
     timed = sum(1 for _ in outputs)
