@@ -151,8 +151,15 @@ def compile_decoder(announce: bool = True) -> None:
     looks_like_tf_example(b"")  # the wire reader called from Python, which describes a record that is not a scene
 
 
+def _starts(owners: np.ndarray, rows: int) -> np.ndarray:
+    """(rows + 1,) where each row's items begin among items owned by ``owners`` (item i by row ``owners[i]``), and
+    where the last row's end: the walk appends each record's items in turn, so the owners never decrease, and a
+    row begins where its number would be inserted among them."""
+    return np.searchsorted(owners, np.arange(rows + 1))
+
+
 def _ragged(values: np.ndarray, owners: np.ndarray, rows: int) -> Ragged:
-    return Ragged.from_lengths(values, np.bincount(owners, minlength=rows).astype(np.int64))
+    return Ragged(values, _starts(owners, rows))
 
 
 def decode_scenario(buf: bytes) -> Scene:
@@ -171,7 +178,7 @@ def decode_scenario(buf: bytes) -> Scene:
         raise WireError(f"scenario_id is not UTF-8 text (at byte {int(sc[k.S_ID_START])})") from None
     t, m, g = a.track, a.map, a.signal
     num_tracks, num_steps = len(t.tracks), len(a.timestamps)
-    per_track = np.bincount(t.state_owner, minlength=num_tracks)
+    per_track = np.diff(_starts(t.state_owner, num_tracks))
     if num_tracks and not (per_track == num_steps).all():
         bad = int(np.argmax(per_track != num_steps))
         raise WireError(

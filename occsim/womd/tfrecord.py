@@ -104,16 +104,15 @@ def read_records(
                 index += 1
                 continue
             try:
-                body = f.read(length + 4)
+                data, stored = f.read(length), f.read(4)  # not one read then a slice: that copies the record
             except _GZIP_ERRORS as exc:
                 raise RecordError(path, index, f"the GZIP stream is damaged ({exc})") from None
-            if len(body) < length + 4:
-                raise _truncated(path, index, length, len(body))
-            data = body[:length]
-            (data_crc,) = _CRC.unpack_from(body, length)
+            if len(data) + len(stored) < length + 4:
+                raise _truncated(path, index, length, len(data) + len(stored))
+            (data_crc,) = _CRC.unpack(stored)
             if index >= start:
                 if digest is not None:
-                    digest.update(body[length:])
+                    digest.update(stored)
                 if masked_crc(data) != data_crc:
                     error = RecordError(path, index, "corrupted record: the data CRC does not match")
                     if not recover:
