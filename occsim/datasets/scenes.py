@@ -25,6 +25,7 @@ from dataclasses import fields
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from numba import njit
 
 from occsim import storage
 from occsim.config import STORAGE
@@ -266,10 +267,21 @@ def check_positions(scene: Scene) -> None:
             )
 
 
+# Compiled (or loaded from numba's cache) when this module is imported, for its one signature
+@njit("int32[::1](float64[:], float64)", cache=True)
+def _scaled_rint(values, scale):
+    """``rint(values * scale)`` as int32, in one pass over ``values``: a row group's positions are several
+    megabytes, and numpy's three passes (scale, round, cast) over them cost what the rest of the table does."""
+    out = np.empty(len(values), np.int32)
+    for i in range(len(values)):
+        out[i] = np.int32(np.rint(values[i] * scale))
+    return out
+
+
 def _to_mm(values: np.ndarray) -> np.ndarray:
-    """Integer millimetres of metres, rounded in place of one scaled copy: positions are most of a scene."""
-    scaled = values * STORAGE.position_scale
-    return np.rint(scaled, out=scaled).astype(np.int32)
+    """Integer millimetres of metres (flat, and strided or not), which :func:`check_positions` found in range:
+    positions are most of a scene."""
+    return _scaled_rint(values, STORAGE.position_scale)
 
 
 def _from_mm(values: np.ndarray) -> np.ndarray:
