@@ -14,6 +14,9 @@ import numpy as np
 from occsim.types import MapKind, ObjectType
 from occsim.womd.protos import official
 
+_MAX_TYPE, _MAX_KIND = max(ObjectType), max(MapKind)
+"""The largest codes: WOMD's run from 0 up without gaps."""
+
 
 @dataclass
 class Ragged:
@@ -285,13 +288,13 @@ class Scene:
             if array.shape != want:
                 raise ValueError(f"{self.scenario_id}: tracks.{f.name} has shape {array.shape}, expected {want}")
         # WOMD's codes run from 0 up without gaps, so a range check is a membership check
-        if len(t) and not (0 <= t.type.min() and t.type.max() <= max(ObjectType)):
-            bad = t.type[(t.type < 0) | (t.type > max(ObjectType))][0]
+        if len(t) and not (0 <= t.type.min() and t.type.max() <= _MAX_TYPE):
+            bad = t.type[(t.type < 0) | (t.type > _MAX_TYPE)][0]
             raise ValueError(f"{self.scenario_id}: unknown object type code {bad}")
         m = self.map
         if len(m.points) != len(m) or m.points.values.shape[1:] != (3,):
             raise ValueError(f"{self.scenario_id}: map points do not match the features")
-        if len(m) and not (0 <= m.kind.min() and m.kind.max() <= max(MapKind)):
+        if len(m) and not (0 <= m.kind.min() and m.kind.max() <= _MAX_KIND):
             raise ValueError(f"{self.scenario_id}: unknown map kind code")
         if len(self.signals.lane) != len(self.signals.lane.offsets) - 1 or len(self.signals.state) != len(
             self.signals.lane.values

@@ -38,7 +38,10 @@ from occsim.womd.scenario import compile_decoder, decode_scenario, describe_bad_
 from occsim.womd.tfrecord import read_records, scan_records
 from occsim.womd.wire import WireError
 
-POLYLINE_KINDS = np.array([MapKind.LANE, MapKind.ROAD_LINE, MapKind.ROAD_EDGE])
+IS_POLYLINE = np.isin(np.arange(len(MapKind)), [MapKind.LANE, MapKind.ROAD_LINE, MapKind.ROAD_EDGE])
+"""Whether each map kind, by code, is a polyline."""
+_TYPE_NAMES = [t.name.lower() for t in ObjectType]
+_KIND_NAMES = [k.name.lower() for k in MapKind]
 
 
 @dataclass
@@ -65,12 +68,12 @@ class Tally:
         t, m = scene.tracks, scene.map
         self.scenarios += 1
         self.tracks += len(t)
-        for code, count in enumerate(np.bincount(t.type, minlength=len(ObjectType)).tolist()):
-            self.tracks_by_type[ObjectType(code).name.lower()] += count
+        for name, count in zip(_TYPE_NAMES, np.bincount(t.type, minlength=len(ObjectType)).tolist()):
+            self.tracks_by_type[name] += count
         self.map_features += len(m)
         for code, count in enumerate(np.bincount(m.kind, minlength=len(MapKind)).tolist()):
             if code != MapKind.NONE:
-                self.map_features_by_kind[MapKind(code).name.lower()] += count
+                self.map_features_by_kind[_KIND_NAMES[code]] += count
         self.no_map += len(m) == 0
         if len(t):
             # a gap: an invalid step between the first and last valid ones
@@ -79,7 +82,7 @@ class Tally:
             last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
             spans = np.where(valid.any(axis=1), last - first + 1, 0)
             self.track_gaps += bool((valid.sum(axis=1) < spans).any())
-        self.single_point_polylines += int(((m.points.lengths() == 1) & np.isin(m.kind, POLYLINE_KINDS)).sum())
+        self.single_point_polylines += int(((m.points.lengths() == 1) & IS_POLYLINE[m.kind]).sum())
         current = scene.current_time_index
         sdc_ok = 0 <= scene.sdc_index < len(t) and 0 <= current < t.valid.shape[1] and t.valid[scene.sdc_index, current]
         self.sdc_invalid_at_current += not sdc_ok
