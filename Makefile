@@ -14,7 +14,8 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	$(BIN)/python -m pip install --quiet --no-deps $(WAYMO)
-	$(BIN)/python -c "from occsim.womd.scenario import compile_decoder; compile_decoder()"
+# numba's kernels, into its cache: the decoder (about a minute), and those compiled as their modules load
+	$(BIN)/python -c "import occsim.datasets.scenes, occsim.geometry.polylines; from occsim.womd.scenario import compile_decoder; compile_decoder()"
 	touch $@
 
 demo: setup

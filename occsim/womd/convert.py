@@ -50,11 +50,9 @@ class Tally:
 
     scenarios: int = 0
     tracks: int = 0
-    tracks_by_type: dict = field(default_factory=lambda: {t.name.lower(): 0 for t in ObjectType})
+    tracks_by_type: dict = field(default_factory=lambda: dict.fromkeys(_TYPE_NAMES, 0))
     map_features: int = 0
-    map_features_by_kind: dict = field(
-        default_factory=lambda: {k.name.lower(): 0 for k in MapKind if k != MapKind.NONE}
-    )
+    map_features_by_kind: dict = field(default_factory=lambda: dict.fromkeys(_KIND_NAMES[MapKind.NONE + 1 :], 0))
     no_map: int = 0
     track_gaps: int = 0
     single_point_polylines: int = 0
