@@ -152,9 +152,11 @@ def compile_decoder(announce: bool = True) -> None:
 
 
 def _starts(owners: np.ndarray, rows: int) -> np.ndarray:
-    """(rows + 1,) where each row's items begin among items owned by ``owners`` (item i by row ``owners[i]``), and
-    where the last row's end: the walk appends each record's items in turn, so the owners never decrease, and a
-    row begins where its number would be inserted among them."""
+    """(rows + 1,) where each row's items begin, item i being row ``owners[i]``'s, and where the last row ends.
+
+    The walk appends each record's items in turn, so the owners never decrease, and a row begins where its
+    number would be inserted among them.
+    """
     return np.searchsorted(owners, np.arange(rows + 1))
 
 
