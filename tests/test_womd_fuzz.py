@@ -235,6 +235,23 @@ def _coordinates(*fields: tuple[int, float]) -> bytes:
 
 
 _STATE = _serialized(scenario_pb2.ObjectState(center_x=1.0, valid=True))
+_STATE_VALUES = {2: 1.5, 3: -2.0, 4: 0.25, 5: 4.5, 6: 1.75, 7: 1.5, 8: 0.5, 9: 3.0, 10: -1.0}
+
+
+def _state_of(numbers, valid: bytes = b"\x01") -> bytes:
+    """A track holding one ObjectState of the fields numbered ``numbers``, in that order: center x, y, z (2-4)
+    and the floats (5-10) from ``_STATE_VALUES``, and valid (11) as the varint ``valid``."""
+    state = b"".join(
+        field(11, VARINT, valid)
+        if n == 11
+        else field(n, FIXED64, struct.pack("<d", _STATE_VALUES[n]))
+        if n <= 4
+        else field(n, FIXED32, struct.pack("<f", _STATE_VALUES[n]))
+        for n in numbers
+    )
+    return field(2, LEN, field(3, LEN, state))
+
+
 _FULL_LANE = _serialized(
     map_pb2.LaneCenter(
         speed_limit_mph=25.0,
@@ -262,6 +279,8 @@ READ_ALIKE = {
     "timestamps packed and not": _serialized(scenario_pb2.Scenario(scenario_id="t"))
     + field(1, FIXED64, bytes(8))
     + field(1, LEN, bytes(16)),
+    "a state of all ten fields in reverse, as long as one in order": _TOP + _state_of(range(11, 1, -1)),
+    "a state of all ten fields in order, valid in two bytes": _TOP + _state_of(range(2, 12), varint(1, width=2)),
     "a point with its coordinates in reverse": _TOP
     + _feature_of((3, field(8, LEN, _coordinates((3, 2.0), (2, -1.5), (1, 0.5))))),
     "a signal's stop point given twice, merged": _TOP

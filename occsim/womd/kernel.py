@@ -257,6 +257,47 @@ def _wrong(sc, wire, want, pos):
     return False
 
 
+_STATE_KEYS = np.array(
+    [(STATE_CENTER_X + i) << 3 | FIXED64 for i in range(3)]
+    + [(STATE_LENGTH + i) << 3 | FIXED32 for i in range(6)]
+    + [STATE_VALID << 3 | VARINT],
+    np.uint8,
+)
+_STATE_AT = np.array([0, 9, 18, 27, 32, 37, 42, 47, 52, 57])
+_STATE_BYTES = 59
+"""An ObjectState with all ten fields in field order, as WOMD's writers put every valid state: one-byte keys
+at ``_STATE_AT``, three doubles, six floats, and valid as a one-byte varint last."""
+_STATE_ALL = (1 << (STATE_VALID - STATE_CENTER_X + 1)) - 1
+
+
+@njit(cache=True, inline="always")
+def _whole_state(data, c, d, at, xyz, f32, valid, state_set):
+    """Fill state ``at`` from fixed places, if the ObjectState at ``data[c:d]`` is laid out as ``_STATE_KEYS``
+    says; whether it was (else the caller reads it field by field)."""
+    if d - c != _STATE_BYTES or data[c + _STATE_BYTES - 1] >= 0x80:
+        return False
+    for i in range(len(_STATE_AT)):
+        if data[c + _STATE_AT[i]] != _STATE_KEYS[i]:
+            return False
+    for i in range(3):
+        xyz[at, i] = _f64(data, c + _STATE_AT[i] + 1)
+    for i in range(6):
+        f32[at, i] = _f32(data, c + _STATE_AT[3 + i] + 1)
+    valid[at] = 1 if data[c + _STATE_BYTES - 1] != 0 else 0
+    state_set[at] = _STATE_ALL
+    return True
+
+
+@njit(cache=True, inline="always")
+def _clear_state(at, xyz, f32, valid):
+    """Zero state ``at``, as protobuf's defaults are, before its fields are read one by one."""
+    for i in range(3):
+        xyz[at, i] = 0.0
+    for i in range(6):
+        f32[at, i] = 0.0
+    valid[at] = 0
+
+
 _X_KEY, _Y_KEY, _Z_KEY = ((POINT_X + i) << 3 | FIXED64 for i in range(3))
 _POINT_BYTES = 27
 """A MapPoint with all three coordinates in field order, as WOMD's writers put them: three one-byte keys,
@@ -510,12 +551,10 @@ def _track(data, a, b, sc, fill, cnt, out):
             continue
         if not fill or at >= len(valid):
             continue
-        for i in range(3):
-            xyz[at, i] = 0.0
-        for i in range(6):
-            f32[at, i] = 0.0
-        valid[at] = 0
         owner[at] = row
+        if _whole_state(data, c, d, at, xyz, f32, valid, state_set):
+            continue
+        _clear_state(at, xyz, f32, valid)
         held = 0
         p = c
         while p < d:
