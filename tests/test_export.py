@@ -135,8 +135,18 @@ def test_a_residual_row_that_is_not_one_per_position_is_refused_naming_the_scena
     scene = decode_scenario(small_scenario(0).SerializeToString())
     table = scenes_to_table([scene], exact_positions=True)
     at = table.schema.get_field_index("map_y_residual")
-    table = table.set_column(at, table.schema.field(at), pa.array([[1, 2, 3]], pa.list_(pa.int64())))
+    table = table.set_column(at, table.schema.field(at), pa.array([[1, 2, 3]], table.schema.field(at).type))
     with pytest.raises(OccsimError, match=r"scenario 0000000000000000: column map_y_residual holds neither nothing "):
+        table_to_scenes(table)
+
+
+def test_a_fields_set_row_that_is_not_two_bytes_a_message_is_refused_naming_the_scenario():
+    scene = decode_scenario(small_scenario(0).SerializeToString())
+    table = scenes_to_table([scene])
+    at = table.schema.get_field_index("fields_set")
+    cut = table.column(at)[0].as_py()[:-1]
+    table = table.set_column(at, table.schema.field(at), pa.array([cut], pa.binary()))
+    with pytest.raises(OccsimError, match=r"scenario 0000000000000000: column fields_set holds \d+ bytes, but the "):
         table_to_scenes(table)
 
 

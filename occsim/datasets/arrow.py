@@ -22,10 +22,11 @@ def offsets_of(lengths: np.ndarray) -> np.ndarray:
 
 
 def list_array(values: pa.Array | np.ndarray, lengths: np.ndarray, type_: pa.DataType | None = None) -> pa.Array:
-    """A list array whose row i holds the next ``lengths[i]`` items of ``values``."""
+    """A list array whose row i holds the next ``lengths[i]`` items of ``values``, none of them null."""
     if isinstance(values, np.ndarray):
         values = pa.array(values, type=type_)
-    return pa.ListArray.from_arrays(pa.array(offsets_of(lengths)), values)
+    item = pa.field("item", values.type, nullable=False)
+    return pa.ListArray.from_arrays(pa.array(offsets_of(lengths)), values, type=pa.list_(item))
 
 
 def nested_list_array(values: np.ndarray, inner: np.ndarray, outer: np.ndarray, type_: pa.DataType) -> pa.Array:

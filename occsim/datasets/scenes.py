@@ -45,20 +45,27 @@ from occsim.scene import (
     Undecoded,
 )
 
-SCENES_SCHEMA_VERSION = 4
+SCENES_SCHEMA_VERSION = 5
 
 
 def _field(name: str, type_: pa.DataType, doc: str) -> pa.Field:
     return pa.field(name, type_, nullable=False, metadata={"doc": doc})
 
 
-def _lists(type_: pa.DataType, depth: int) -> pa.DataType:
+def _lists(type_: pa.DataType, depth: int = 1) -> pa.DataType:
+    """Lists (``depth`` deep) of ``type_``, no item of which is null: Parquet then stores one definition level
+    fewer with each item, which makes writing the long lists of states and points cheaper."""
     for _ in range(depth):
-        type_ = pa.list_(type_)
+        type_ = pa.list_(pa.field("item", type_, nullable=False))
     return type_
 
 
-BOUNDARY_TYPE = pa.struct(
+def _struct(fields_: list[tuple[str, pa.DataType]]) -> pa.DataType:
+    """A struct of these fields, none of them ever null."""
+    return pa.struct([pa.field(name, type_, nullable=False) for name, type_ in fields_])
+
+
+BOUNDARY_TYPE = _struct(
     [
         ("lane_start_index", pa.int32()),
         ("lane_end_index", pa.int32()),
@@ -66,8 +73,8 @@ BOUNDARY_TYPE = pa.struct(
         ("boundary_type", pa.int8()),
     ]
 )
-LANE_BOUNDARY_TYPE = pa.struct([("feature", pa.int32()), ("side", pa.int8()), *BOUNDARY_TYPE])
-LANE_NEIGHBOR_TYPE = pa.struct(
+LANE_BOUNDARY_TYPE = _struct([("feature", pa.int32()), ("side", pa.int8()), *((f.name, f.type) for f in BOUNDARY_TYPE)])
+LANE_NEIGHBOR_TYPE = _struct(
     [
         ("feature", pa.int32()),
         ("side", pa.int8()),
@@ -76,7 +83,7 @@ LANE_NEIGHBOR_TYPE = pa.struct(
         ("self_end_index", pa.int32()),
         ("neighbor_start_index", pa.int32()),
         ("neighbor_end_index", pa.int32()),
-        ("boundaries", pa.list_(BOUNDARY_TYPE)),
+        ("boundaries", _lists(BOUNDARY_TYPE)),
     ]
 )
 
@@ -93,60 +100,60 @@ RESIDUAL_COLUMNS = {name: name.removesuffix("_mm") + "_residual" for name in _PO
 SCENES_SCHEMA = pa.schema(
     [
         _field("scenario_id", pa.string(), "WOMD's 16-hex-digit scenario id."),
-        _field("timestamps", pa.list_(pa.float64()), "(T,) seconds of each step; T is 91 in WOMD."),
+        _field("timestamps", _lists(pa.float64()), "(T,) seconds of each step; T is 91 in WOMD."),
         _field("current_time_index", pa.int32(), "WOMD's current step (10)."),
         _field("sdc_index", pa.int32(), "Index into the tracks of the self-driving car."),
-        _field("predict_index", pa.list_(pa.int32()), "(Q,) track indices of tracks_to_predict."),
-        _field("predict_difficulty", pa.list_(pa.int8()), "(Q,) their difficulty: 0 none, 1 level 1, 2 level 2."),
-        _field("objects_of_interest", pa.list_(pa.int64()), "(I,) track ids of WOMD's objects of interest."),
-        _field("track_id", pa.list_(pa.int64()), "(A,) WOMD track ids."),
+        _field("predict_index", _lists(pa.int32()), "(Q,) track indices of tracks_to_predict."),
+        _field("predict_difficulty", _lists(pa.int8()), "(Q,) their difficulty: 0 none, 1 level 1, 2 level 2."),
+        _field("objects_of_interest", _lists(pa.int64()), "(I,) track ids of WOMD's objects of interest."),
+        _field("track_id", _lists(pa.int64()), "(A,) WOMD track ids."),
         _field(
-            "track_type", pa.list_(pa.int8()), "(A,) object type: 0 unset, 1 vehicle, 2 pedestrian, 3 cyclist, 4 other."
+            "track_type", _lists(pa.int8()), "(A,) object type: 0 unset, 1 vehicle, 2 pedestrian, 3 cyclist, 4 other."
         ),
         *[
-            _field(f"{axis}_mm", pa.list_(pa.int32()), f"(A*T,) box centre {axis}, world frame, millimetres.{_STATES}")
+            _field(f"{axis}_mm", _lists(pa.int32()), f"(A*T,) box centre {axis}, world frame, millimetres.{_STATES}")
             for axis in "xyz"
         ],
-        _field("length", pa.list_(pa.float32()), f"(A*T,) box length, metres.{_STATES}"),
-        _field("width", pa.list_(pa.float32()), f"(A*T,) box width, metres.{_STATES}"),
-        _field("height", pa.list_(pa.float32()), f"(A*T,) box height, metres.{_STATES}"),
-        _field("heading", pa.list_(pa.float32()), f"(A*T,) yaw, radians, world frame.{_STATES}"),
-        _field("velocity_x", pa.list_(pa.float32()), f"(A*T,) velocity x, m/s, world frame.{_STATES}"),
-        _field("velocity_y", pa.list_(pa.float32()), f"(A*T,) velocity y, m/s, world frame.{_STATES}"),
-        _field("valid", pa.list_(pa.bool_()), f"(A*T,) whether the state was observed.{_STATES}"),
-        _field("map_id", pa.list_(pa.int64()), "(F,) WOMD map feature ids."),
+        _field("length", _lists(pa.float32()), f"(A*T,) box length, metres.{_STATES}"),
+        _field("width", _lists(pa.float32()), f"(A*T,) box width, metres.{_STATES}"),
+        _field("height", _lists(pa.float32()), f"(A*T,) box height, metres.{_STATES}"),
+        _field("heading", _lists(pa.float32()), f"(A*T,) yaw, radians, world frame.{_STATES}"),
+        _field("velocity_x", _lists(pa.float32()), f"(A*T,) velocity x, m/s, world frame.{_STATES}"),
+        _field("velocity_y", _lists(pa.float32()), f"(A*T,) velocity y, m/s, world frame.{_STATES}"),
+        _field("valid", _lists(pa.bool_()), f"(A*T,) whether the state was observed.{_STATES}"),
+        _field("map_id", _lists(pa.int64()), "(F,) WOMD map feature ids."),
         _field(
             "map_kind",
-            pa.list_(pa.int8()),
+            _lists(pa.int8()),
             "(F,) 1 lane, 2 road_line, 3 road_edge, 4 stop_sign, 5 crosswalk, 6 speed_bump, 7 driveway (0: none).",
         ),
         _field(
-            "map_subtype", pa.list_(pa.int8()), "(F,) lane, road line or road edge type code (WOMD's); 0 otherwise."
+            "map_subtype", _lists(pa.int8()), "(F,) lane, road line or road edge type code (WOMD's); 0 otherwise."
         ),
-        _field("map_point_count", pa.list_(pa.int32()), "(F,) number of points of each feature."),
+        _field("map_point_count", _lists(pa.int32()), "(F,) number of points of each feature."),
         *[
             _field(
                 f"map_{axis}_mm",
-                pa.list_(pa.int32()),
+                _lists(pa.int32()),
                 f"(P,) {axis} of every feature's points (polyline, polygon or stop-sign position), feature by "
                 "feature, world frame, millimetres.",
             )
             for axis in "xyz"
         ],
-        _field("lane_speed_limit_mph", pa.list_(pa.float64()), "(F,) a lane's speed limit in mph; 0 for other kinds."),
-        _field("lane_interpolating", pa.list_(pa.bool_()), "(F,) whether a lane is interpolated."),
+        _field("lane_speed_limit_mph", _lists(pa.float64()), "(F,) a lane's speed limit in mph; 0 for other kinds."),
+        _field("lane_interpolating", _lists(pa.bool_()), "(F,) whether a lane is interpolated."),
         _field("lane_entry_lanes", _lists(pa.int64(), 2), "(F, n) ids of the lanes that lead into a lane."),
         _field("lane_exit_lanes", _lists(pa.int64(), 2), "(F, n) ids of the lanes a lane leads into."),
         _field("stop_sign_lanes", _lists(pa.int64(), 2), "(F, n) ids of the lanes a stop sign controls."),
         _field(
             "lane_boundaries",
-            pa.list_(LANE_BOUNDARY_TYPE),
+            _lists(LANE_BOUNDARY_TYPE),
             "Boundary segments of every lane: the lane's feature index, side (0 left, 1 right), "
             "the point range along the lane, the bounding feature's id and its road line type.",
         ),
         _field(
             "lane_neighbors",
-            pa.list_(LANE_NEIGHBOR_TYPE),
+            _lists(LANE_NEIGHBOR_TYPE),
             "Neighbours of every lane: the lane's feature index, side (0 left, 1 right), "
             "the neighbour's id, the overlapping point ranges, and the boundaries between them.",
         ),
@@ -160,25 +167,27 @@ SCENES_SCHEMA = pa.schema(
             )
             for axis in "xyz"
         ],
+        # Bytes rather than a list of uint16: tens of thousands of list items a row took a tenth of a shard's writing
         _field(
             "fields_set",
-            pa.list_(pa.uint16()),
+            pa.binary(),
             "Which optional fields each message set (WOMD's protos are proto2, where a field set to its default "
-            "differs from one left unset): one bitmask per message, of the scenario (1), its tracks (A), states "
+            "differs from one left unset): one bitmask per message, each two bytes (a little-endian uint16), "
+            "of the scenario (1), its tracks (A), states "
             "(A*T), tracks_to_predict (Q), map features (F), map points (P), lane boundaries, lane neighbours, "
             "their boundaries and signal lane states, in that order, with the bits occsim.scene.Presence names. "
             "Empty when not known: every field counts as set.",
         ),
         _field(
             "lidar",
-            pa.list_(pa.large_binary()),
+            _lists(pa.large_binary()),
             "Serialized CompressedFrameLaserData messages (Scenario field 12, compressed_frame_laser_data), "
             "byte for byte as the record held them, in record order; empty in WOMD's motion files. Large binary: "
             "a row group of lidar can pass 2 GB.",
         ),
         _field(
             "camera_tokens",
-            pa.list_(pa.binary()),
+            _lists(pa.binary()),
             "Serialized FrameCameraTokens messages (Scenario field 13, frame_camera_tokens), byte for byte, in "
             "record order; empty in WOMD's motion files.",
         ),
@@ -191,7 +200,7 @@ SCENES_SCHEMA = pa.schema(
         *[
             _field(
                 RESIDUAL_COLUMNS[name],
-                pa.list_(pa.int64()),
+                _lists(pa.int64()),
                 f"{shape} what {name} rounds away: an exact value's float64 bits are those of {name} / 1000 XOR "
                 "this (int64). Empty in a row that needs none, and without convert --exact-positions.",
             )
@@ -443,9 +452,8 @@ def _signal_columns(sig: list[Signals], exact: bool) -> dict[str, pa.Array]:
 
 def _undecoded_columns(scenes: list[Scene]) -> dict[str, pa.Array]:
     """What only giving the Scenario back needs: which fields were set, and the fields occsim does not decode."""
-    masks = [_presence_values(s.presence) for s in scenes]
     undecoded = [_undecoded_of(s) for s in scenes]
-    columns = {"fields_set": _list_column(masks, np.uint16, pa.uint16())}
+    columns = {"fields_set": pa.array([_presence_bytes(s.presence) for s in scenes], pa.binary())}
     for name, type_ in (("lidar", pa.large_binary()), ("camera_tokens", pa.binary())):
         rows = [getattr(u, name) for u in undecoded]
         columns[name] = list_array(pa.array([m for row in rows for m in row], type_), np.array([len(r) for r in rows]))
@@ -453,27 +461,28 @@ def _undecoded_columns(scenes: list[Scene]) -> dict[str, pa.Array]:
     return columns
 
 
-def _presence_values(presence: Presence | None) -> np.ndarray:
-    """A scene's presence masks, flat in the order of :class:`Presence`'s fields (``fields_set``); none when not
-    known."""
+def _presence_bytes(presence: Presence | None) -> bytes:
+    """A scene's row of ``fields_set``: its presence masks, flat in the order of :class:`Presence`'s fields, as
+    little-endian uint16; empty when not known."""
     if presence is None:
-        return np.zeros(0, np.uint16)
-    return np.concatenate([np.asarray(getattr(presence, f.name), np.uint16).ravel() for f in fields(Presence)])
+        return b""
+    return np.concatenate([np.asarray(getattr(presence, f.name), "<u2").ravel() for f in fields(Presence)]).tobytes()
 
 
-def _presence_from(masks: np.ndarray, scene: Scene) -> Presence:
-    """The :class:`Presence` of ``scene`` from its flat masks (``fields_set``).
+def _presence_from(data: bytes, scene: Scene) -> Presence:
+    """The :class:`Presence` of ``scene`` from its row of ``fields_set``: two bytes a message.
 
     Raises:
-        OccsimError: the masks are not one per message of the scene.
+        OccsimError: the bytes are not a mask for each message of the scene.
     """
     shapes = scene.presence_shapes()
     counts = [int(np.prod(shape)) for shape in shapes.values()]
-    if len(masks) != sum(counts):
+    if len(data) != 2 * sum(counts):
         raise OccsimError(
-            f"scenario {scene.scenario_id}: column fields_set holds {len(masks)} masks, but the scenario has "
-            f"{sum(counts)} messages"
+            f"scenario {scene.scenario_id}: column fields_set holds {len(data)} bytes, but the scenario has "
+            f"{sum(counts)} messages, of two bytes each"
         )
+    masks = np.frombuffer(data, "<u2").astype(np.uint16)
     parts = np.split(masks, np.cumsum(counts)[:-1])
     values = {name: part.reshape(shape) for (name, shape), part in zip(shapes.items(), parts)}
     scenario, states = int(values.pop("scenario")), values.pop("states")
@@ -506,6 +515,7 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
     maps = _maps_of(col, lists, ids)
     signals = _signals_of(col, lists, ids)
     undecoded = _undecoded_rows(col, rows)
+    fields_set = col["fields_set"].to_pylist() if "fields_set" in col else [None] * rows
     current = col["current_time_index"].to_numpy()
     sdc = col["sdc_index"].to_numpy()
     scenes = []
@@ -523,7 +533,7 @@ def table_to_scenes(table: pa.Table | pa.RecordBatch) -> list[Scene]:
             signals=signals[r],
             undecoded=undecoded[r],
         )
-        if scene.undecoded is not None and len(masks := _row(lists, "fields_set", r)):
+        if scene.undecoded is not None and (masks := fields_set[r]):
             scene.presence = _presence_from(masks, scene)
         scenes.append(scene)
     return scenes
