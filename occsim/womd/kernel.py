@@ -524,8 +524,9 @@ def _track(data, a, b, sc, fill, cnt, out):
     """A Track: id (1), object type (2), and its states (3), into ``out`` (:class:`TrackArrays`).
 
     An ObjectState holds center x, y, z (2-4), sizes, heading and velocity (5-10)
-    and valid (11). Its fields are read here, not in a call: a call that takes
-    arrays costs more than the state's ten fields.
+    and valid (11). One laid out as WOMD writes a valid state is read from fixed
+    places (:func:`_whole_state`), any other field by field. Both are inlined here,
+    not called: a call that takes arrays costs more than the state's ten fields.
     """
     tracks, xyz, f32, valid, state_set, owner = out.tracks, out.xyz, out.f32, out.valid, out.state_set, out.state_owner
     row = cnt[N_TRACK]
