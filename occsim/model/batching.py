@@ -12,9 +12,11 @@ M polylines of P points, N anchors, H history steps and T future steps:
   future positions; ``target_mask (N, T)`` bool
 
 The four label fields (``anchor_is_occlusion`` to ``target_mask``) are needed for training, not
-for prediction. A padded batch has the same fields with a leading batch axis B, every other
-varying axis padded to the largest in the batch with zeros (False for masks), and
-``anchor_mask (B, N)`` marking the real anchors.
+for prediction. ``prepare_example`` adds ``anchor_mask (N,)`` and ``anchor_lane (N, 4)`` float32
+(the offset from each anchor to the nearest lane centre point, and the lane's direction there:
+:func:`occsim.model.lanes.anchor_lanes`). A padded batch has the same fields with a leading batch
+axis B, every other varying axis padded to the largest in the batch with zeros (False for masks),
+and ``anchor_mask (B, N)`` marking the real anchors.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from occsim.model.config import ModelConfig
+from occsim.model.lanes import anchor_lanes
 
 INPUT_FIELDS = (
     "agent_history",
@@ -38,7 +41,7 @@ INPUT_FIELDS = (
     "anchors",
 )
 LABEL_FIELDS = ("anchor_is_occlusion", "occupied", "target", "target_mask")
-ANCHOR_FIELDS = ("anchors", "anchor_mask", *LABEL_FIELDS)
+ANCHOR_FIELDS = ("anchors", "anchor_mask", "anchor_lane", *LABEL_FIELDS)
 
 
 def field_specs(config: ModelConfig) -> dict[str, tuple[tuple[str | int, ...], type]]:
@@ -54,6 +57,7 @@ def field_specs(config: ModelConfig) -> dict[str, tuple[tuple[str | int, ...], t
         "map_subtype": (("M",), np.int32),
         "anchors": (("N", 2), np.float32),
         "anchor_mask": (("N",), np.bool_),
+        "anchor_lane": (("N", 4), np.float32),
         "anchor_is_occlusion": (("N",), np.bool_),
         "occupied": (("N",), np.bool_),
         "target": (("N", future, 2), np.float32),
@@ -194,7 +198,8 @@ def prepare_example(
     example: dict[str, Any], config: ModelConfig, select: bool = True, require_labels: bool = True
 ) -> dict[str, np.ndarray]:
     """Validate, cast to the documented dtypes, keep the variant's anchors (if ``select``) and cut
-    to the data limits; adds ``anchor_mask (N,)``. Fields not in the format are dropped.
+    to the data limits; adds ``anchor_mask (N,)`` and ``anchor_lane (N, 4)``. Fields not in the
+    format are dropped.
 
     An axis of size 0 gets one masked-out row (so ``anchor_mask`` may end in a False, and the
     real anchors are its True prefix).
@@ -203,6 +208,7 @@ def prepare_example(
     specs = field_specs(config)
     out = {name: np.asarray(example[name], dtype=specs[name][1]) for name in specs if name in example}
     out["anchor_mask"] = np.ones(len(out["anchors"]), bool)
+    out["anchor_lane"] = anchor_lanes(out["anchors"], out["map_points"], out["map_mask"], out["map_kind"])
     if select:
         out = select_anchors(out, config.variant)
     out = limit_scene(out, config)

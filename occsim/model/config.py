@@ -32,6 +32,26 @@ class Variant(StrEnum):
     prior = "prior"
 
 
+class AskedAt(StrEnum):
+    """Where eval asks a run about each hidden agent of the occlusion of interest.
+
+    - ``owned-anchor``: at the occlusion anchor the agent owns (the labels' matching), among all the
+      sample's anchors, placed without knowing where the agents are: how Scene Informer and occlusion
+      inference only are scored.
+    - ``true-position``: at the agent's true position at t, beside the observed agents' anchors and no
+      free anchor: how the paper scores trajectory prediction ("providing an anchor with the ground
+      truth position of the occluded agent"). Occupancy is not scored there: every anchor is occupied.
+    """
+
+    owned_anchor = "owned-anchor"
+    true_position = "true-position"
+
+    @staticmethod
+    def of(variant: str) -> AskedAt:
+        """How the paper asks a variant: trajectory prediction at the true position, the others at their anchors."""
+        return AskedAt.true_position if variant == Variant.vanilla else AskedAt.owned_anchor
+
+
 LEARNED = (Variant.scene_informer, Variant.vanilla, Variant.occ_only)
 """The variants that are a network, which :class:`ModelConfig` describes."""
 
@@ -92,6 +112,19 @@ class ModelConfig:
     learns from much sooner: tiny trajectory prediction's observed minADE on the demo's data falls
     from 1.78 to 1.59 m at 600 steps, and at 2400 steps (rate 3e-3) it reaches 1.07 m, below a
     constant velocity's 1.14 (docs/table.md)."""
+    relative_attention: bool = True
+    """Whether every attention knows where its queries and keys are (beyond the paper, which gives
+    positions only as input features): each head adds a learned multiple of the distance from query to
+    key to its scores, and the offset to what it attended to joins its output (``network.Attention``).
+    An anchor's place is its position; an agent's, its last observed position; a polyline's, its
+    mean point. Without it an anchor must find the agent standing at its place by matching learned
+    embeddings of both positions, which the tiny model had not learned in the demo's 1200 steps:
+    its predictions hardly depended on the agent's history (docs/table.md)."""
+    anchor_lanes: bool = True
+    """Whether each anchor's embedding also gets where the nearest lane centre is from it and which way
+    it runs there (beyond the paper, whose anchors are a position only; ``batching``'s ``anchor_lane``).
+    An agent hidden in an occlusion most likely travels along the lane it stands on, and the network
+    otherwise has to find that lane among the polyline tokens by attention alone."""
     sigma_min: float = 0.05
     """Floor of the predicted standard deviations (metres), so the NLL stays bounded."""
     rho_limit: float = 0.9
@@ -134,9 +167,14 @@ class ModelConfig:
 
     @classmethod
     def recorded(cls, data: dict[str, Any]) -> ModelConfig:
-        """The config a run (or a saved model) recorded: as ``from_dict``, except that one recorded
-        before ``cumulative_offsets`` existed predicted plain offsets, and keeps them."""
-        return cls.from_dict({"cumulative_offsets": False, **data})
+        """The config a run (or a saved model) recorded: as ``from_dict``, except that a field added
+        since (:data:`ADDED_FIELDS`) and missing from it takes the value the run was trained with."""
+        return cls.from_dict({**ADDED_FIELDS, **data})
+
+
+ADDED_FIELDS = {"cumulative_offsets": False, "relative_attention": False, "anchor_lanes": False}
+"""Model fields added after runs were recorded, with the behaviour those runs had: plain offsets
+from the anchor, attention that knows no places, and anchors that are a position only."""
 
 
 @dataclass(frozen=True)
@@ -159,6 +197,12 @@ class TrainConfig:
     keep_checkpoints: int = 3
     log_every: int = 50
     """Optimizer steps between TensorBoard scalars."""
+    validate_every: int = 0
+    """Optimizer steps between measurements of the loss on a validation set, when training is given
+    one (0: never). The run keeps the checkpoint of the lowest, which is the model it gives."""
+    patience: int = 3
+    """Validations in a row that find no lower loss than the lowest so far, after which training stops
+    (early stopping); only with ``validate_every``."""
     shuffle_buffer: int = 256
     """Examples held by the streaming shuffle."""
     group_batches: int = 4
@@ -176,13 +220,22 @@ class TrainConfig:
     weighs the occupied class about 50 times."""
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Weights of the (regression, mode classification, occupancy) terms."""
+    occlusion_weight: float = 1.0
+    """Weight of an occupied occlusion anchor's trajectory terms (regression and mode classification)
+    against an observed agent's anchor's, in their means over a batch's supervised anchors; the paper
+    weighs them alike. Observed anchors outnumber them about 25 to 1 on the demo's data, and their NLL,
+    of a near-certain path, has far larger gradients: at 1, Scene Informer's occluded minADE stayed at
+    1.78 m after 3600 steps, where occlusion inference only (trained on occlusion anchors alone) reached
+    1.60; at 20, 1.33 (docs/table.md)."""
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.grad_accumulation < 1 or self.group_batches < 1:
             raise ValueError("batch_size, grad_accumulation and group_batches must be at least 1")
-        if self.checkpoint_every < 1 or self.log_every < 1 or self.keep_checkpoints < 1:
-            raise ValueError("checkpoint_every, log_every and keep_checkpoints must be at least 1")
+        if self.checkpoint_every < 1 or self.log_every < 1 or self.keep_checkpoints < 1 or self.patience < 1:
+            raise ValueError("checkpoint_every, log_every, keep_checkpoints and patience must be at least 1")
+        if self.validate_every < 0:
+            raise ValueError("validate_every must be 0 (never) or a number of steps")
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict of every field."""

@@ -24,11 +24,12 @@ import keras
 import numpy as np
 from keras import layers, ops
 
+from occsim.config import TIMING
 from occsim.model.batching import INPUT_FIELDS
 from occsim.model.config import ModelConfig
 from occsim.types import ObjectType
 
-INPUT_KEYS = (*INPUT_FIELDS, "anchor_mask")
+INPUT_KEYS = (*INPUT_FIELDS, "anchor_mask", "anchor_lane")
 """The batch fields the network reads (see ``occsim.model.batching.pad_batch`` for shapes)."""
 
 # Finite, so that a fully masked row stays finite on its way to zero weights.
@@ -64,23 +65,41 @@ class Attention(layers.Layer):
     ``memory_mask (B, S)`` bool marks the real memory tokens. Masked keys get weight exactly 0;
     a query with no real key gets a zero output. Scores and softmax run in float32 whatever the
     compute dtype, so mixed precision cannot overflow them.
+
+    With ``relative`` (``ModelConfig.relative_attention``), ``call`` also takes ``places``: the
+    queries' and keys' positions (:class:`Places`). Each head then adds ``-rate * distance`` to
+    its scores, its rate learned and starting from :data:`RATES_PER_M` (a head can attend to what
+    lies nearest the query, or widely), and the offset from the query to the mean position of
+    what each head attended to joins the output. A query finds the token at its own place by
+    where it is, not by a match of learned embeddings.
     """
 
-    def __init__(self, d_model: int, heads: int, dropout: float, **kwargs):
+    def __init__(self, d_model: int, heads: int, dropout: float, relative: bool = False, **kwargs):
         super().__init__(**kwargs)
         self.d_model = d_model
         self.heads = heads
+        self.relative = relative
         self.query = layers.Dense(d_model, dtype=self.dtype_policy)
         self.key = layers.Dense(d_model, dtype=self.dtype_policy)
         self.value = layers.Dense(d_model, dtype=self.dtype_policy)
         self.output_dense = layers.Dense(d_model, dtype=self.dtype_policy)
         self.dropout = layers.Dropout(dropout, dtype=self.dtype_policy)
+        if relative:
+            self.offset_dense = layers.Dense(d_model, dtype=self.dtype_policy)
+            # softplus(raw) is the rate: geometrically spaced from a metre's scale to the range's
+            rates = np.geomspace(*RATES_PER_M, heads)
+            self.raw_rate = self.add_weight(
+                shape=(heads,),
+                initializer=keras.initializers.Constant(np.log(np.expm1(rates))),
+                name="raw_rate",
+                dtype="float32",
+            )
 
     def _split(self, x):
         batch = ops.shape(x)[0]
         return ops.reshape(x, (batch, -1, self.heads, self.d_model // self.heads))
 
-    def call(self, query, memory, memory_mask, training=False):
+    def call(self, query, memory, memory_mask, places=None, training=False):
         head_dim = self.d_model // self.heads
         # Scaling the queries rather than the (B, H, T, S) scores is one product over a tensor
         # S / head_dim times smaller; the scale is a power of two for the named configs, so exact.
@@ -93,12 +112,44 @@ class Attention(layers.Layer):
         # a fused softmax after an additive (B, 1, 1, S) mask passes over them least, forward
         # and backward.
         bias = ops.where(memory_mask, 0.0, _MASKED_SCORE)[:, None, None, :]
+        if self.relative:
+            rate = ops.softplus(self.raw_rate)[None, :, None, None]
+            bias = bias - rate * places.distance[:, None]
         weights = ops.softmax(scores + bias, axis=-1)
         weights = self.dropout(ops.cast(weights, self.compute_dtype), training=training)
         out = ops.einsum("bhqk,bkhd->bqhd", weights, v)
         # A query with no real key got uniform weights: its output is zeroed instead.
         has_key = ops.cast(ops.any(memory_mask, axis=-1), out.dtype)[:, None, None, None]
-        return self.output_dense(ops.reshape(out * has_key, (ops.shape(query)[0], -1, self.d_model)))
+        batch = ops.shape(query)[0]
+        out = self.output_dense(ops.reshape(out * has_key, (batch, -1, self.d_model)))
+        if not self.relative:
+            return out
+        # What each head attended to, on average: where (from the query), which way and how fast.
+        keys = ops.concatenate([places.keys / OFFSET_SCALE_M, places.motion / MOTION_SCALE], axis=-1)
+        attended = ops.einsum("bhqk,bkc->bqhc", ops.cast(weights, "float32"), keys)
+        where = attended[..., :2] - places.queries[:, :, None, :] / OFFSET_SCALE_M
+        relative = ops.concatenate([where, attended[..., 2:]], axis=-1) * ops.cast(has_key, "float32")
+        relative = ops.reshape(relative, (batch, -1, (2 + len(MOTION_SCALE)) * self.heads))
+        return out + self.offset_dense(ops.cast(relative, self.compute_dtype))
+
+
+RATES_PER_M = (1.0, 1.0 / 64.0)
+"""The first and last heads' starting rates of a relative attention's distance term, per metre."""
+OFFSET_SCALE_M = 10.0
+"""Offsets from a query to what it attended to are divided by this before their projection."""
+MOTION_SCALE = (1.0, 1.0, 10.0, 10.0, 1.0)
+"""Divisors of a key's direction, velocity (m/s) and age (s) before their projection."""
+
+
+class Places:
+    """Where the queries ``(B, T, 2)`` and the keys ``(B, S, 2)`` of an attention lie (metres, ego frame),
+    their distances ``(B, T, S)``, and what each key is doing there, ``motion (B, S, 5)``: its direction
+    (cos, sin), velocity (m/s), and the time since it was last observed (s), zeros where it has none."""
+
+    def __init__(self, queries, keys, motion):
+        self.queries, self.keys, self.motion = queries, keys, motion
+        offset = keys[:, None, :, :] - queries[:, :, None, :]
+        self.distance = ops.sqrt(ops.sum(offset * offset, axis=-1) + 1e-6)
 
 
 class FeedForward(layers.Layer):
@@ -121,14 +172,15 @@ class EncoderLayer(layers.Layer):
         super().__init__(**kwargs)
         policy = self.dtype_policy
         self.norm_attention = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
-        self.attention = Attention(config.d_model, config.heads, config.dropout, dtype=policy)
+        relative = config.relative_attention
+        self.attention = Attention(config.d_model, config.heads, config.dropout, relative, dtype=policy)
         self.norm_ff = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
         self.ff = FeedForward(config.d_model, config.ff, config.dropout, dtype=policy)
         self.dropout = layers.Dropout(config.dropout, dtype=policy)
 
-    def call(self, x, mask, training=False):
+    def call(self, x, mask, places=None, training=False):
         h = self.norm_attention(x)
-        x = x + self.dropout(self.attention(h, h, mask, training=training), training=training)
+        x = x + self.dropout(self.attention(h, h, mask, places=places, training=training), training=training)
         return x + self.dropout(self.ff(self.norm_ff(x), training=training), training=training)
 
 
@@ -136,7 +188,9 @@ class DecoderLayer(layers.Layer):
     """Pre-norm self-attention among anchors, cross-attention to the scene, feed-forward.
 
     ``x (B, N, D)`` anchors with ``mask (B, N)``; ``memory (B, S, D)`` scene tokens with
-    ``memory_mask (B, S)``.
+    ``memory_mask (B, S)``; with relative attention, ``memory_places`` are those of the anchors and the
+    scene tokens. The anchors' attention among themselves knows no places: its (B, N, N) terms made the
+    tiny model's training step 40 % slower (55 ms against 39 on the demo's batches).
     """
 
     def __init__(self, config: ModelConfig, **kwargs):
@@ -145,17 +199,19 @@ class DecoderLayer(layers.Layer):
         self.norm_self = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
         self.self_attention = Attention(config.d_model, config.heads, config.dropout, dtype=policy)
         self.norm_cross = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
-        self.cross_attention = Attention(config.d_model, config.heads, config.dropout, dtype=policy)
+        self.cross_attention = Attention(
+            config.d_model, config.heads, config.dropout, config.relative_attention, dtype=policy
+        )
         self.norm_ff = layers.LayerNormalization(epsilon=1e-5, dtype=policy)
         self.ff = FeedForward(config.d_model, config.ff, config.dropout, dtype=policy)
         self.dropout = layers.Dropout(config.dropout, dtype=policy)
 
-    def call(self, x, mask, memory, memory_mask, training=False):
+    def call(self, x, mask, memory, memory_mask, memory_places=None, training=False):
         h = self.norm_self(x)
         x = x + self.dropout(self.self_attention(h, h, mask, training=training), training=training)
         h = self.norm_cross(x)
         x = x + self.dropout(
-            self.cross_attention(h, memory, memory_mask, training=training), training=training
+            self.cross_attention(h, memory, memory_mask, places=memory_places, training=training), training=training
         )
         return x + self.dropout(self.ff(self.norm_ff(x), training=training), training=training)
 
@@ -180,6 +236,38 @@ def _masked_max(x, mask):
     return ops.where(ops.any(mask, axis=-1)[..., None], pooled, ops.zeros_like(pooled))
 
 
+def agent_places(inputs):
+    """Where each agent is at t by its last observed state, ``(B, A, 2)``: that state's position moved on at
+    its velocity for the time since (none for an agent observed at t); and its motion ``(B, A, 5)``: cos
+    and sin of its heading, its velocity, and that time (s). Float32, zeros for an agent never observed."""
+    mask = ops.cast(inputs["agent_mask"], "float32")
+    steps = ops.shape(mask)[-1]
+    # the last observed step is the one with no observed step after it
+    later = ops.flip(ops.cumsum(ops.flip(mask, axis=-1), axis=-1), axis=-1) - mask
+    last = mask * ops.cast(later == 0, "float32")
+    state = ops.sum(ops.cast(inputs["agent_history"][..., :6], "float32") * last[..., None], axis=-2)
+    index = ops.sum(last * ops.cast(ops.arange(steps), "float32"), axis=-1)
+    age = ops.where(ops.any(mask > 0, axis=-1), ops.cast(steps - 1, "float32") - index, 0.0)
+    age = age[..., None] * TIMING.step_seconds
+    return state[..., :2] + state[..., 4:6] * age, ops.concatenate([state[..., 2:6], age], axis=-1)
+
+
+def polyline_places(inputs):
+    """Each polyline's mean valid point ``(B, M, 2)`` and motion ``(B, M, 5)``: the direction from its
+    first valid point to its last, and no velocity nor age; float32, zeros if it has no valid point."""
+    points = ops.cast(inputs["map_points"], "float32")
+    mask = ops.cast(inputs["map_mask"], "float32")
+    count = ops.sum(mask, axis=-1)
+    mean = ops.sum(points * mask[..., None], axis=-2) / ops.maximum(count, 1.0)[..., None]
+    # the valid points are a prefix of each polyline's
+    index = ops.arange(ops.shape(mask)[-1])[None, None, :]
+    last = ops.cast(index == ops.cast(count[..., None] - 1, "int32"), "float32")
+    chord = ops.sum(points * last[..., None], axis=-2) - points[:, :, 0]
+    length = ops.sqrt(ops.sum(chord * chord, axis=-1, keepdims=True))
+    direction = ops.where(length > 1e-3, chord / ops.maximum(length, 1e-3), 0.0)
+    return mean, ops.concatenate([direction, ops.zeros_like(direction), ops.zeros_like(direction[..., :1])], axis=-1)
+
+
 class SceneInformer(keras.Model):
     """The Scene Informer: scene encoder + anchor decoder.
 
@@ -188,7 +276,8 @@ class SceneInformer(keras.Model):
     - ``agent_history (B, A, H, 8)`` float, ``agent_mask (B, A, H)`` bool, ``agent_type (B, A)`` int
     - ``map_points (B, M, P, 2)`` float, ``map_mask (B, M, P)`` bool, ``map_kind (B, M)`` int,
       ``map_subtype (B, M)`` int
-    - ``anchors (B, N, 2)`` float, ``anchor_mask (B, N)`` bool
+    - ``anchors (B, N, 2)`` float, ``anchor_mask (B, N)`` bool, ``anchor_lane (B, N, 4)`` float (read
+      with ``anchor_lanes`` only)
 
     and returns float32:
 
@@ -291,15 +380,26 @@ class SceneInformer(keras.Model):
         map_tokens, map_valid = self._encode_polylines(inputs)
         scene = ops.concatenate([agent_tokens, map_tokens], axis=1)
         scene_mask = ops.concatenate([agent_valid, map_valid], axis=1)
-        for layer in self.encoder_layers:
-            scene = layer(scene, scene_mask, training=training)
-        scene = self.encoder_norm(scene) * ops.cast(scene_mask, self.compute_dtype)[..., None]
-
         anchors = ops.cast(inputs["anchors"], "float32")
         anchor_mask = ops.cast(inputs["anchor_mask"], "bool")
-        x = self.anchor_mlp(ops.cast(anchor_features(anchors, config), self.compute_dtype))
+        scene_places = memory_places = None
+        if config.relative_attention:
+            agents, agent_motion = agent_places(inputs)
+            polylines, polyline_motion = polyline_places(inputs)
+            where = ops.concatenate([agents, polylines], axis=1)
+            motion = ops.concatenate([agent_motion, polyline_motion], axis=1)
+            scene_places, memory_places = Places(where, where, motion), Places(anchors, where, motion)
+        for layer in self.encoder_layers:
+            scene = layer(scene, scene_mask, places=scene_places, training=training)
+        scene = self.encoder_norm(scene) * ops.cast(scene_mask, self.compute_dtype)[..., None]
+
+        features = anchor_features(anchors, config)
+        if config.anchor_lanes:
+            lane = ops.cast(inputs["anchor_lane"], "float32")
+            features = ops.concatenate([features, lane[..., :2] / OFFSET_SCALE_M, lane[..., 2:]], axis=-1)
+        x = self.anchor_mlp(ops.cast(features, self.compute_dtype))
         for layer in self.decoder_layers:
-            x = layer(x, anchor_mask, scene, scene_mask, training=training)
+            x = layer(x, anchor_mask, scene, scene_mask, memory_places=memory_places, training=training)
         return self.decoder_norm(x)
 
     def occupancy_logit(self, tokens):
@@ -350,6 +450,7 @@ def dummy_inputs(config: ModelConfig) -> dict[str, np.ndarray]:
         "map_subtype": np.zeros((1, 1), np.int32),
         "anchors": np.zeros((1, 1, 2), np.float32),
         "anchor_mask": np.ones((1, 1), bool),
+        "anchor_lane": np.zeros((1, 1, 4), np.float32),
     }
 
 
