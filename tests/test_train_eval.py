@@ -90,6 +90,31 @@ def test_baselines_train_by_the_same_command(sweep, tmp_path):
     assert vanilla["occluded"]["agents"] > 0  # queried at the hidden agents' true positions
 
 
+def test_training_with_a_validation_set_keeps_its_best_checkpoint_and_stops_when_it_stops_improving(sweep, tmp_path):
+    out = run("train", sweep / "train", "--out", tmp_path / "run", "--config", "tiny", "--steps", "40",
+              "--batch-size", "2", "--grad-accumulation", "1", "--warmup-steps", "1", "--lr", "0.3",
+              "--validation", sweep / "eval-0.0", "--validate-every", "1", "--patience", "1")
+    validated = json.loads((tmp_path / "run" / "validation.json").read_text())
+    steps = [step for step, _ in validated["history"]]
+    losses = [loss for _, loss in validated["history"]]
+    # at a rate far too large the loss soon rises: training stops at the first validation that finds no lower one
+    assert steps == list(range(1, len(steps) + 1)) and len(steps) < 40 and f"{len(steps)} steps" in out
+    assert losses[-1] >= min(losses[:-1]) and all(b < a for a, b in zip(losses[:-2], losses[1:-1]))
+    assert validated["best_step"] == steps[int(np.argmin(losses))]
+    kept = sorted(p.name for p in (tmp_path / "run" / "checkpoints").glob("*.npz"))
+    assert f"ckpt-{validated['best_step']:08d}.npz" in kept and f"ckpt-{steps[-1]:08d}.npz" in kept
+    # eval scores the best checkpoint, not the last
+    from occsim.model import backend
+
+    backend.load()
+    from occsim.model.training import load_checkpoint, load_run
+
+    best = load_run(tmp_path / "run")
+    latest = load_run(tmp_path / "run")
+    load_checkpoint(tmp_path / "run" / "checkpoints" / kept[-1], latest)
+    assert any(not np.array_equal(a.numpy(), b.numpy()) for a, b in zip(best.variables, latest.variables))
+
+
 def test_dry_run_needs_no_data_and_prints_the_papers_model():
     out = run("train", "--dry-run").strip().splitlines()
     assert json.loads(out[0].split(": ", 1)[1])["d_model"] == 256
@@ -141,7 +166,7 @@ def test_occluded_agents_are_scored_apart_by_whether_the_ego_saw_them_before():
     trajectories = np.zeros((4, modes, steps, 5), np.float32)
     trajectories[1, ..., 0], trajectories[2, ..., 1] = 1.0, 3.0
     output = {"trajectories": trajectories, "mode_probs": np.full((4, modes), 1 / modes), "p_occ": np.full(4, 0.9)}
-    scores = _Scores("scene-informer")
+    scores = _Scores(occupancy=True)
     scores.add(sample, example, output)
     result = scores.result(0.0)["occluded_by_history"]
     assert (result["seen_before"]["agents"], result["never_seen"]["agents"]) == (1, 1)

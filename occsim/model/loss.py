@@ -34,20 +34,24 @@ def gaussian_nll(params, target):
     return math.log(2.0 * math.pi) + ops.log(sx) + ops.log(sy) + 0.5 * ops.log(one_minus) + 0.5 * quadratic
 
 
-def _masked_mean(values, mask):
+def _masked_mean(values, mask, weight=None):
     # Dividing by max(count, 1) keeps an empty selection at 0 instead of NaN.
-    mask = ops.cast(mask, values.dtype)
+    mask = ops.cast(mask, values.dtype) * (1.0 if weight is None else weight)
     return ops.sum(values * mask) / ops.maximum(ops.sum(mask), 1.0)
 
 
-def scene_informer_loss(outputs, batch, occupancy_pos_weight: float = 1.0, weights=(1.0, 1.0, 1.0)):
+def scene_informer_loss(
+    outputs, batch, occupancy_pos_weight: float = 1.0, weights=(1.0, 1.0, 1.0), occlusion_weight: float = 1.0
+):
     """The loss of a padded batch, and its parts.
 
     ``outputs``: the network's ``occupancy_logit (B, N)``, ``mode_logits (B, N, K)`` and
     ``trajectories (B, N, K, T, 5)``. ``batch``: ``anchor_mask (B, N)``, ``occupied (B, N)``,
     ``target (B, N, T, 2)`` (ego frame, metres) and ``target_mask (B, N, T)``.
     ``occupancy_pos_weight`` multiplies the BCE of occupied anchors; ``weights`` are those of the
-    (regression, classification, occupancy) terms.
+    (regression, classification, occupancy) terms; ``occlusion_weight`` weighs an occlusion anchor's
+    regression and classification against an observed agent's anchor's (with ``anchor_is_occlusion
+    (B, N)`` in the batch).
 
     Returns a dict of scalars: ``total``, ``regression`` (Gaussian NLL of the assigned mode),
     ``classification`` (mode cross-entropy) and ``occupancy`` (BCE).
@@ -67,18 +71,19 @@ def scene_informer_loss(outputs, batch, occupancy_pos_weight: float = 1.0, weigh
     # zero displacement is not finite).
     offset = ops.stop_gradient(trajectories[..., :2]) - target[:, :, None]
     displacement = ops.sqrt(ops.sum(offset * offset, axis=-1))
-    mean_displacement = ops.sum(displacement * step_weight[:, :, None], axis=-1) / ops.maximum(
-        steps[..., None], 1.0
-    )
+    mean_displacement = ops.sum(displacement * step_weight[:, :, None], axis=-1) / ops.maximum(steps[..., None], 1.0)
     best = ops.argmin(mean_displacement, axis=-1)
 
     chosen = ops.take_along_axis(trajectories, best[:, :, None, None, None], axis=2)[:, :, 0]
     nll = ops.sum(gaussian_nll(chosen, target) * step_weight, axis=-1) / ops.maximum(steps, 1.0)
-    regression = _masked_mean(nll, supervised)
+    weight = None
+    if occlusion_weight != 1.0:
+        weight = ops.where(ops.cast(batch["anchor_is_occlusion"], "bool"), occlusion_weight, 1.0)
+    regression = _masked_mean(nll, supervised, weight)
 
     chosen_logit = ops.take_along_axis(mode_logits, best[:, :, None], axis=2)[..., 0]
     cross_entropy = ops.logsumexp(mode_logits, axis=-1) - chosen_logit
-    classification = _masked_mean(cross_entropy, supervised)
+    classification = _masked_mean(cross_entropy, supervised, weight)
 
     # log(sigmoid(z)) = -softplus(-z) and log(1 - sigmoid(z)) = -softplus(z), stable for any z.
     label = ops.cast(occupied, "float32")

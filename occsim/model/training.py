@@ -5,6 +5,8 @@ A run directory holds::
     config.json                 the model and training configs
     checkpoints/ckpt-NNNNNNNN.npz   model variables (with dropout seeds), optimizer state, step
     logs/                       TensorBoard scalars: the loss and its parts, learning rate, samples/s
+    validation.json             with a validation set: the loss at each validation, and the best step,
+                                whose checkpoint is kept and is the run's model
 
 The network and loss are ``keras.ops``; this module is the TensorFlow-specific driver (tf.data,
 ``tf.function``, ``tf.summary``).
@@ -13,6 +15,7 @@ The network and loss are ``keras.ops``; this module is the TensorFlow-specific d
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -40,6 +43,7 @@ from occsim.model.network import INPUT_KEYS, SceneInformer, build_model
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
 LOG_DIR = "logs"
+VALIDATION_FILE = "validation.json"
 EPOCHS_FILE = "epochs.json"
 """The examples each epoch drawn so far gave, in a run that draws its samples as it trains."""
 
@@ -70,14 +74,10 @@ class WarmupConstant(keras.optimizers.schedules.LearningRateSchedule):
 def make_optimizer(train_config: TrainConfig) -> keras.optimizers.Optimizer:
     """AdamW with the warm-up schedule, gradient accumulation, clipping and (if mixed) loss scaling."""
     optimizer = keras.optimizers.AdamW(
-        learning_rate=WarmupConstant(
-            train_config.lr, train_config.warmup_steps, train_config.grad_accumulation
-        ),
+        learning_rate=WarmupConstant(train_config.lr, train_config.warmup_steps, train_config.grad_accumulation),
         weight_decay=train_config.weight_decay,
         global_clipnorm=train_config.clip_norm,
-        gradient_accumulation_steps=train_config.grad_accumulation
-        if train_config.grad_accumulation > 1
-        else None,
+        gradient_accumulation_steps=train_config.grad_accumulation if train_config.grad_accumulation > 1 else None,
     )
     if train_config.mixed_precision:
         optimizer = keras.optimizers.LossScaleOptimizer(optimizer)
@@ -111,21 +111,28 @@ def checkpoints(out_dir: str | Path) -> list[Path]:
     return sorted((Path(out_dir) / CHECKPOINT_DIR).glob("ckpt-*.npz"))
 
 
-def _save_checkpoint(out_dir: Path, step: int, model: SceneInformer, optimizer, keep: int) -> Path:
+def _save_checkpoint(
+    out_dir: Path, step: int, model: SceneInformer, optimizer, keep: int, best: int | None = None
+) -> Path:
     directory = out_dir / CHECKPOINT_DIR
     directory.mkdir(parents=True, exist_ok=True)
     arrays = {f"model/{i}": np.asarray(v.numpy()) for i, v in enumerate(model.variables)}
     arrays.update({f"optimizer/{i}": np.asarray(v.numpy()) for i, v in enumerate(optimizer.variables)})
     arrays["step"] = np.asarray(step, np.int64)
-    path = directory / f"ckpt-{step:08d}.npz"
+    path = _checkpoint_path(out_dir, step)
     # Written under a temporary name and renamed, so a crash never leaves a half checkpoint.
     partial = directory / f".{path.name}.partial"
     with open(partial, "wb") as handle:
         np.savez(handle, **arrays)
     os.replace(partial, path)
     for old in checkpoints(out_dir)[:-keep]:
-        old.unlink()
+        if best is None or old != _checkpoint_path(out_dir, best):
+            old.unlink()
     return path
+
+
+def _checkpoint_path(out_dir: Path, step: int) -> Path:
+    return Path(out_dir) / CHECKPOINT_DIR / f"ckpt-{step:08d}.npz"
 
 
 def _assign(variables: list, data, prefix: str, path: Path) -> None:
@@ -164,20 +171,59 @@ def _read_config(out_dir: Path) -> tuple[ModelConfig, TrainConfig]:
 
 
 def load_run(out_dir: str | Path) -> SceneInformer:
-    """The model of a run directory, with the weights of its latest checkpoint (float32 compute)."""
+    """The model of a run directory (float32 compute): the weights of its best checkpoint by validation
+    loss, for a run that had a validation set, else of its latest."""
     out_dir = Path(out_dir)
     model_config, _ = _read_config(out_dir)
     found = checkpoints(out_dir)
     if not found:
         raise FileNotFoundError(f"{out_dir / CHECKPOINT_DIR} holds no checkpoint")
+    best = _Validation.read(out_dir).best_step
     model = build_model(model_config)
-    load_checkpoint(found[-1], model)
+    load_checkpoint(_checkpoint_path(out_dir, best) if best is not None else found[-1], model)
     return model
 
 
-def _start_run(
-    out_dir: Path, model_config: ModelConfig, train_config: TrainConfig, resume: bool
-) -> Path | None:
+@dataclass
+class _Validation:
+    """The validation losses of a run so far: ``history`` of ``[step, loss]``, and the best step."""
+
+    history: list[list[float]] = field(default_factory=list)
+    best_step: int | None = None
+
+    @property
+    def best(self) -> float:
+        return min((loss for _, loss in self.history), default=math.inf)
+
+    def stale(self) -> int:
+        """Validations since the best one."""
+        steps = [step for step, _ in self.history]
+        return len(steps) - 1 - steps.index(self.best_step) if self.best_step is not None else len(steps)
+
+    def add(self, step: int, loss: float) -> bool:
+        """Record a validation; whether it is the best so far."""
+        better = loss < self.best
+        self.history.append([step, loss])
+        if better:
+            self.best_step = step
+        return better
+
+    @classmethod
+    def read(cls, out_dir: Path) -> _Validation:
+        path = out_dir / VALIDATION_FILE
+        if not path.exists():
+            return cls()
+        data = json.loads(path.read_text())
+        return cls(data["history"], data["best_step"])
+
+    def write(self, out_dir: Path) -> None:
+        path = out_dir / VALIDATION_FILE
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps({"best_step": self.best_step, "history": self.history}, indent=1) + "\n")
+        tmp.replace(path)
+
+
+def _start_run(out_dir: Path, model_config: ModelConfig, train_config: TrainConfig, resume: bool) -> Path | None:
     """Check the run directory and write its config; the checkpoint to resume from, if any."""
     found = checkpoints(out_dir)
     if (out_dir / CONFIG_FILE).exists():
@@ -235,14 +281,17 @@ def _scalar(tag: str, value: float, step: int) -> None:
     import tensorflow as tf
     from tensorflow.core.framework import summary_pb2
 
-    metadata = summary_pb2.SummaryMetadata(
-        plugin_data=summary_pb2.SummaryMetadata.PluginData(plugin_name="scalars")
-    )
+    metadata = summary_pb2.SummaryMetadata(plugin_data=summary_pb2.SummaryMetadata.PluginData(plugin_name="scalars"))
     tf.summary.write(tag, tf.constant(value, tf.float32), step=step, metadata=metadata)
 
 
 def training_loss(
-    model: SceneInformer, batch: dict, occupancy_pos_weight: float = 1.0, weights=(1.0, 1.0, 1.0)
+    model: SceneInformer,
+    batch: dict,
+    occupancy_pos_weight: float = 1.0,
+    weights=(1.0, 1.0, 1.0),
+    training: bool = True,
+    occlusion_weight: float = 1.0,
 ) -> dict:
     """``scene_informer_loss`` of ``model(batch, training=True)`` on a padded batch, its parts
     as there, with the mode and trajectory heads run only on the anchors those terms train.
@@ -252,11 +301,12 @@ def training_loss(
     So the first two are the loss of the supervised anchors packed into one row, and the last
     the loss of all anchors given no future steps, which supervises none of them. A batch has
     several unsupervised or padded anchors for each supervised one, and the heads' K T 5 outputs
-    per anchor, with their gradients, would be most of a training step.
+    per anchor, with their gradients, would be most of a training step. ``training=False`` runs the
+    network without dropout, as validation does.
     """
     import tensorflow as tf
 
-    tokens = model.anchor_tokens(batch, training=True)
+    tokens = model.anchor_tokens(batch, training=training)
     logits = model.occupancy_logit(tokens)
     supervised = tf.where(batch["anchor_mask"] & batch["occupied"] & tf.reduce_any(batch["target_mask"], -1))
 
@@ -266,9 +316,13 @@ def training_loss(
     w_regression, w_classification, w_occupancy = weights
     trained = scene_informer_loss(
         {"occupancy_logit": pick(logits), **model.trajectory_outputs(pick(tokens), pick(batch["anchors"]))},
-        {name: pick(batch[name]) for name in ("anchor_mask", "occupied", "target", "target_mask")},
+        {
+            name: pick(batch[name])
+            for name in ("anchor_mask", "anchor_is_occlusion", "occupied", "target", "target_mask")
+        },
         occupancy_pos_weight,
         (w_regression, w_classification, 0.0),
+        occlusion_weight,
     )
     # One future step of a unit Gaussian per anchor: valid parameters, so the unsupervised
     # NLL terms that the loss multiplies by zero stay finite.
@@ -304,7 +358,13 @@ def make_train_step(model: SceneInformer, optimizer, train_config: TrainConfig, 
     @tf.function(input_signature=[batch_spec], autograph=False)
     def micro_step(batch):
         with tf.GradientTape() as tape:
-            parts = training_loss(model, batch, train_config.occupancy_pos_weight, train_config.loss_weights)
+            parts = training_loss(
+                model,
+                batch,
+                train_config.occupancy_pos_weight,
+                train_config.loss_weights,
+                occlusion_weight=train_config.occlusion_weight,
+            )
             scaled = optimizer.scale_loss(parts["total"])
         gradients = tape.gradient(scaled, model.trainable_variables)
         optimizer.apply(gradients, model.trainable_variables)
@@ -324,6 +384,7 @@ def train(
     progress: bool = True,
     new_each_epoch: bool = False,
     on_checkpoint: Callable[[], None] | None = None,
+    validation: Callable[[], Iterable[dict[str, Any]]] | None = None,
 ) -> TrainResult:
     """Train a Scene Informer on the examples of ``example_factory()`` and write a run directory.
 
@@ -344,6 +405,12 @@ def train(
 
     ``on_checkpoint`` is called after each checkpoint is written (to keep it elsewhere: a run folder
     in a bucket).
+
+    ``validation()`` returns a fresh iterable of held-out examples. With it and
+    ``train_config.validate_every``, the loss on them (without dropout) is measured every that many
+    steps and logged (``validation/...``); the checkpoint of each new lowest is written and kept, and
+    training stops once ``train_config.patience`` validations in a row find none lower. The run
+    folder's ``validation.json`` records them, and :func:`load_run` gives the best model.
 
     Seeds Python's, numpy's and the backend's global generators with ``train_config.seed``.
     """
@@ -393,6 +460,8 @@ def train(
         )
 
     micro_step = make_train_step(model, optimizer, train_config, dataset.element_spec)
+    validate = _validator(model, train_config, validation, dataset.element_spec)
+    validated = _Validation.read(out_dir) if resume_from else _Validation()
     writer = tf.summary.create_file_writer(str(out_dir / LOG_DIR))
     bar = tqdm(total=steps, initial=step, disable=not progress, unit="step", dynamic_ncols=True)
     interval = _Meter()
@@ -410,11 +479,17 @@ def train(
             step += 1
             last_step_done = (time.perf_counter(), samples)
             first_step_done = first_step_done or last_step_done
-            bar.set_postfix(
-                loss=f"{interval.means()['total']:.3f}", samples_s=f"{interval.rate():.1f}", refresh=False
-            )
+            bar.set_postfix(loss=f"{interval.means()['total']:.3f}", samples_s=f"{interval.rate():.1f}", refresh=False)
             bar.update(1)
             last = steps is not None and step >= steps
+            if validate is not None and step % train_config.validate_every == 0:
+                losses = validate()
+                for name, value in losses.items():
+                    _scalar(f"validation/{name}", value, step)
+                if validated.add(step, losses["total"]):
+                    _save_checkpoint(out_dir, step, model, optimizer, train_config.keep_checkpoints, step)
+                validated.write(out_dir)
+                last = last or validated.stale() >= train_config.patience
             if step % train_config.log_every == 0 or last:
                 for name, value in interval.means().items():
                     _scalar(f"loss/{name}", value, step)
@@ -422,7 +497,7 @@ def train(
                 _scalar("samples_per_second", interval.rate(), step)
                 logged, interval = interval.means(), _Meter()
             if step % train_config.checkpoint_every == 0 and not last:
-                _save_checkpoint(out_dir, step, model, optimizer, train_config.keep_checkpoints)
+                _save_checkpoint(out_dir, step, model, optimizer, train_config.keep_checkpoints, validated.best_step)
                 if on_checkpoint is not None:
                     on_checkpoint()
             if last:
@@ -431,11 +506,46 @@ def train(
     writer.flush()
     if interval.batches:
         logged = interval.means()
-    _save_checkpoint(out_dir, step, model, optimizer, train_config.keep_checkpoints)
+    _save_checkpoint(out_dir, step, model, optimizer, train_config.keep_checkpoints, validated.best_step)
     first_time, first_samples = first_step_done or last_step_done
-    return TrainResult(
-        model, step, samples, last_step_done[0] - first_time, last_step_done[1] - first_samples, logged
+    return TrainResult(model, step, samples, last_step_done[0] - first_time, last_step_done[1] - first_samples, logged)
+
+
+def _validator(
+    model: SceneInformer, train_config: TrainConfig, validation: Callable | None, batch_spec: dict
+) -> Callable[[], dict[str, float]] | None:
+    """The function that measures the loss parts on the validation examples, averaged over their
+    batches (the same batches every time); None without validation."""
+    if validation is None or not train_config.validate_every:
+        return None
+    import tensorflow as tf
+
+    batches = make_dataset(
+        validation,
+        train_config.batch_size,
+        shuffle_buffer=1,
+        model_config=model.model_config,
+        group_batches=train_config.group_batches,
     )
+
+    @tf.function(input_signature=[batch_spec], autograph=False)
+    def loss(batch):
+        return training_loss(
+            model,
+            batch,
+            train_config.occupancy_pos_weight,
+            train_config.loss_weights,
+            training=False,
+            occlusion_weight=train_config.occlusion_weight,
+        )
+
+    def measure() -> dict[str, float]:
+        meter = _Meter()
+        for batch in batches:
+            meter.add(loss(batch), int(batch["anchors"].shape[0]))
+        return meter.means()
+
+    return measure
 
 
 def _epoch_sizes(out_dir: Path, resume: bool) -> dict:
@@ -491,9 +601,7 @@ def predict(
     # Batches are made of examples of similar anchor counts (as training's, ``group_batches``),
     # from windows of PREDICT_GROUPS batches, and each window's outputs come out in example order.
     for window in chunks(example_iterable, batch_size * PREDICT_GROUPS):
-        prepared = [
-            prepare_example(ex, model.model_config, select=False, require_labels=False) for ex in window
-        ]
+        prepared = [prepare_example(ex, model.model_config, select=False, require_labels=False) for ex in window]
         found: list[dict[str, np.ndarray]] = [{} for _ in prepared]
         by_size = sorted(range(len(prepared)), key=lambda i: len(prepared[i]["anchors"]))
         for members in chunks(by_size, batch_size):
