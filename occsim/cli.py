@@ -20,7 +20,7 @@ import typer
 
 from occsim.config import GEOMETRY, RUNS, STORAGE, TIMING
 from occsim.errors import OnError
-from occsim.model.config import TrainConfig, Variant
+from occsim.model.config import AskedAt, TrainConfig, Variant
 from occsim.occlusion.config import (
     Ego,
     Interest,
@@ -65,6 +65,26 @@ BatchSize = Annotated[int, typer.Option(min=1, help="Samples per micro-batch.")]
 GradAccumulation = Annotated[int, typer.Option(min=1, help="Micro-batches per optimizer step.")]
 LearningRate = Annotated[float, typer.Option(help="Peak learning rate of AdamW.")]
 WarmupSteps = Annotated[int, typer.Option(min=0, help="Steps of linear warm-up from 0 to --lr.")]
+ValidateEvery = Annotated[
+    int | None,
+    typer.Option(
+        min=1,
+        help=f"Steps between measurements of the validation loss; the run keeps its best one [{RUNS.stop_every}].",
+        show_default=False,
+    ),
+]
+OcclusionWeight = Annotated[
+    float,
+    typer.Option(
+        min=0.0,
+        help="Weight of an occupied occlusion anchor's trajectory loss against an observed agent's anchor's "
+        "(the paper's: 1). Observed anchors outnumber them about 25 to 1 and are far easier, and at 1 they "
+        "drown the occluded agents out (docs/table.md).",
+    ),
+]
+Patience = Annotated[
+    int, typer.Option(min=1, help="Validations without a lower loss, after which training stops early.")
+]
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -360,6 +380,7 @@ def train(
     lr: LearningRate = _TRAIN.lr,
     warmup_steps: WarmupSteps = _TRAIN.warmup_steps,
     clip_norm: Annotated[float, typer.Option(help="Global gradient-norm clip (0: none).")] = _TRAIN.clip_norm or 0.0,
+    occlusion_weight: OcclusionWeight = _TRAIN.occlusion_weight,
     occupancy_pos_weight: Annotated[
         str,
         typer.Option(
@@ -371,6 +392,16 @@ def train(
         bool, typer.Option(help="float16 compute with loss scaling (for GPUs).")
     ] = _TRAIN.mixed_precision,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = _TRAIN.checkpoint_every,
+    validation: Annotated[
+        str | None,
+        typer.Option(
+            help="A samples dataset of held-out scenarios to measure the loss on every --validate-every steps; the "
+            "run keeps the checkpoint of the lowest, and stops after --patience measurements without a lower one.",
+            show_default=False,
+        ),
+    ] = None,
+    validate_every: ValidateEvery = None,
+    patience: Patience = _TRAIN.patience,
     seed: Annotated[int, typer.Option(help="Seed of the initialisation and the shuffle.")] = _TRAIN.seed,
     resume: Resume = False,
     dry_run: Annotated[
@@ -412,12 +443,15 @@ def train(
         lr=lr,
         warmup_steps=warmup_steps,
         clip_norm=clip_norm or None,
+        occlusion_weight=occlusion_weight,
         occupancy_pos_weight=occupancy_pos_weight,
         mixed_precision=mixed_precision,
         checkpoint_every=checkpoint_every,
         seed=seed,
         draw=None if draw == OccludeConfig(seed=seed) else draw,
         draw_workers=draw_workers,
+        **({"validation": validation, "patience": patience} if validation else {}),
+        **({"validate_every": validate_every} if validation and validate_every else {}),
     )
     typer.echo(summary.describe())
 
@@ -438,13 +472,41 @@ def evaluate(
         typer.Option(help="Folder (or URL) to write each dataset's predictions to (DATASET.npz), for render."),
     ] = None,
     batch_size: Annotated[int, typer.Option(min=1, help="Samples per forward pass.")] = RUNS.predict_batch_size,
+    asked_at: Annotated[
+        AskedAt | None,
+        typer.Option(
+            help="Where to ask about the hidden agents: owned-anchor (the occlusion anchor each owns, how Scene "
+            "Informer is scored) or true-position (each agent's true position, how the paper scores trajectory "
+            "prediction). Default: as the paper asks the run's variant.",
+            show_default=False,
+        ),
+    ] = None,
+    ablate_history: Annotated[
+        bool,
+        typer.Option(
+            "--ablate-history",
+            help=f"Also ask up to {RUNS.ablated_per_sample} observed agents a sample again with their own history "
+            "taken out of the scene, and report how much their minADE grows: how much the model uses the history.",
+        ),
+    ] = False,
 ):
-    """Report ACC_OCC, ACC_FREE, minADE and minFDE (and more) on each observability level, as in Table I."""
+    """Report ACC_OCC, ACC_FREE, minADE and minFDE (and more) on each observability level, as in Table I.
+
+    Beside the run, two baselines that learn nothing are scored by the same code at the same points: constant
+    velocity from each agent's last observed state, and a lane follower.
+    """
     from occsim.model.pipeline import evaluate as run_eval
     from occsim.model.pipeline import markdown_table, non_paper_occlusions, report_folder, variant_of, write_report
 
     results = _run(
-        run_eval, run, samples, save_predictions=save_predictions, batch_size=batch_size, progress=not as_json
+        run_eval,
+        run,
+        samples,
+        save_predictions=save_predictions,
+        batch_size=batch_size,
+        progress=not as_json,
+        ablate=samples if ablate_history else (),
+        asked_at=asked_at,
     )
     for path in non_paper_occlusions(results):
         typer.secho(
@@ -481,13 +543,26 @@ def table(
         int | None, typer.Option(min=1, help="Optimizer steps of each learned row (default: one pass over its data).")
     ] = None,
     seed: Annotated[
-        int,
+        list[int] | None,
         typer.Option(
-            help="Seed of every draw and of training: the same seed gives the same table on the same machine "
-            "(TensorFlow's CPU kernels round differently on other processors)."
+            "--seed",
+            help="Seed of every draw and of training; give it several times for several seeds, each drawing its own "
+            "samples and training its own rows, and every cell becomes mean ± standard deviation. The same seeds give "
+            "the same table on the same machine (TensorFlow's CPU kernels round differently on other processors). "
+            "Default: 0.",
+            show_default=False,
         ),
-    ] = 0,
+    ] = None,
     val_share: Annotated[float, typer.Option(help="Share of the scenarios held out to score on.")] = RUNS.val_share,
+    stop_share: Annotated[
+        float,
+        typer.Option(
+            help="Share of the scenarios (before the held-out ones) kept out of training to measure each row's "
+            "validation loss on: each row keeps its best checkpoint and stops early (0: no early stopping)."
+        ),
+    ] = 0.0,
+    validate_every: ValidateEvery = None,
+    patience: Patience = _TRAIN.patience,
     ego: Annotated[
         Ego, typer.Option(help="Whose view each scenario gives samples from: sdc, predict or all (the paper's).")
     ] = Ego.all,
@@ -503,6 +578,7 @@ def table(
     grad_accumulation: GradAccumulation = _TRAIN.grad_accumulation,
     lr: LearningRate = _TRAIN.lr,
     warmup_steps: WarmupSteps = _TRAIN.warmup_steps,
+    occlusion_weight: OcclusionWeight = _TRAIN.occlusion_weight,
     workers: Workers = None,
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace a table built in OUT with other scenes or options.")
@@ -522,8 +598,9 @@ def table(
         out,
         config=config,
         steps=steps,
-        seed=seed,
+        seeds=tuple(seed or (0,)),
         val_share=val_share,
+        stop_share=stop_share,
         ego=ego,
         times=tuple(times or TABLE_TIMES),
         workers=workers,
@@ -532,6 +609,9 @@ def table(
         grad_accumulation=grad_accumulation,
         lr=lr,
         warmup_steps=warmup_steps,
+        occlusion_weight=occlusion_weight,
+        **({"patience": patience} if stop_share else {}),
+        **({"validate_every": validate_every} if stop_share and validate_every else {}),
     )
     typer.echo(summary.describe())
 
@@ -576,21 +656,37 @@ def demo(
     out: Annotated[
         str,
         typer.Option(
-            "--out", "-o", help="Folder (or bucket URL) for everything the demo makes; an earlier demo is replaced."
+            "--out",
+            "-o",
+            help="Folder (or bucket URL) for everything the demo makes; what an earlier demo wrote there is replaced.",
+        ),
+    ] = "demo",
+    preset: Annotated[
+        str,
+        typer.Option(
+            help="demo: 300 scenarios, every row trained 1200 steps, one seed (minutes). convergence: 1000 "
+            "scenarios, every row trained until its loss on held-out training scenarios stops falling (at most "
+            "5000 steps), three seeds, each cell mean ± standard deviation (docs/table.md gives its time)."
         ),
     ] = "demo",
     scenarios: Annotated[
-        int, typer.Option(min=10, help="Generated scenarios, a fifth of them held out to score on.")
-    ] = RUNS.demo_scenarios,
+        int | None,
+        typer.Option(
+            min=10, help="Generated scenarios, a fifth of them held out to score on [the preset's].", show_default=False
+        ),
+    ] = None,
     steps: Annotated[
-        int, typer.Option(min=1, help="Training steps of each of the table's tiny models.")
-    ] = RUNS.demo_steps,
+        int | None,
+        typer.Option(
+            min=1, help="Training steps of each of the table's tiny models [the preset's].", show_default=False
+        ),
+    ] = None,
     workers: Workers = None,
 ):
     """Run the whole pipeline on generated traffic: synth, convert, the paper's Table I, previews."""
     from occsim.demo import run_demo
 
-    typer.echo(_run(run_demo, out, scenarios=scenarios, steps=steps, workers=workers).describe())
+    typer.echo(_run(run_demo, out, preset=preset, scenarios=scenarios, steps=steps, workers=workers).describe())
 
 
 @app.command()

@@ -82,10 +82,10 @@ class Runs:
     """The share of scenarios ``table`` holds out to score on."""
     dpi: int = 150
     """Resolution of a PNG preview."""
-    demo_scenarios: int = 300
-    """Generated scenarios of the demo, a fifth of them held out."""
-    demo_steps: int = 1200
-    """Training steps of each of the demo's tiny models."""
+    ablated_per_sample: int = 4
+    """Observed agents per sample that eval's history ablation asks about again without their history."""
+    stop_every: int = 250
+    """Steps between a table row's validations on its early-stopping set, unless told otherwise."""
 
 
 TIMING = Timing()

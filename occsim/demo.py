@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from occsim import storage
-from occsim.config import RUNS
 from occsim.errors import OccsimError
 
 
@@ -58,8 +57,13 @@ MARKER = ".occsim-demo"
 """The file that marks a folder as the demo's own, which a later demo may clear."""
 
 
+OWN = ("womd", "scenes", "table", "images")
+"""What the demo writes into its folder, besides its marker: all it removes when it runs again there."""
+
+
 def _claim(out: str, overwrite: bool) -> None:
-    """Make ``out`` an empty demo folder: one the demo made before is cleared, any other folder must be empty."""
+    """Make ``out`` a demo folder: from a folder an earlier demo made, only what that demo wrote is
+    removed (files put there since stay); any other folder must be empty."""
     if storage.is_file(out):
         raise OccsimError(f"{out} is a file; --out takes a folder for the demo")
     if storage.is_dir(out) and storage.names(out):
@@ -67,43 +71,81 @@ def _claim(out: str, overwrite: bool) -> None:
             raise OccsimError(f"{out} holds files the demo did not make; give the demo an empty or new folder")
         if not overwrite:
             raise OccsimError(f"{out} holds an earlier demo; pass overwrite=True to replace it")
-        storage.remove_tree(out)
+        for name in OWN:
+            storage.remove_tree(storage.join(out, name))
     storage.make_folder(out)
     storage.write_bytes(
-        storage.join(out, MARKER), b"made by occsim demo, which replaces this folder when it runs again\n"
+        storage.join(out, MARKER), b"made by occsim demo, which replaces what it wrote here when it runs again\n"
     )
 
 
-def table_options(steps: int) -> dict:
-    """How the demo trains each row of its table in ``steps`` steps: the tiny model at batch 8.
+@dataclass(frozen=True)
+class Preset:
+    """What a demo generates and how its table trains: the tiny model at batch 8, at a larger rate than
+    the paper's 1e-4 over 10k warm-up steps, which the tiny model learns from in a thousand steps."""
 
-    The tiny model learns in a thousand steps at a larger rate than the paper's 1e-4 over 10k:
-    at 1200 steps, Scene Informer's observed minADE on the demo's data is 1.28 m at 3e-3 and 1.54
-    at 1e-3.
-    """
-    return dict(
-        config="tiny",
-        steps=steps,
-        batch_size=8,
-        grad_accumulation=1,
-        lr=3e-3,
-        warmup_steps=max(steps // 10, 1),
-        checkpoint_every=steps,
-    )
+    scenarios: int
+    """Generated scenarios, a fifth of them held out to score on."""
+    steps: int
+    """Training steps of each learned row (at most, with early stopping)."""
+    seeds: tuple[int, ...] = (0,)
+    """Each draws its own samples and trains its own rows; the table gives mean ± standard deviation."""
+    stop_share: float = 0.0
+    """Scenarios held out of training to measure each row's validation loss on, for early stopping."""
+    warmup_steps: int | None = None
+    """Warm-up of the learning rate; None: a tenth of ``steps``."""
+    patience: int = 3
+    """Validations without a lower loss before a row stops (with ``stop_share``)."""
+    lr: float = 3e-3
+    occlusion_weight: float = 20.0
+    """Of the occluded agents' trajectory loss (``TrainConfig.occlusion_weight``)."""
+    validate_every: int = 500
+    """Steps between validations (with ``stop_share``)."""
+    batch_size: int = 8
+    times: int = 2
+    """Sample times drawn in 10..50 for each scenario and ego."""
+
+    def table_options(self, steps: int | None = None) -> dict:
+        """``build_table``'s options (and ``occsim table``'s) for this preset, with ``steps`` if given."""
+        steps = steps or self.steps
+        options = dict(
+            config="tiny",
+            steps=steps,
+            seeds=self.seeds,
+            stop_share=self.stop_share,
+            times=(f"random:{self.times}",),
+            batch_size=self.batch_size,
+            grad_accumulation=1,
+            lr=self.lr,
+            warmup_steps=self.warmup_steps or max(steps // 10, 1),
+            occlusion_weight=self.occlusion_weight,
+            checkpoint_every=steps,
+        )
+        if self.stop_share:
+            options.update(patience=self.patience, validate_every=self.validate_every)
+        return options
+
+
+PRESETS = {
+    "demo": Preset(scenarios=300, steps=1200),
+    "convergence": Preset(scenarios=1000, steps=5000, seeds=(0, 1, 2), stop_share=0.1, warmup_steps=400),
+}
+"""``demo``: the 8-minute tour. ``convergence``: Table I from models trained until their validation loss
+stops falling (or for at most ``steps``), on more than three times the scenarios, at three seeds (docs/table.md)."""
 
 
 def run_demo(
     out: str | Path = "demo",
-    scenarios: int = RUNS.demo_scenarios,
-    steps: int = RUNS.demo_steps,
-    times: int = 2,
+    preset: str = "demo",
+    scenarios: int | None = None,
+    steps: int | None = None,
     workers: int | None = None,
     overwrite: bool = True,
     progress: bool = True,
 ) -> DemoSummary:
     """Run every stage into the folder ``out`` (or a bucket prefix) and return where the results are.
 
-    Each scenario gives samples from every ego at ``times`` times drawn in 10..50.
+    ``preset`` names one of :data:`PRESETS`; ``scenarios`` and ``steps`` replace its own.
     """
     from occsim.model.pipeline import evaluate
     from occsim.model.table import build_table, sweep_set
@@ -111,6 +153,11 @@ def run_demo(
     from occsim.synth import synthesize
     from occsim.womd.convert import convert
 
+    if preset not in PRESETS:
+        raise OccsimError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    chosen = PRESETS[preset]
+    scenarios = scenarios or chosen.scenarios
+    options = chosen.table_options(steps)
     out = storage.location(out)
     _claim(out, overwrite)
     summary = DemoSummary(storage.as_path(out))
@@ -129,10 +176,14 @@ def run_demo(
     convert([at("womd")], at("scenes"), shard_size=scenarios // 4 or 1, workers=workers, progress=progress)
     _done(summary, name)
 
-    name = f"table: every row of Table I, the tiny model, {steps} steps each"
+    seeds = options["seeds"]
+    name = (
+        f"table: every row of Table I, the tiny model, {options['steps']} steps each"
+        + (" at most, stopped early on held-out scenarios" if chosen.stop_share else "")
+        + (f", at {len(seeds)} seeds" if len(seeds) > 1 else "")
+    )
     _stage(summary, name, 3, total)
-    options = dict(times=(f"random:{times}",), workers=workers, progress=progress, **table_options(steps))
-    table = build_table(at("scenes"), at("table"), **options)
+    table = build_table(at("scenes"), at("table"), workers=workers, progress=progress, **options)
     summary.table, summary.metrics = table.table, table.metrics
     summary.images.append(table.plot)
     _done(summary, name)
@@ -141,14 +192,17 @@ def run_demo(
 
     name = "render: previews"
     _stage(summary, name, 4, total)
-    limited, run = at("table", "samples", sweep_set(1.0)), at("table", "runs", "scene-informer")
+    first = at("table", f"seed-{seeds[0]}")
+    limited, run = storage.join(first, f"samples/{sweep_set(1.0)}"), storage.join(first, "runs/scene-informer")
     predictions = storage.join(run, "predictions")
-    evaluate(run, [limited], save_predictions=predictions, progress=progress)
+    evaluate(run, [limited], save_predictions=predictions, progress=progress, baselines=False)
     summary.images += [
         render_dataset(at("scenes"), at("images", "scene.png")),
         render_dataset(limited, at("images", "sample-limited.png")),
         render_dataset(at("scenes"), at("images", "observability.png"), compare=True),
-        render_dataset(at("table", "samples", sweep_set(0.5)), at("images", "contact-sheet.png"), grid=9, dpi=80),
+        render_dataset(
+            storage.join(first, f"samples/{sweep_set(0.5)}"), at("images", "contact-sheet.png"), grid=9, dpi=80
+        ),
         render_dataset(
             limited,
             at("images", "predictions-limited.png"),

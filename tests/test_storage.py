@@ -492,15 +492,16 @@ def test_a_table_built_from_a_bucket_into_a_bucket_resumes_a_cut_off_row_and_red
     with pytest.raises(KeyboardInterrupt):
         build_table(f"{root}/scenes", out, **options)
     monkeypatch.setattr(training, "_save_checkpoint", real_save)
-    first, second = (f"{out}/runs/{row.run}" for row in ROWS[:2])
-    assert {"finished", "eval.json"} <= set(storage.names(first))
+    # the rows train longest first: Scene Informer, then occlusion inference only
+    first, second = (f"{out}/seed-0/runs/{run}" for run in ("scene-informer", "occ-only"))
+    assert "finished" in storage.names(first) and "eval.json" not in storage.names(first)  # scored once all trained
     assert "finished" not in storage.names(second) and storage.names(f"{second}/checkpoints") == ["ckpt-00000001.npz"]
-    assert storage.names(out) == ["runs", "samples", "table.json"]
+    assert storage.names(out) == ["seed-0", "table.json"]
 
     table = build_table(f"{root}/scenes", out, **options)
     assert table.table == f"{out}/table.md" and storage.read_bytes(table.table).startswith(b"Table I")
     assert json.loads(storage.read_bytes(table.metrics)) == table.results
-    assert set(table.results) == {row.run for row in ROWS}
+    assert set(table.results["seed-0"]) == {row.run for row in ROWS}
     assert storage.names(f"{second}/checkpoints") == ["ckpt-00000001.npz", "ckpt-00000002.npz"]
     assert storage.read_bytes(table.plot).startswith(b"\x89PNG")
 

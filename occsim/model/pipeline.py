@@ -27,7 +27,8 @@ from occsim.datasets.manifest import MANIFEST, Manifest, differences
 from occsim.datasets.samples import SAMPLES_SCHEMA_VERSION, read_samples
 from occsim.errors import OccsimError
 from occsim.model import backend, metrics
-from occsim.model.config import Variant
+from occsim.model.baselines import BASELINES, baseline_outputs
+from occsim.model.config import AskedAt, Variant
 from occsim.model.draws import SceneDraws
 from occsim.model.prior import PRIOR_FILE, OccupancyPrior
 from occsim.occlusion.config import OccludeConfig
@@ -136,6 +137,7 @@ def train_on_samples(
     occupancy_pos_weight: float | str | None = None,
     draw: OccludeConfig | None = None,
     draw_workers: int | None = None,
+    validation: str | Path | None = None,
     **train_options,
 ) -> TrainSummary:
     """Train a variant into the run folder ``out`` on a samples dataset, streaming it, or on a scenes
@@ -152,6 +154,10 @@ def train_on_samples(
     ``occupancy_pos_weight`` is a number, ``"auto"`` (from the dataset's label counts, for a
     samples dataset), or None for :class:`~occsim.model.config.TrainConfig`'s default, the
     paper's; the run's config records the number used.
+
+    ``validation`` is a samples dataset of held-out scenarios whose loss training measures every
+    ``validate_every`` steps (``RUNS.stop_every`` unless given), keeping the best checkpoint and stopping
+    early after ``patience`` validations without a better one (:func:`occsim.model.training.train`).
     """
     if variant not in tuple(Variant):
         raise OccsimError(f"--variant must be one of {', '.join(Variant)} (got {variant!r})")
@@ -160,6 +166,10 @@ def train_on_samples(
         raise OccsimError(f"{out} is a file; --out takes a folder for the run")
     examples, info = _training_examples(samples, variant, occupancy_pos_weight, draw, draw_workers, train_options)
     info = {"variant": variant, "samples": storage.absolute(samples), "config": config, **info}
+    if validation is not None:
+        info["validation"] = storage.absolute(validation)
+        held_out = _Stream(_samples(validation))
+        train_options = {"validate_every": RUNS.stop_every, **train_options}
     try:
         with storage.worked_in(out, last=(RUN_INFO,)) as work:
             local = Path(work.path)
@@ -171,7 +181,18 @@ def train_on_samples(
                 OccupancyPrior.fit(examples.dataset).save(local)
                 return TrainSummary(out, variant, 0, len(examples.dataset), 0.0, {})
             model_config = model_config_of(config, variant)
-            result = _train_network(examples, out, work, model_config, train_options, steps, epochs, resume, progress)
+            result = _train_network(
+                examples,
+                out,
+                work,
+                model_config,
+                train_options,
+                steps,
+                epochs,
+                resume,
+                progress,
+                held_out if validation is not None else None,
+            )
     finally:
         if isinstance(examples, SceneDraws):
             examples.close()
@@ -236,7 +257,16 @@ def _named(exc: Exception, local: str | Path, place: str) -> str:
 
 
 def _train_network(
-    examples, out: str, work: storage.WorkFolder, model_config, train_options, steps, epochs, resume, progress
+    examples,
+    out: str,
+    work: storage.WorkFolder,
+    model_config,
+    train_options,
+    steps,
+    epochs,
+    resume,
+    progress,
+    validation,
 ):
     """Train the network on ``examples`` into the run folder ``out``, worked on in ``work`` (and kept there
     after each checkpoint); the training's result."""
@@ -260,6 +290,7 @@ def _train_network(
             progress=progress,
             new_each_epoch=isinstance(examples, SceneDraws),
             on_checkpoint=work.sync,
+            validation=validation,
         )
     except FileExistsError as exc:
         raise OccsimError(f"{_named(exc, work.path, out)}; pass --resume to continue it") from None
@@ -286,9 +317,10 @@ def _occluded_query(sample: Sample) -> dict:
     return example
 
 
-def _scored_example(sample: Sample, variant: str) -> dict:
-    """The example a variant is scored on, with each anchor's agent (``anchor_agent``, -1 when free)."""
-    if variant == "vanilla":
+def _scored_example(sample: Sample, asked_at: AskedAt) -> dict:
+    """The example a run is scored on, asked about the hidden agents where ``asked_at`` says, with each
+    anchor's agent (``anchor_agent``, -1 when free)."""
+    if asked_at == AskedAt.true_position:
         return _occluded_query(sample)
     return {**sample.to_example(), "anchor_agent": sample.anchor_agent}
 
@@ -311,6 +343,9 @@ def evaluate(
     save_predictions: str | Path | None = None,
     batch_size: int = RUNS.predict_batch_size,
     progress: bool = True,
+    baselines: bool = True,
+    ablate: Iterable[str | Path] = (),
+    asked_at: AskedAt | None = None,
 ) -> dict:
     """The metrics of a run on each samples dataset, keyed by the dataset's path.
 
@@ -320,29 +355,45 @@ def evaluate(
     The datasets stream through one prediction function, and only each anchor's scores are
     kept, so memory does not grow with the datasets (``save_predictions`` aside, which keeps
     what it writes). Each entry also gives the dataset's ``interest`` and ``protocol`` (its
-    departures from the paper's, or ``paper``), from its manifest.
+    departures from the paper's, or ``paper``), from its manifest; for a learned run and with
+    ``baselines``, the trajectory metrics of the baselines that learn nothing (``baselines``:
+    constant velocity and the lane follower, :mod:`occsim.model.baselines`), asked at the same
+    points; and for each
+    dataset in ``ablate``, ``history_ablation``: up to :data:`RUNS.ablated_per_sample` observed agents
+    a sample asked again with their own history taken out of the scene (:func:`_ablated`), scored
+    against the same agents with it. ``asked_at`` says where the hidden agents are asked about
+    (:class:`~occsim.model.config.AskedAt`); by default, where the paper asks the run's variant.
     """
     from tqdm import tqdm
 
     run = storage.location(run)
     variant = variant_of(run)
+    learned = variant != Variant.prior
+    ablated_sets = {str(path) for path in ablate} if learned else set()
     opened = [_samples(path) for path in datasets]
-    scores = [_Scores(variant) for _ in opened]
+    asked_at = AskedAt(asked_at or AskedAt.of(variant))
+    # trajectory prediction is asked only where agents are, so its occupancy means nothing; and at the
+    # true positions, every anchor is occupied
+    occupancy = variant != Variant.vanilla and asked_at == AskedAt.owned_anchor
+    scores = [_Evaluation(occupancy, baselines and learned, str(path) in ablated_sets) for path in datasets]
     saved: list[list[tuple]] = [[] for _ in opened]
-    keep = save_predictions is not None and variant != "prior"
+    keep = save_predictions is not None and learned
     taken: collections.deque = collections.deque()  # what the predictor has read ahead, in order
 
     def examples():
         for i, dataset in enumerate(opened):
             desc = f"eval {storage.name_of(datasets[i])}"
             for sample in tqdm(dataset, desc=desc, unit=" samples", disable=not progress):
-                example = _scored_example(sample, variant)
-                taken.append((i, sample, example))
+                example = _scored_example(sample, asked_at)
+                copies = _ablated(sample, example) if scores[i].ablated is not None else []
+                taken.append((i, sample, example, copies))
                 yield sample, example
+                yield from ((sample, copy) for _, copy in copies)
 
-    for output in _outputs(run, variant, examples(), batch_size):
-        i, sample, example = taken.popleft()
-        scores[i].add(sample, example, output)
+    outputs = _outputs(run, variant, examples(), batch_size)
+    for output in outputs:
+        i, sample, example, copies = taken.popleft()
+        scores[i].add(sample, example, output, [next(outputs) for _ in copies], [row for row, _ in copies])
         if keep:
             saved[i].append((sample, example, output))
     results = {}
@@ -352,12 +403,37 @@ def evaluate(
             **score.result(config.get("prob")),
             "interest": config.get("interest"),
             "protocol": config.get("protocol"),
+            "asked_at": str(asked_at),
         }
         if keep:
             storage.make_folder(save_predictions)
             columns = [list(c) for c in zip(*rows)] if rows else [[], [], []]
             write_predictions(storage.join(save_predictions, f"{storage.name_of(path)}.npz"), *columns)
     return results
+
+
+def _ablated(sample: Sample, example: dict) -> list[tuple[int, dict]]:
+    """Copies of a scored example, each without one observed agent's history: ``(anchor, copy)`` pairs.
+
+    Up to :data:`RUNS.ablated_per_sample` observed agents with a target are taken, evenly through the
+    anchors' order; each copy is the whole example with that agent's row removed from the scene, so
+    that its anchor, at its position at t, is all the model knows of it.
+    """
+    observed = ~example["anchor_is_occlusion"] & example["occupied"] & example["target_mask"].any(axis=1)
+    candidates = np.flatnonzero(observed)
+    if not len(candidates):
+        return []
+    spread = np.linspace(0, len(candidates) - 1, min(RUNS.ablated_per_sample, len(candidates)))
+    # the example's scene rows are the agents observed at some step, in order
+    scene_row = np.cumsum(sample.observed.any(axis=1)) - 1
+    copies = []
+    for row in np.unique(candidates[spread.round().astype(int)]):
+        keep = np.arange(len(example["agent_type"])) != scene_row[example["anchor_agent"][row]]
+        copies.append((int(row), {**example, **{name: example[name][keep] for name in _AGENT_FIELDS}}))
+    return copies
+
+
+_AGENT_FIELDS = ("agent_history", "agent_mask", "agent_type")
 
 
 def _outputs(run: str, variant: str, examples: Iterable[tuple[Sample, dict]], batch_size: int) -> Iterator[dict]:
@@ -369,9 +445,9 @@ def _outputs(run: str, variant: str, examples: Iterable[tuple[Sample, dict]], ba
             yield {"p_occ": prior.p_occ(sample, example["anchors"])}
         return
     backend.load()
-    from occsim.model.training import CHECKPOINT_DIR, CONFIG_FILE, load_run, predict
+    from occsim.model.training import CHECKPOINT_DIR, CONFIG_FILE, VALIDATION_FILE, load_run, predict
 
-    with storage.local_copy(run, (CONFIG_FILE, CHECKPOINT_DIR)) as local:
+    with storage.local_copy(run, (CONFIG_FILE, CHECKPOINT_DIR, VALIDATION_FILE)) as local:
         try:
             model = load_run(local)
         except FileNotFoundError as exc:
@@ -427,14 +503,16 @@ def _trajectory_metrics(ade: np.ndarray, fde: np.ndarray, brier: np.ndarray, sel
 
 
 class _Scores:
-    """One dataset's per-anchor scores, gathered sample by sample, and the metrics pooled from them."""
+    """One dataset's per-anchor scores, gathered sample by sample, and the metrics pooled from them.
+
+    ``occupancy``: whether the outputs' ``p_occ`` is scored (not for trajectory prediction, which is
+    asked only where agents are, nor for the baselines).
+    """
 
     _PARTS = ("is_occ", "occupied", "kind", "seen", "p_occ", "ade", "fde", "brier")
 
-    def __init__(self, variant: str):
-        self.variant = variant
-        # vanilla is asked only where agents are, so its occupancy means nothing
-        self.scored = variant != "vanilla"
+    def __init__(self, occupancy: bool):
+        self.scored = occupancy
         self.parts: dict[str, list[np.ndarray]] = {name: [] for name in self._PARTS}
         self.duplicates: list[np.ndarray] = []
         self.samples = 0
@@ -458,11 +536,13 @@ class _Scores:
             self.duplicates.append(metrics.duplicate_detections(example["anchors"][is_occ], p_occ[is_occ], hidden_xy))
         self.samples += 1
 
+    def _pooled(self) -> dict[str, np.ndarray]:
+        return {name: np.concatenate(v) if v else np.zeros(0) for name, v in self.parts.items()}
+
     def result(self, prob) -> dict:
         """ACC_OCC, ACC_FREE, AUROC and MCC pooled over all occlusion anchors; duplicates over all
-        hidden agents; trajectory metrics over all occluded and all observed agents, and the occluded
-        agents by type and by whether the ego saw them at some earlier step of the history."""
-        pooled = {name: np.concatenate(v) if v else np.zeros(0) for name, v in self.parts.items()}
+        hidden agents; and the trajectory metrics (:meth:`trajectories`)."""
+        pooled = self._pooled()
         is_occ, occupied = pooled["is_occ"].astype(bool), pooled["occupied"].astype(bool)
         scores, labels = pooled["p_occ"][is_occ], occupied[is_occ]
         scored = self.scored
@@ -476,15 +556,24 @@ class _Scores:
             "mcc": _finite(metrics.mcc(scores, labels)) if scored and len(labels) else None,
             "duplicates": _mean(np.concatenate(self.duplicates)) if self.duplicates else None,
         }
+        return {**result, **self.trajectories()}
+
+    def trajectories(self) -> dict:
+        """Trajectory metrics over all occluded and all observed agents, and the occluded agents by
+        type and by whether the ego saw them at some earlier step of the history."""
+        pooled = self._pooled()
+        is_occ, occupied = pooled["is_occ"].astype(bool), pooled["occupied"].astype(bool)
         trajectories = pooled["ade"], pooled["fde"], pooled["brier"]
-        result["occluded"] = _trajectory_metrics(*trajectories, is_occ & occupied)
-        result["observed"] = _trajectory_metrics(*trajectories, ~is_occ)
-        result["occluded_by_type"] = {}
+        result = {
+            "occluded": _trajectory_metrics(*trajectories, is_occ & occupied),
+            "observed": _trajectory_metrics(*trajectories, ~is_occ),
+            "occluded_by_type": {},
+        }
         for kind in TYPES:
             of_kind = is_occ & occupied & (pooled["kind"] == kind)
             found = pooled["p_occ"][of_kind]
             result["occluded_by_type"][kind.name.lower()] = {
-                "acc_occ": float(np.mean(found >= 0.5)) if scored and len(found) else None,
+                "acc_occ": float(np.mean(found >= 0.5)) if self.scored and len(found) else None,
                 **_trajectory_metrics(*trajectories, of_kind),
             }
         seen = pooled["seen"].astype(bool)
@@ -493,6 +582,52 @@ class _Scores:
             "never_seen": _trajectory_metrics(*trajectories, is_occ & occupied & ~seen),
         }
         return result
+
+
+class _Evaluation:
+    """What ``evaluate`` gathers on one dataset: the run's scores (``occupancy``: whether its ``p_occ``
+    counts), and if asked the baselines' (at the same points) and the history ablation's."""
+
+    def __init__(self, occupancy: bool, baselines: bool, ablate: bool):
+        self.run = _Scores(occupancy=occupancy)
+        self.baselines = {name: _Scores(occupancy=False) for name in BASELINES} if baselines else {}
+        self.ablated = {"kept": _Scores(occupancy=False), "removed": _Scores(occupancy=False)} if ablate else None
+
+    def add(self, sample: Sample, example: dict, output: dict, copies: list[dict], rows: list[int]) -> None:
+        """One sample's scored example and the run's output; ``copies``, the outputs of its ablated
+        copies (:func:`_ablated`), whose own agent's anchors are ``rows``."""
+        self.run.add(sample, example, output)
+        if self.baselines:
+            for name, found in baseline_outputs(sample, example).items():
+                self.baselines[name].add(sample, example, found)
+        if self.ablated is not None and rows:
+            picked = {name: value[rows] for name, value in example.items() if name in _ANCHOR_FIELDS}
+            picked = {**example, **picked}
+            self.ablated["kept"].add(sample, picked, _rows(output, rows))
+            removed = {name: np.stack([copy[name][row] for copy, row in zip(copies, rows)]) for name in _OUTPUTS}
+            self.ablated["removed"].add(sample, picked, removed)
+
+    def result(self, prob) -> dict:
+        result = self.run.result(prob)
+        if self.baselines:
+            result["baselines"] = {name: scores.trajectories() for name, scores in self.baselines.items()}
+        if self.ablated is not None:
+            kept, removed = (self.ablated[part].trajectories()["observed"] for part in ("kept", "removed"))
+            worse = (
+                removed["min_ade"] / kept["min_ade"] - 1.0
+                if kept["min_ade"] and removed["min_ade"] is not None
+                else None
+            )
+            result["history_ablation"] = {"kept": kept, "removed": removed, "min_ade_increase": worse}
+        return result
+
+
+_ANCHOR_FIELDS = ("anchors", "anchor_is_occlusion", "occupied", "anchor_agent", "target", "target_mask")
+_OUTPUTS = ("trajectories", "mode_probs")
+
+
+def _rows(output: dict, rows: list[int]) -> dict:
+    return {name: output[name][rows] for name in _OUTPUTS}
 
 
 def _finite(x: float) -> float | None:

@@ -10,10 +10,14 @@ validation split, and from them:
   occlusion of interest) and plain full observability, which the observed rows' "Full"
   column is scored on.
 
-It trains every row (:data:`ROWS`), scores each on every validation set, and writes
-``table.md`` laid out like Table I with the paper's WOMD numbers beside it, ``metrics.json``
-and ``metrics.png``. Every stage resumes: a finished samples set, model or evaluation is not
-redone, and the same scenes, options and seed give the same table. The scenes and the table
+It trains every row (:data:`ROWS`), scores each on every validation set beside the two baselines
+that learn nothing (constant velocity and a lane follower), and writes ``table.md`` laid out like
+Table I with the paper's WOMD numbers beside it, ``metrics.json`` and ``metrics.png``. With
+several seeds, every set is drawn and every row trained once per seed (``seed-N/``), and each cell
+gives the mean and standard deviation across them. With ``stop_share``, a share of the training
+scenarios is held out as early-stopping sets, on which each row's validation loss is measured as it
+trains. Every stage resumes: a finished samples set, model or evaluation is not redone, and the
+same scenes, options and seeds give the same table. The scenes and the table
 folder may be in a bucket: the samples sets are written there as occlude writes them, each run
 as train writes one (marked finished once its upload is complete), and the other files whole.
 """
@@ -22,15 +26,21 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import re
+import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from occsim import storage
 from occsim.config import RUNS
 from occsim.datasets.manifest import MANIFEST, Manifest
 from occsim.errors import OccsimError
 from occsim.occlusion.config import Ego, Interest, OccludeConfig, parse_times
+from occsim.running.local import Executor, report, run_tasks
 
 SWEEP = (0.0, 0.25, 0.5, 0.75, 1.0)
 """The paper's observability levels."""
@@ -38,8 +48,9 @@ TABLE_FILE = "table.json"
 """The options a table folder was built with: a rerun with others is refused."""
 FINISHED = "finished"
 """Marks a run folder whose training ended."""
-OWN = {TABLE_FILE, "samples", "runs", "table.md", "metrics.json", "metrics.png"}
-"""What a table folder holds: all occsim writes there, and all it removes at ``--overwrite``."""
+OWN = {TABLE_FILE, "table.md", "metrics.json", "metrics.png"}
+"""What a table folder holds besides its ``seed-N`` folders: all occsim writes there, and all it removes
+at ``--overwrite``."""
 TIMES = ("random:1",)
 """The sample times of each scenario and ego: one drawn in 10..50, as the paper's code draws them."""
 
@@ -52,6 +63,11 @@ class Row:
     run: str
     variant: str
     train_set: str
+
+    @property
+    def stop_set(self) -> str:
+        """The early-stopping set of its training set: the same draw on held-out training scenarios."""
+        return self.train_set.replace("train-", "stop-")
 
 
 ROWS = (
@@ -74,23 +90,33 @@ def sweep_set(p: float) -> str:
 
 
 def sample_sets(
-    seed: int, val_share: float = RUNS.val_share, ego: Ego = Ego.all, times: tuple[str, ...] = TIMES
+    seed: int,
+    val_share: float = RUNS.val_share,
+    ego: Ego = Ego.all,
+    times: tuple[str, ...] = TIMES,
+    stop_share: float = 0.0,
 ) -> dict[str, OccludeConfig]:
-    """Every samples set of a table, by name: the training sets and the validation sweep.
+    """Every samples set of a table, by name: the training sets, the validation sweep, and with
+    ``stop_share`` the early-stopping sets (each training set's draw on the last ``stop_share`` of
+    the scenarios before the held-out ones, which the training sets then leave out).
 
     ``ego`` and ``times`` (``--times`` values) say which samples each scenario gives, in every set
     alike; the default is the paper's code's draw: every ego (the SDC and the tracks to predict)
     at one time in 10..50.
     """
-    train, val = (0.0, 1.0 - val_share), (1.0 - val_share, 1.0)
+    train_end = 1.0 - val_share - stop_share
+    train, stop, val = (0.0, train_end), (train_end, 1.0 - val_share), (1.0 - val_share, 1.0)
     steps, random_times = parse_times(list(times))
     common = dict(seed=seed, ego=ego, times=steps, random_times=random_times)
-    sets = {
-        "train-occinf": OccludeConfig(prob=0.0, split=train, **common),
-        "train-full": OccludeConfig(prob=0.0, interest=Interest.none, split=train, **common),
-        "train-limited": OccludeConfig(prob=1.0, interest=Interest.none, split=train, **common),
-        FULL: OccludeConfig(prob=0.0, interest=Interest.none, split=val, **common),
+    kinds = {
+        "occinf": dict(prob=0.0),
+        "full": dict(prob=0.0, interest=Interest.none),
+        "limited": dict(prob=1.0, interest=Interest.none),
     }
+    sets = {f"train-{kind}": OccludeConfig(split=train, **options, **common) for kind, options in kinds.items()}
+    if stop_share:
+        sets.update({f"stop-{kind}": OccludeConfig(split=stop, **options, **common) for kind, options in kinds.items()})
+    sets[FULL] = OccludeConfig(prob=0.0, interest=Interest.none, split=val, **common)
     sets.update({sweep_set(p): OccludeConfig(prob=p, split=val, **common) for p in SWEEP})
     return sets
 
@@ -119,7 +145,8 @@ PAPER = {
 
 @dataclass
 class TableSummary:
-    """Where a table's files are (Paths, or URLs in a bucket), its metrics, and how long each stage took (s)."""
+    """Where a table's files are (Paths, or URLs in a bucket), its metrics by seed (``seed-N`` -> run ->
+    set), and how long each stage took (s)."""
 
     out: str | Path
     table: str | Path
@@ -133,13 +160,21 @@ class TableSummary:
         return f"\n{text}\nwrote {self.table}, {self.metrics} and {self.plot}"
 
 
+ABLATED = ("vanilla-full", "vanilla-limited", "scene-informer")
+"""The rows whose observed agents the table asks again without their history, on ``val-full``."""
+BASELINE_QUERIES = ("vanilla-full", "scene-informer")
+"""The rows whose evaluations score the baselines: at the hidden agents' true positions, and at the
+occlusion anchors they own (occlusion inference only is asked at the same anchors as Scene Informer)."""
+
+
 def build_table(
     scenes: str | Path,
     out: str | Path,
     config: str = "default",
     steps: int | None = None,
-    seed: int = 0,
+    seeds: tuple[int, ...] = (0,),
     val_share: float = RUNS.val_share,
+    stop_share: float = 0.0,
     ego: Ego = Ego.all,
     times: tuple[str, ...] = TIMES,
     workers: int | None = None,
@@ -151,75 +186,168 @@ def build_table(
 
     ``config``, ``steps`` and ``train_options`` (as for :func:`occsim.model.pipeline.train_on_samples`)
     apply to every learned row alike; ``ego`` and ``times`` to every samples set (:func:`sample_sets`).
+    Each of ``seeds`` draws its own sets and trains its own rows, in ``out/seed-N``. With
+    ``stop_share``, each learned row measures its loss on its early-stopping set every
+    ``validate_every`` steps (a training option; ``RUNS.stop_every`` unless given), keeps its best
+    checkpoint, and stops after ``patience`` validations without a better one, or at ``steps``.
+
+    ``workers`` processes (default: all cores) make the samples sets, then train the rows and score
+    them, a row at a time each. Each row trains and is scored on one thread, so that its numbers do not
+    depend on how many rows run at once: on 2 cores two single-threaded trainings do a third more work
+    than one on both cores.
 
     Raises:
         OccsimError: ``out`` holds a table built with other options (pass ``overwrite``), or a
             stage fails on bad input.
     """
-    from occsim.model.pipeline import evaluate, train_on_samples
     from occsim.occlusion.occlude import occlude
 
     scenes, out = storage.location(scenes), storage.location(out)
     if not 0.0 < val_share < 1.0:
         raise OccsimError(f"--val-share must lie strictly between 0 and 1 (got {val_share})")
+    if not 0.0 <= stop_share < 1.0 - val_share:
+        raise OccsimError(f"--stop-share must lie in [0, 1 - val share) (got {stop_share})")
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise OccsimError(f"the seeds must be one or more different numbers (got {list(seeds)})")
+    if stop_share:
+        train_options = {"validate_every": RUNS.stop_every, **train_options}
     options = {
         "scenes": storage.absolute(scenes),
         "config": config,
         "steps": steps,
-        "seed": seed,
+        "seeds": list(seeds),
         "val_share": val_share,
+        "stop_share": stop_share,
         "ego": str(ego),
         "times": list(times),
         "train": train_options,
     }
     _claim(out, options, overwrite)
-    summary_seconds: dict[str, float] = {}
+    seconds: dict[str, float] = {}
 
     started = time.perf_counter()
-    sets = sample_sets(seed, val_share, ego, tuple(times))
-    for name, occlude_config in sets.items():
-        path = storage.join(out, f"samples/{name}")
-        if storage.exists(storage.join(path, MANIFEST)) and Manifest.read(path).config == occlude_config.as_dict():
-            continue  # finished by an earlier run of the same table: not even its inputs are hashed again
-        _say(progress, f"samples {name}: {_describe(occlude_config)}")
-        occlude(scenes, path, occlude_config, workers=workers, resume=True, progress=progress)
-    summary_seconds["samples"] = time.perf_counter() - started
+    for seed in seeds:
+        for name, occlude_config in sample_sets(seed, val_share, ego, tuple(times), stop_share).items():
+            path = storage.join(out, f"seed-{seed}/samples/{name}")
+            if storage.exists(storage.join(path, MANIFEST)) and Manifest.read(path).config == occlude_config.as_dict():
+                continue  # finished by an earlier run of the same table: not even its inputs are hashed again
+            _say(progress, f"samples seed-{seed}/{name}: {_describe(occlude_config)}")
+            occlude(scenes, path, occlude_config, workers=workers, resume=True, progress=progress)
+    seconds["samples"] = time.perf_counter() - started
 
-    results: dict[str, dict[str, dict]] = {}
-    for row in ROWS:
+    rows = [
+        _Row(
+            storage.join(out, f"seed-{seed}"),
+            row,
+            seed,
+            steps,
+            bool(stop_share),
+            {"config": config, **train_options},
+            progress,
+        )
+        # the longest first, so that the last rows to finish are short ones
+        for row in sorted(ROWS, key=lambda row: LONGEST_FIRST.index(row.variant))
+        for seed in seeds
+    ]
+    executor = Executor(workers=workers)
+    for stage, work, left in (
+        ("train", _train_row, [r for r in rows if not storage.exists(storage.join(r.run, FINISHED))]),
+        ("eval", _score_row, [r for r in rows if not storage.exists(storage.join(r.run, SCORED))]),
+    ):
         started = time.perf_counter()
-        run = storage.join(out, f"runs/{row.run}")
-        if not storage.exists(storage.join(run, FINISHED)):
-            _say(progress, f"train {row.run}: {row.name}, on {row.train_set}")
-            train_on_samples(
-                storage.join(out, f"samples/{row.train_set}"),
-                run,
-                config=config,
-                variant=row.variant,
-                steps=steps,
-                resume=True,
-                progress=progress,
-                seed=seed,
-                **train_options,
-            )
-            storage.write_bytes(storage.join(run, FINISHED), b"")
-        summary_seconds[f"train {row.run}"] = time.perf_counter() - started
-        started = time.perf_counter()
-        scored = storage.join(run, "eval.json")
-        if not storage.exists(scored):
-            _say(progress, f"eval {row.run} on the validation sets")
-            names = [FULL, *(sweep_set(p) for p in SWEEP)]
-            found = evaluate(run, [storage.join(out, f"samples/{n}") for n in names], progress=progress)
-            storage.write_bytes(scored, _json(dict(zip(names, found.values()))))
-        results[row.run] = json.loads(storage.read_bytes(scored))
-        summary_seconds[f"eval {row.run}"] = time.perf_counter() - started
-
+        run_tasks(work, left, [1] * len(left), executor, f"{stage} the rows", " rows", progress)
+        seconds[stage] = time.perf_counter() - started
+    results = {
+        f"seed-{seed}": {
+            row.run: json.loads(storage.read_bytes(storage.join(out, f"seed-{seed}/runs/{row.run}/{SCORED}")))
+            for row in ROWS
+        }
+        for seed in seeds
+    }
     paths = {name: storage.join(out, name) for name in ("table.md", "metrics.json", "metrics.png")}
     storage.write_bytes(paths["metrics.json"], _json(results))
     storage.write_bytes(paths["table.md"], table_markdown(results, config, steps).encode())
     plot_table(results, paths["metrics.png"])
     table, metrics, plot = (storage.as_path(paths[n]) for n in ("table.md", "metrics.json", "metrics.png"))
-    return TableSummary(storage.as_path(out), table, metrics, plot, results, summary_seconds)
+    return TableSummary(storage.as_path(out), table, metrics, plot, results, seconds)
+
+
+SCORED = "eval.json"
+"""A run folder's scores on the validation sets, set -> metrics."""
+LONGEST_FIRST = ("scene-informer", "occ-only", "vanilla", "prior")
+"""The variants by how long a row of each takes to train: occlusion anchors make a step dearer."""
+
+
+@dataclass(frozen=True)
+class _Row:
+    """One row of one seed's table: where its samples sets and run folder are, and how it trains."""
+
+    folder: str
+    row: Row
+    seed: int
+    steps: int | None
+    stopping: bool
+    train_options: dict
+    say: bool
+    """Whether to print a line as the row is trained."""
+
+    @property
+    def run(self) -> str:
+        return storage.join(self.folder, f"runs/{self.row.run}")
+
+    def samples(self, name: str) -> str:
+        return storage.join(self.folder, f"samples/{name}")
+
+    @property
+    def name(self) -> str:
+        return f"seed-{self.seed}/{self.row.run}"
+
+
+def _one_thread() -> None:
+    """Have TensorFlow, when it loads in this process, compute on one thread."""
+    os.environ.setdefault("TF_NUM_INTRAOP_THREADS", "1")
+    os.environ.setdefault("TF_NUM_INTEROP_THREADS", "1")
+
+
+def _train_row(task: _Row) -> None:
+    """Train one row into its run folder, and mark it finished."""
+    from occsim.model.pipeline import train_on_samples
+
+    _one_thread()
+    started = time.perf_counter()
+    learned = task.row.variant != "prior"
+    summary = train_on_samples(
+        task.samples(task.row.train_set),
+        task.run,
+        variant=task.row.variant,
+        steps=task.steps,
+        resume=True,
+        progress=False,
+        seed=task.seed,
+        validation=task.samples(task.row.stop_set) if task.stopping and learned else None,
+        **task.train_options,
+    )
+    storage.write_bytes(storage.join(task.run, FINISHED), b"")
+    _say(task.say, f"trained {task.name} in {time.perf_counter() - started:.0f} s: {summary.describe()}")
+    report(1)
+
+
+def _score_row(task: _Row) -> None:
+    """Score one trained row on every validation set, into its run folder."""
+    from occsim.model.pipeline import evaluate
+
+    _one_thread()
+    names = [FULL, *(sweep_set(p) for p in SWEEP)]
+    paths = [task.samples(n) for n in names]
+    found = evaluate(
+        task.run,
+        paths,
+        progress=False,
+        baselines=task.row.run in BASELINE_QUERIES,
+        ablate=paths[:1] if task.row.run in ABLATED else (),
+    )
+    storage.write_bytes(storage.join(task.run, SCORED), _json(dict(zip(names, found.values()))))
+    report(1)
 
 
 def _claim(out: str, options: dict, overwrite: bool) -> None:
@@ -229,7 +357,7 @@ def _claim(out: str, options: dict, overwrite: bool) -> None:
         raise OccsimError(f"{out} is a file; --out takes a folder for the table")
     held = storage.names(out)
     if held:
-        foreign = [name for name in held if name not in OWN]
+        foreign = [name for name in held if name not in OWN and not re.fullmatch(r"seed-\d+", name)]
         if foreign or TABLE_FILE not in held:
             raise OccsimError(
                 f"{out} holds files that are not an occsim table's ({', '.join(foreign[:3]) or 'no ' + TABLE_FILE}); "
@@ -261,12 +389,14 @@ def _say(progress: bool, line: str) -> None:
         print(line, flush=True)
 
 
-def _num(x, scale: float = 1.0) -> str:
-    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{scale * x:.2f}"
-
-
-def _pair(a, b, scale: float = 1.0) -> str:
-    return f"{_num(a, scale)} / {_num(b, scale)}"
+def _spread(values: list, scale: float = 1.0) -> str:
+    """A cell: the value of one seed, or the mean ± the standard deviation (ddof 1) of several."""
+    found = [scale * v for v in values if v is not None and not math.isnan(v)]
+    if not found:
+        return "–"
+    if len(found) == 1:
+        return f"{found[0]:.2f}"
+    return f"{statistics.mean(found):.2f} ± {statistics.stdev(found):.2f}"
 
 
 def _paper_rows(group: str) -> list[str]:
@@ -276,113 +406,198 @@ def _paper_rows(group: str) -> list[str]:
     ]
 
 
-def table_markdown(results: dict[str, dict[str, dict]], config: str = "default", steps: int | None = None) -> str:
-    """Table I from :func:`build_table`'s results (run -> validation set -> metrics), with the paper's numbers."""
+LEVELS = [sweep_set(p) for p in SWEEP]
+HEADER = ["| | Full (0 %) | 25 % | 50 % | 75 % | Limited (100 %) |", "| --- | --- | --- | --- | --- | --- |"]
+
+
+def _metric(*path: str):
+    """A getter of the value at ``path`` in one set's metrics (None where a part is missing)."""
+
+    def get(result: dict):
+        for key in path:
+            result = result.get(key) if isinstance(result, dict) else None
+        return result
+
+    return get
+
+
+def table_markdown(
+    results: dict[str, dict[str, dict[str, dict]]], config: str = "default", steps: int | None = None
+) -> str:
+    """Table I from :func:`build_table`'s results (seed -> run -> validation set -> metrics), with the baselines
+    and the paper's numbers; each cell the mean ± standard deviation across the seeds when there are several."""
     names = {row.run: row.name for row in ROWS}
-    levels = [sweep_set(p) for p in SWEEP]
-    header = "| | Full (0 %) | 25 % | 50 % | 75 % | Limited (100 %) |"
-    rule = "| --- | --- | --- | --- | --- | --- |"
+    seeds = list(results.values())
 
-    def row(run: str, cell, observed_full: bool = False) -> str:
-        sets = [FULL if observed_full and i == 0 else s for i, s in enumerate(levels)]
-        return f"| {names[run]} | " + " | ".join(cell(results[run][s]) for s in sets) + " |"
+    def sets(observed_full: bool) -> list[str]:
+        return [FULL if observed_full and i == 0 else s for i, s in enumerate(LEVELS)]
 
-    occupancy = lambda r: _pair(r["acc_occ"], r["acc_free"], 100)  # noqa: E731
-    occluded = lambda r: _pair(r["occluded"]["min_ade"], r["occluded"]["min_fde"])  # noqa: E731
-    observed = lambda r: _pair(r["observed"]["min_ade"], r["observed"]["min_fde"])  # noqa: E731
+    def row(label: str, run: str, getters, scale: float = 1.0, observed_full: bool = False) -> str:
+        cells = [
+            " / ".join(_spread([get(seed[run][s]) for seed in seeds], scale) for get in getters)
+            for s in sets(observed_full)
+        ]
+        return f"| {label} | " + " | ".join(cells) + " |"
+
+    def trajectory(group: str, *head: str):
+        return (_metric(*head, group, "min_ade"), _metric(*head, group, "min_fde"))
+
+    occupancy = (_metric("acc_occ"), _metric("acc_free"))
+    velocity, follower = ("baselines", "constant_velocity"), ("baselines", "lane_follower")
+    covered = ", ".join(
+        f"{seed['scene-informer'][LEVELS[0]]['baselines']['constant_velocity']['occluded']['agents']} of "
+        f"{seed['scene-informer'][LEVELS[0]]['occluded']['agents']}"
+        for seed in seeds
+    )
     model = f"the {config} model" + (f", {steps} steps" if steps else "")
+    spread = (
+        f" Each cell is the mean ± standard deviation over {len(seeds)} seeds ({', '.join(results)}), each drawing "
+        "its own samples and training its own rows."
+        if len(seeds) > 1
+        else ""
+    )
     lines = [
-        f"Table I as occsim builds it: {model}, scored on held-out scenarios. Rows in *italics* are the paper's "
-        "(WOMD, its 11.3M model trained to convergence), for reference only: they are not measured here.",
+        f"Table I as occsim builds it: {model}, scored on held-out scenarios.{spread} Rows in *italics* are the "
+        "paper's (WOMD, its 11.3M model trained to convergence), for reference only: they are not measured here. "
+        "Constant velocity and the lane follower learn nothing; a learned row that does not beat them has not "
+        "been trained.",
         "",
         "**Occlusion classification accuracy (ACC_OCC / ACC_FREE, %)**",
         "",
-        header,
-        rule,
-        row("prior", occupancy),
-        row("scene-informer", occupancy),
+        *HEADER,
+        row(names["prior"], "prior", occupancy, 100),
+        row(names["scene-informer"], "scene-informer", occupancy, 100),
         *_paper_rows("occupancy"),
         "",
         '**Occluded agents\' trajectory prediction (minADE / minFDE, m)**; "Full" is full obs with one occlusion '
         "(occ. inf.). Traj. pred. is asked at each hidden agent's true position.",
         "",
-        header,
-        rule,
-        row("vanilla-full", occluded),
-        row("occ-only", occluded),
-        row("scene-informer", occluded),
+        *HEADER,
+        row(names["vanilla-full"], "vanilla-full", trajectory("occluded")),
+        row(names["occ-only"], "occ-only", trajectory("occluded")),
+        row(names["scene-informer"], "scene-informer", trajectory("occluded")),
+        row(
+            f"Constant velocity, one mode (only the agents seen before t: {covered})",
+            "scene-informer",
+            trajectory("occluded", *velocity),
+        ),
+        row("Lane follower, at the true position", "vanilla-full", trajectory("occluded", *follower)),
+        row("Lane follower, at the anchor the agent owns", "scene-informer", trajectory("occluded", *follower)),
         *_paper_rows("occluded"),
         "",
         '**Observed agents\' trajectory prediction (minADE / minFDE, m)**; "Full" is plain full observability.',
         "",
-        header,
-        rule,
-        row("vanilla-full", observed, observed_full=True),
-        row("vanilla-limited", observed, observed_full=True),
-        row("scene-informer", observed, observed_full=True),
+        *HEADER,
+        row(names["vanilla-full"], "vanilla-full", trajectory("observed"), observed_full=True),
+        row(names["vanilla-limited"], "vanilla-limited", trajectory("observed"), observed_full=True),
+        row(names["scene-informer"], "scene-informer", trajectory("observed"), observed_full=True),
+        row("Constant velocity, one mode", "scene-informer", trajectory("observed", *velocity), observed_full=True),
+        row("Lane follower", "scene-informer", trajectory("observed", *follower), observed_full=True),
         *_paper_rows("observed"),
         "",
         "**Beyond the paper: MCC of occupancy / duplicate detections per hidden agent**",
         "",
-        header,
-        rule,
-        *(row(run, lambda r: _pair(r["mcc"], r["duplicates"])) for run in ("prior", "occ-only", "scene-informer")),
+        *HEADER,
+        *(
+            row(names[run], run, (_metric("mcc"), _metric("duplicates")))
+            for run in ("prior", "occ-only", "scene-informer")
+        ),
+        "",
+        "**Beyond the paper: how much each row uses an agent's own history** (observed agents at plain full "
+        f"observability, up to {RUNS.ablated_per_sample} a sample: minADE with the history / with the agent taken "
+        "out of the scene, m, and the increase, %)",
+        "",
+        "| | history kept | history removed | increase |",
+        "| --- | --- | --- | --- |",
+    ]
+    for run in ABLATED:
+        ablation = [seed[run][FULL].get("history_ablation") or {} for seed in seeds]
+        kept, removed, increase = (
+            _spread([_metric(*key)(found) for found in ablation], scale)
+            for key, scale in ((("kept", "min_ade"), 1), (("removed", "min_ade"), 1), (("min_ade_increase",), 100))
+        )
+        lines.append(f"| {names[run]} | {kept} | {removed} | {increase} |")
+    lines += [
         "",
         "**Beyond the paper: Scene Informer's occluded agents by type (ACC_OCC %, minADE / minFDE m, agents)**",
         "",
-        header,
-        rule,
+        *HEADER,
     ]
     for kind in ("vehicle", "pedestrian", "cyclist"):
-        by_type = lambda r, kind=kind: (  # noqa: E731
-            f"{_num(r['occluded_by_type'][kind]['acc_occ'], 100)}, "
-            + _pair(r["occluded_by_type"][kind]["min_ade"], r["occluded_by_type"][kind]["min_fde"])
-            + f", {r['occluded_by_type'][kind]['agents']}"
-        )
-        lines.append(f"| {kind} | " + " | ".join(by_type(results["scene-informer"][s]) for s in levels) + " |")
+        cells = []
+        for s in LEVELS:
+            found = [seed["scene-informer"][s]["occluded_by_type"][kind] for seed in seeds]
+            cells.append(
+                f"{_spread([f['acc_occ'] for f in found], 100)}, "
+                f"{_spread([f['min_ade'] for f in found])} / {_spread([f['min_fde'] for f in found])}, "
+                + ", ".join(str(f["agents"]) for f in found)
+            )
+        lines.append(f"| {kind} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "**Beyond the paper: occluded agents by whether the ego saw them earlier in the history (minADE / minFDE m, "
-        "agents)**",
+        "**Beyond the paper: occluded agents by whether the ego saw them earlier in the history (minADE / minFDE m)**",
         "",
-        header,
-        rule,
+        *HEADER,
     ]
     for group, said in (("seen_before", "seen before"), ("never_seen", "never seen")):
-        by_history = lambda r, group=group: (  # noqa: E731
-            _pair(r["occluded_by_history"][group]["min_ade"], r["occluded_by_history"][group]["min_fde"])
-            + f", {r['occluded_by_history'][group]['agents']}"
-        )
         lines += [
-            f"| {names[run]}, {said} | " + " | ".join(by_history(results[run][s]) for s in levels) + " |"
+            row(f"{names[run]}, {said}", run, trajectory(group, "occluded_by_history"))
             for run in ("vanilla-full", "occ-only", "scene-informer")
         ]
     return "\n".join(lines) + "\n"
 
 
-def plot_table(results: dict[str, dict[str, dict]], out: str | Path) -> str | Path:
-    """Each of Table I's metrics against observability, one line per row."""
+def plot_table(results: dict[str, dict[str, dict[str, dict]]], out: str | Path) -> str | Path:
+    """Each of Table I's metrics against observability, one line per row (the mean over the seeds, with
+    their standard deviation as error bars), the baselines dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    levels = [sweep_set(p) for p in SWEEP]
+    seeds = list(results.values())
+    follower, velocity = ("baselines", "lane_follower"), ("baselines", "constant_velocity")
     panels = [
-        ("ACC_OCC + ACC_FREE", ("prior", "occ-only", "scene-informer"), lambda r: _sum(r["acc_occ"], r["acc_free"])),
-        ("occluded minADE (m)", ("vanilla-full", "occ-only", "scene-informer"), lambda r: r["occluded"]["min_ade"]),
+        (
+            "ACC_OCC + ACC_FREE",
+            [(run, run, _summed) for run in ("prior", "occ-only", "scene-informer")],
+        ),
+        (
+            "occluded minADE (m)",
+            [
+                ("vanilla-full", "vanilla-full", _metric("occluded", "min_ade")),
+                ("occ-only", "occ-only", _metric("occluded", "min_ade")),
+                ("scene-informer", "scene-informer", _metric("occluded", "min_ade")),
+                ("lane follower, true position", "vanilla-full", _metric(*follower, "occluded", "min_ade")),
+                ("lane follower, owned anchor", "scene-informer", _metric(*follower, "occluded", "min_ade")),
+            ],
+        ),
         (
             "observed minADE (m)",
-            ("vanilla-full", "vanilla-limited", "scene-informer"),
-            lambda r: r["observed"]["min_ade"],
+            [
+                ("vanilla-full", "vanilla-full", _metric("observed", "min_ade")),
+                ("vanilla-limited", "vanilla-limited", _metric("observed", "min_ade")),
+                ("scene-informer", "scene-informer", _metric("observed", "min_ade")),
+                ("constant velocity", "scene-informer", _metric(*velocity, "observed", "min_ade")),
+                ("lane follower", "scene-informer", _metric(*follower, "observed", "min_ade")),
+            ],
         ),
     ]
-    names = {row.run: row.name for row in ROWS}
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
-    for ax, (title, runs, get) in zip(axes, panels):
-        for run in runs:
-            values = [get(results[run][s]) for s in levels]
-            ax.plot(SWEEP, [math.nan if v is None else v for v in values], marker="o", label=names[run])
+    labels = {row.run: row.name for row in ROWS}
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.5))
+    for ax, (title, lines) in zip(axes, panels):
+        for label, run, get in lines:
+            values = np.array([[_value(get(seed[run][s])) for s in LEVELS] for seed in seeds])
+            baseline = label not in labels
+            ax.errorbar(
+                SWEEP,
+                np.nanmean(values, axis=0) if np.isfinite(values).any() else values[0],
+                yerr=np.nanstd(values, axis=0, ddof=1) if len(seeds) > 1 else None,
+                marker="o",
+                capsize=3,
+                linestyle="--" if baseline else "-",
+                label=label if baseline else labels[run],
+            )
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("probability of an occlusion")
         ax.set_xticks(SWEEP)
@@ -394,5 +609,10 @@ def plot_table(results: dict[str, dict[str, dict]], out: str | Path) -> str | Pa
     return storage.as_path(out)
 
 
-def _sum(a, b):
+def _summed(result: dict):
+    a, b = result["acc_occ"], result["acc_free"]
     return None if a is None or b is None else a + b
+
+
+def _value(x) -> float:
+    return math.nan if x is None else float(x)
