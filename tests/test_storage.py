@@ -544,15 +544,17 @@ def test_the_demo_runs_into_a_bucket_and_replaces_only_its_own_prefix(s3):
     from occsim.demo import MARKER, run_demo
 
     root = s3.new()
-    options = dict(scenarios=10, steps=2, times=1, workers=1, progress=False)
+    options = dict(scenarios=10, steps=2, workers=1, progress=False)
     summary = run_demo(f"{root}/demo", **options)
     assert summary.out == f"{root}/demo" and str(summary.table) == f"{root}/demo/table/table.md"
     assert "Scene Informer" in summary.describe()
     for image in summary.images:
         assert str(image).startswith(f"{root}/demo/") and storage.read_bytes(image).startswith(b"\x89PNG")
     assert {MARKER, "womd", "scenes", "table", "images"} <= set(storage.names(f"{root}/demo"))
-    again = run_demo(f"{root}/demo", **options)  # an earlier demo's prefix is cleared and made again
+    storage.write_bytes(f"{root}/demo/notes.txt", b"mine")
+    again = run_demo(f"{root}/demo", **options)  # what an earlier demo wrote is cleared and made again
     assert storage.read_bytes(again.table) == storage.read_bytes(summary.table)
+    assert storage.read_bytes(f"{root}/demo/notes.txt") == b"mine"  # and nothing else
     storage.write_bytes(f"{root}/mine/notes.txt", b"mine")
     with pytest.raises(OccsimError, match=re.escape(f"{root}/mine holds files the demo did not make")):
         run_demo(f"{root}/mine", **options)

@@ -96,6 +96,9 @@ def test_a_finished_table_is_not_redone_and_other_options_are_refused(table, sce
     monkeypatch.setattr(occlude, "occlude", redone)
     again = build_table(scenes, table.out, workers=1, progress=False, **TINY)
     assert again.results == table.results
+    # an option given at its default is the same table as one not given (the command line gives them all)
+    default = build_table(scenes, table.out, workers=1, progress=False, occlusion_weight=1.0, patience=3, **TINY)
+    assert default.results == table.results
     with pytest.raises(OccsimError, match="other scenes or options"):
         build_table(scenes, table.out, workers=1, progress=False, **{**TINY, "steps": 3})
 

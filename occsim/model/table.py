@@ -39,6 +39,7 @@ from occsim import storage
 from occsim.config import RUNS
 from occsim.datasets.manifest import MANIFEST, Manifest
 from occsim.errors import OccsimError
+from occsim.model.config import TrainConfig
 from occsim.occlusion.config import Ego, Interest, OccludeConfig, parse_times
 from occsim.running.local import Executor, report, run_tasks
 
@@ -209,6 +210,10 @@ def build_table(
         raise OccsimError(f"--stop-share must lie in [0, 1 - val share) (got {stop_share})")
     if not seeds or len(set(seeds)) != len(seeds):
         raise OccsimError(f"the seeds must be one or more different numbers (got {list(seeds)})")
+    # an option given at its default is recorded as not given, so that the command line (which passes
+    # every option) resumes a table built from Python with fewer
+    defaults = TrainConfig()
+    train_options = {key: value for key, value in train_options.items() if getattr(defaults, key) != value}
     if stop_share:
         train_options = {"validate_every": RUNS.stop_every, **train_options}
     options = {
