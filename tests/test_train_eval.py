@@ -172,3 +172,34 @@ def test_occluded_agents_are_scored_apart_by_whether_the_ego_saw_them_before():
     assert (result["seen_before"]["agents"], result["never_seen"]["agents"]) == (1, 1)
     assert result["seen_before"]["min_ade"] == pytest.approx(1.0)
     assert result["never_seen"]["min_ade"] == pytest.approx(3.0)
+
+
+def test_the_history_ablation_takes_each_asked_agent_and_only_it_out_of_the_scene():
+    """Agents 0..5 are observed (agent 3 only before t, so it has no anchor), agent 6 never: the copies are of
+    up to four observed agents with anchors, each without its own scene row."""
+    from types import SimpleNamespace
+
+    from occsim.model.pipeline import _ablated
+
+    observed = np.zeros((7, 11), bool)
+    observed[[0, 1, 2, 4, 5]], observed[3, :5] = True, True
+    sample = SimpleNamespace(observed=observed)
+    agents = np.array([0, 1, 2, 4, 5, -1])
+    example = {
+        "agent_history": np.arange(6, dtype=np.float32)[:, None, None] * np.ones((6, 11, 8), np.float32),
+        "agent_mask": np.ones((6, 11), bool),
+        "agent_type": np.arange(6, dtype=np.int32),
+        "anchors": np.zeros((6, 2), np.float32),
+        "anchor_is_occlusion": np.array([False] * 5 + [True]),
+        "occupied": agents >= 0,
+        "anchor_agent": agents,
+        "target_mask": np.repeat((agents >= 0)[:, None], 40, axis=1),
+    }
+    copies = _ablated(sample, example)
+    rows = [row for row, _ in copies]
+    assert rows == [0, 1, 3, 4]  # evenly through the five observed anchors
+    scene_rows = {0: 0, 1: 1, 3: 4, 4: 5}  # anchors 3 and 4 stand for agents 4 and 5; agent 3, seen, keeps row 3
+    for row, copy in copies:
+        assert sorted(copy["agent_type"]) == sorted(set(range(6)) - {scene_rows[row]})
+        assert len(copy["agent_history"]) == len(copy["agent_mask"]) == 5
+        np.testing.assert_array_equal(copy["anchors"], example["anchors"])
