@@ -193,9 +193,9 @@ def test_the_demos_learned_rows_beat_constant_velocity_and_use_the_history(demo_
 
 def test_the_demos_table_shows_the_papers_ordering_where_the_generated_traffic_does(demo_results):
     """On the demo's data, at every level of the sweep: Scene Informer infers occluded agents' trajectories
-    better than occlusion inference alone, and occupancy better than the prior. The paper's other orderings,
-    Scene Informer against trajectory prediction and its observed minADE growing as observability falls,
-    have margins within what the seed and the machine move them by (docs/table.md); they are printed only."""
+    better than occlusion inference alone and than trajectory prediction asked at their true positions, and
+    occupancy better than the prior, each by several times what the seed moved them by (docs/table.md). The
+    observed orderings have margins within it, or fail at this budget; they are printed only."""
     r = demo_results
     occluded = {run: _across(r, run, "occluded") for run in ("scene-informer", "occ-only", "vanilla-full")}
     accuracy = {
@@ -207,9 +207,7 @@ def test_the_demos_table_shows_the_papers_ordering_where_the_generated_traffic_d
         "occluded minADE, occlusion inference only - Scene Informer": occluded["occ-only"] - occluded["scene-informer"],
         "ACC_OCC + ACC_FREE, Scene Informer - prior": accuracy["scene-informer"] - accuracy["prior"],
         "not asserted: observed minADE, each level - the one before (Scene Informer)": np.diff(observed),
-        "not asserted: occluded minADE, traj. pred. - Scene Informer": (
-            occluded["vanilla-full"] - occluded["scene-informer"]
-        ),
+        "occluded minADE, traj. pred. - Scene Informer": occluded["vanilla-full"] - occluded["scene-informer"],
         "not asserted: observed minADE at limited, traj. pred. (full obs) - Scene Informer": (
             r["vanilla-full"][sweep_set(1.0)]["observed"]["min_ade"] - observed[-1]
         ),
@@ -218,3 +216,4 @@ def test_the_demos_table_shows_the_papers_ordering_where_the_generated_traffic_d
     print(shown)
     assert (margins["occluded minADE, occlusion inference only - Scene Informer"] > 0.1).all(), shown
     assert (margins["ACC_OCC + ACC_FREE, Scene Informer - prior"] > 0.2).all(), shown
+    assert (margins["occluded minADE, traj. pred. - Scene Informer"] > 0.5).all(), shown

@@ -426,6 +426,15 @@ def _metric(*path: str):
     return get
 
 
+def _summed(result: dict):
+    a, b = result["acc_occ"], result["acc_free"]
+    return None if a is None or b is None else a + b
+
+
+def _value(x) -> float:
+    return math.nan if x is None else float(x)
+
+
 def table_markdown(
     results: dict[str, dict[str, dict[str, dict]]], config: str = "default", steps: int | None = None
 ) -> str:
@@ -549,7 +558,124 @@ def table_markdown(
             row(f"{names[run]}, {said}", run, trajectory(group, "occluded_by_history"))
             for run in ("vanilla-full", "occ-only", "scene-informer")
         ]
+    lines += ["", *orderings_markdown(results)]
     return "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True)
+class Ordering:
+    """A claim of the paper's Table I (or against the baselines) as a margin: ``lower`` below ``higher``,
+    read by ``get`` from each level's metrics of a run (set name for the first column: ``first``)."""
+
+    claim: str
+    lower: str
+    higher: str
+    get: object
+    first: str | None = LEVELS[0]
+    """The first column's set; None where the claim is not made at full observability."""
+    higher_get: object = None
+    """How ``higher``'s value is read, when not by ``get``."""
+
+    def margins(self, seed: dict) -> list[float | None]:
+        """``higher - lower`` at each column of one seed's results (None where either is missing)."""
+        found = []
+        for s in [self.first, *LEVELS[1:]]:
+            if s is None:
+                found.append(None)
+                continue
+            low, high = self.get(seed[self.lower][s]), (self.higher_get or self.get)(seed[self.higher][s])
+            found.append(None if low is None or high is None else high - low)
+        return found
+
+
+_ADE = {group: _metric(group, "min_ade") for group in ("occluded", "observed")}
+_FOLLOWER = {group: _metric("baselines", "lane_follower", group, "min_ade") for group in ("occluded", "observed")}
+ORDERINGS = (
+    Ordering("Scene Informer's occupancy above the prior's (ACC_OCC + ACC_FREE)", "prior", "scene-informer", _summed),
+    Ordering("occluded: Scene Informer below occlusion inference only", "scene-informer", "occ-only", _ADE["occluded"]),
+    Ordering("occluded: Scene Informer below traj. pred.", "scene-informer", "vanilla-full", _ADE["occluded"]),
+    Ordering("occluded: occlusion inference only below traj. pred.", "occ-only", "vanilla-full", _ADE["occluded"]),
+    # the paper has these two at partial and limited observability only (at full, the rows tie or reverse)
+    Ordering(
+        "observed: Scene Informer below traj. pred. (full obs)",
+        "scene-informer",
+        "vanilla-full",
+        _ADE["observed"],
+        None,
+    ),
+    Ordering(
+        "observed: traj. pred. (limited obs) below traj. pred. (full obs)",
+        "vanilla-limited",
+        "vanilla-full",
+        _ADE["observed"],
+        None,
+    ),
+    *(
+        Ordering(
+            f"occluded: {name} below the lane follower at its query point",
+            run,
+            "vanilla-full" if run == "vanilla-full" else "scene-informer",
+            _ADE["occluded"],
+            higher_get=_FOLLOWER["occluded"],
+        )
+        for run, name in (
+            ("scene-informer", "Scene Informer"),
+            ("occ-only", "occlusion inference only"),
+            ("vanilla-full", "traj. pred."),
+        )
+    ),
+    *(
+        Ordering(
+            f"observed: {name} below constant velocity",
+            run,
+            "scene-informer",
+            _ADE["observed"],
+            FULL,
+            _metric("baselines", "constant_velocity", "observed", "min_ade"),
+        )
+        for run, name in (
+            ("scene-informer", "Scene Informer"),
+            ("vanilla-full", "traj. pred. (full obs)"),
+            ("vanilla-limited", "traj. pred. (limited obs)"),
+        )
+    ),
+)
+"""The paper's orderings that Table I shows, and each learned row against the baselines: the first
+column of an observed-agents claim is plain full observability, as the table's."""
+
+
+def verdict(margins: list[float]) -> str:
+    """``holds`` where the mean margin over two or more seeds exceeds twice its standard deviation across
+    them, ``fails`` where it is below minus twice, else ``within the spread``."""
+    mean, spread = statistics.mean(margins), statistics.stdev(margins)
+    if mean > 2 * spread:
+        return "holds"
+    if mean < -2 * spread:
+        return "fails"
+    return "within the spread"
+
+
+def orderings_markdown(results: dict[str, dict[str, dict[str, dict]]]) -> list[str]:
+    """The lines of the table of :data:`ORDERINGS`: each claim's margin at each column, mean ± standard
+    deviation across the seeds, and whether it holds by more than twice its spread."""
+    seeds = list(results.values())
+    lines = [
+        "**The orderings: the margin by which each holds (m, or % for occupancy; negative where it is the other "
+        "way), mean ± standard deviation across the seeds; with several seeds, it holds, or fails, where the mean "
+        "is beyond twice the spread**",
+        "",
+        *HEADER,
+    ]
+    for ordering in ORDERINGS:
+        scale = 100 if ordering.get is _summed else 1
+        columns = list(zip(*(ordering.margins(seed) for seed in seeds)))
+        cells = []
+        for found in columns:
+            known = [m for m in found if m is not None]
+            said = f" ({verdict(known)})" if len(known) > 1 else ""
+            cells.append(f"{_spread(known, scale)}{said}" if known else "–")
+        lines.append(f"| {ordering.claim} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def plot_table(results: dict[str, dict[str, dict[str, dict]]], out: str | Path) -> str | Path:
@@ -612,12 +738,3 @@ def plot_table(results: dict[str, dict[str, dict[str, dict]]], out: str | Path) 
         fig.savefig(local, format="png", dpi=120)
     plt.close(fig)
     return storage.as_path(out)
-
-
-def _summed(result: dict):
-    a, b = result["acc_occ"], result["acc_free"]
-    return None if a is None or b is None else a + b
-
-
-def _value(x) -> float:
-    return math.nan if x is None else float(x)
