@@ -50,3 +50,6 @@ def test_the_orderings_table_gives_each_claims_margin_across_the_seeds():
     # the observed claims against trajectory prediction are not made at full observability
     assert rows["observed: Scene Informer below traj. pred. (full obs)"].split(" | ")[1] == "–"
     assert "0.50 ± 0.00 (holds)" in rows["observed: Scene Informer below constant velocity"]
+    # one seed: its margins, with no spread and no verdict
+    single = "\n".join(orderings_markdown({"seed-0": results["seed-0"]}))
+    assert "| 1.00 |" in single and "±" not in single and "(holds)" not in single

@@ -659,10 +659,14 @@ def orderings_markdown(results: dict[str, dict[str, dict[str, dict]]]) -> list[s
     """The lines of the table of :data:`ORDERINGS`: each claim's margin at each column, mean ± standard
     deviation across the seeds, and whether it holds by more than twice its spread."""
     seeds = list(results.values())
+    spread = (
+        ", mean ± standard deviation across the seeds; it holds, or fails, where the mean is beyond twice the spread"
+        if len(seeds) > 1
+        else ""
+    )
     lines = [
         "**The orderings: the margin by which each holds (m, or % for occupancy; negative where it is the other "
-        "way), mean ± standard deviation across the seeds; with several seeds, it holds, or fails, where the mean "
-        "is beyond twice the spread**",
+        f"way){spread}**",
         "",
         *HEADER,
     ]
