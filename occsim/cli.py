@@ -63,7 +63,16 @@ _TRAIN = TrainConfig()
 """The defaults of ``occsim train``'s options: the library's, the paper's recipe."""
 BatchSize = Annotated[int, typer.Option(min=1, help="Samples per micro-batch.")]
 GradAccumulation = Annotated[int, typer.Option(min=1, help="Micro-batches per optimizer step.")]
-LearningRate = Annotated[float, typer.Option(help="Peak learning rate of AdamW.")]
+
+
+def _above_zero(value: float) -> float:
+    """``value``, refused at the option where it is not above 0."""
+    if not value > 0:
+        raise typer.BadParameter(f"must be above 0 (got {value})")
+    return value
+
+
+LearningRate = Annotated[float, typer.Option(callback=_above_zero, help="Peak learning rate of AdamW.")]
 WarmupSteps = Annotated[int, typer.Option(min=0, help="Steps of linear warm-up from 0 to --lr.")]
 ValidateEvery = Annotated[
     int | None,
@@ -157,7 +166,7 @@ def _draw_options(
     range_m: Annotated[
         float, typer.Option("--range", help="What a sample keeps around the ego (m).")
     ] = _OCCLUDE.range_m,
-    seed: Annotated[int, typer.Option(help="Seed of every draw.")] = _OCCLUDE.seed,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of every draw.")] = _OCCLUDE.seed,
     anchors: Annotated[Sampler, typer.Option(help="Occlusion anchor sampler.")] = _OCCLUDE.anchors,
     spacing_m: Annotated[
         float,
@@ -379,7 +388,9 @@ def train(
     grad_accumulation: GradAccumulation = _TRAIN.grad_accumulation,
     lr: LearningRate = _TRAIN.lr,
     warmup_steps: WarmupSteps = _TRAIN.warmup_steps,
-    clip_norm: Annotated[float, typer.Option(help="Global gradient-norm clip (0: none).")] = _TRAIN.clip_norm or 0.0,
+    clip_norm: Annotated[
+        float, typer.Option(min=0.0, help="Global gradient-norm clip (0: none).")
+    ] = _TRAIN.clip_norm or 0.0,
     occlusion_weight: OcclusionWeight = _TRAIN.occlusion_weight,
     occupancy_pos_weight: Annotated[
         str,
@@ -402,7 +413,7 @@ def train(
     ] = None,
     validate_every: ValidateEvery = None,
     patience: Patience = _TRAIN.patience,
-    seed: Annotated[int, typer.Option(help="Seed of the initialisation and the shuffle.")] = _TRAIN.seed,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the initialisation and the shuffle.")] = _TRAIN.seed,
     resume: Resume = False,
     dry_run: Annotated[
         bool, typer.Option("--dry-run", help="Print the configuration and the parameter count; train nothing.")
@@ -546,6 +557,7 @@ def table(
         list[int] | None,
         typer.Option(
             "--seed",
+            min=0,
             help="Seed of every draw and of training; give it several times for several seeds, each drawing its own "
             "samples and training its own rows, and every cell becomes mean ± standard deviation. The same seeds give "
             "the same table on the same machine (TensorFlow's CPU kernels round differently on other processors). "

@@ -482,3 +482,18 @@ def test_a_refused_training_resume_says_what_differs(scenes, tmp_path):
     refused(cli(*base, "--batch-size", 2), "already holds a run", "--resume")
     refused(cli(*base, "--batch-size", 4, "--resume"), "train.batch_size: 2 before, 4 now")
     refused(cli(*base[:-4], "--config", "default", "--steps", 1, "--resume"), "config: 'tiny' before, 'default' now")
+
+
+def test_a_negative_seed_is_refused_before_the_folder_is_claimed(scenes, tmp_path):
+    out = tmp_path / "samples"
+    run = cli("occlude", scenes, "--out", out, "--seed", -1)
+    assert run.returncode == 2 and "--seed" in run.stderr and "Traceback" not in run.stderr, run.stderr
+    assert not out.exists()  # not left as an unfinished run
+
+
+@pytest.mark.parametrize("option", [("--lr", "-1"), ("--lr", "0"), ("--clip-norm", "-1")])
+def test_a_learning_rate_or_clip_norm_below_zero_is_refused_at_the_option(option, scenes, tmp_path):
+    out = tmp_path / "run"
+    run = cli("train", scenes, "--out", out, "--config", "tiny", *option)
+    assert run.returncode == 2 and option[0] in run.stderr and "Traceback" not in run.stderr, run.stderr
+    assert not out.exists()
