@@ -497,3 +497,43 @@ def test_a_learning_rate_or_clip_norm_below_zero_is_refused_at_the_option(option
     run = cli("train", scenes, "--out", out, "--config", "tiny", *option)
     assert run.returncode == 2 and option[0] in run.stderr and "Traceback" not in run.stderr, run.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        lambda data: data["shards"][0].pop("file"),
+        lambda data: data.update(shards={"file": "x"}),
+        lambda data: data.update(counts=[]),
+    ],
+    ids=["an entry without its file", "shards not a list", "counts not an object"],
+)
+def test_a_damaged_manifest_is_one_line_naming_it(damage, copied_scenes, womd):
+    manifest = copied_scenes / "manifest.json"
+    data = json.loads(manifest.read_text())
+    damage(data)
+    manifest.write_text(json.dumps(data))
+    refused(cli("info", copied_scenes), str(manifest), "damaged")
+    refused(cli("convert", womd, "--out", copied_scenes, "--overwrite"), str(manifest), "damaged")
+    assert manifest.exists()
+
+
+@pytest.mark.parametrize("text", ["[1]", '{"shards": 3, "plan": {}}', '{"shards": ["a"]}', "{"])
+def test_a_damaged_run_file_is_one_line_naming_it(text, womd, tmp_path):
+    out = tmp_path / "scenes"
+    out.mkdir()
+    (out / ".occsim-run.json").write_text(text)
+    refused(cli("convert", womd, "--out", out, "--resume"), str(out / ".occsim-run.json"), "damaged")
+    assert (out / ".occsim-run.json").read_text() == text
+
+
+@pytest.mark.parametrize("text", ["{", '["vanilla"]', '{"config": "tiny"}'])
+def test_a_damaged_training_run_file_is_one_line_naming_it(text, scenes, tmp_path):
+    occlude(scenes, tmp_path / "samples", OccludeConfig(prob=0.0), workers=1, progress=False)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(text)
+    refused(cli("eval", run, tmp_path / "samples"), str(run / "run.json"), "damaged")
+    train = cli("train", tmp_path / "samples", "--out", run, "--config", "tiny", "--steps", 1, "--resume")
+    refused(train, str(run / "run.json"), "damaged")
+    assert (run / "run.json").read_text() == text

@@ -65,6 +65,20 @@ def add_counts(total, part) -> None:
             setattr(total, name, mine + value)
 
 
+def _shape_problem(data) -> str | None:
+    """What makes a manifest's JSON ``data`` unreadable as one, or None: the fields' kinds, and each shard
+    entry's file name and byte count (a missing field is :class:`Manifest`'s own error)."""
+    if not isinstance(data, dict):
+        return "it is not a JSON object"
+    for key, kind in (("config", dict), ("inputs", list), ("shards", list), ("counts", dict), ("plan", dict)):
+        if key in data and not isinstance(data[key], kind):
+            return f"its {key} is not a {'list' if kind is list else 'JSON object'}"
+    for number, entry in enumerate(data.get("shards", [])):
+        if not (isinstance(entry, dict) and isinstance(entry.get("file"), str) and isinstance(entry.get("bytes"), int)):
+            return f"its shard entry {number} has no file name or byte count"
+    return None
+
+
 @dataclass
 class Manifest:
     """The provenance and counts of a dataset.
@@ -105,6 +119,9 @@ class Manifest:
             raise OccsimError(f"{folder} is not an occsim dataset: it has no {MANIFEST}")
         try:
             data = json.loads(storage.read_bytes(path))
+            problem = _shape_problem(data)
+            if problem:
+                raise OccsimError(f"{path} is damaged: {problem}")
             return cls(**data)
         except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as exc:
             raise OccsimError(f"{path} is damaged: {exc}") from None

@@ -149,9 +149,13 @@ def _listed(folder: str, names: list[str]) -> set[str]:
 def _read_run(folder: str) -> dict:
     path = storage.join(folder, RUN_FILE)
     try:
-        return json.loads(storage.read_bytes(path))
+        run = json.loads(storage.read_bytes(path))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise OccsimError(f"{path} is damaged ({exc}); move the folder aside and start again") from None
+    shards = run.get("shards") if isinstance(run, dict) else None
+    if not (isinstance(shards, list) and all(isinstance(s, str) for s in shards) and isinstance(run.get("plan"), dict)):
+        raise OccsimError(f"{path} is damaged (no plan and list of shards); move the folder aside and start again")
+    return run
 
 
 @contextlib.contextmanager

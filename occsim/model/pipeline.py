@@ -240,7 +240,7 @@ def _claim_run(out: str, local: Path, samples: str | Path, info: dict, resume: b
     if (local / RUN_INFO).exists():
         if not resume:
             raise OccsimError(f"{out} already holds a run; pass --resume to continue it, or train into a new folder")
-        changed = differences(json.loads((local / RUN_INFO).read_text()), info)
+        changed = differences(_run_info((local / RUN_INFO).read_bytes(), storage.join(out, RUN_INFO)), info)
         if changed:
             raise OccsimError(
                 f"{out} was trained otherwise ({'; '.join(changed)}); resume it with the same samples, "
@@ -334,7 +334,18 @@ def variant_of(run: str | Path) -> str:
     info = storage.join(run, RUN_INFO)
     if not storage.exists(info):
         raise OccsimError(f"{run} is not an occsim run folder (occsim train writes one)")
-    return json.loads(storage.read_bytes(info))["variant"]
+    return _run_info(storage.read_bytes(info), info)["variant"]
+
+
+def _run_info(data: bytes, path: str | Path) -> dict:
+    """A run file's contents, read from ``data``; a damaged one is an error that names ``path``."""
+    try:
+        info = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise OccsimError(f"{path} is damaged ({exc}); train into a new folder") from None
+    if not isinstance(info, dict) or not isinstance(info.get("variant"), str):
+        raise OccsimError(f"{path} is damaged (it names no variant); train into a new folder")
+    return info
 
 
 def evaluate(
