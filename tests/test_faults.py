@@ -537,3 +537,17 @@ def test_a_damaged_training_run_file_is_one_line_naming_it(text, scenes, tmp_pat
     train = cli("train", tmp_path / "samples", "--out", run, "--config", "tiny", "--steps", 1, "--resume")
     refused(train, str(run / "run.json"), "damaged")
     assert (run / "run.json").read_text() == text
+
+
+def test_info_on_a_synth_folder_says_what_it_holds_and_verify_finds_damage(tmp_path):
+    folder = tmp_path / "womd"
+    synthesize(folder, 3, shards=1, seed=1, workers=1, progress=False)
+    run = cli("info", folder)
+    assert run.returncode == 0, run.stderr
+    assert "WOMD Scenario TFRecords" in run.stdout and "damaged" not in run.stdout + run.stderr
+    assert "scenarios       3" in run.stdout
+    (shard,) = folder.glob("*.tfrecord")
+    data = bytearray(shard.read_bytes())
+    data[100] ^= 1
+    shard.write_bytes(bytes(data))
+    refused(cli("info", folder, "--verify"), str(shard), "damaged")

@@ -45,6 +45,8 @@ def dataset_info(path: str | os.PathLike, verify: bool = False) -> dict:
     for file, entry in zip(files, manifest.shards):
         if verify:
             verify_shard(file)
+        if manifest.kind == "synth":  # TFRecords, whose records only a read of the whole file counts
+            continue
         rows = parquet_file(file).metadata.num_rows
         if rows != entry["rows"]:
             raise OccsimError(f"{file} holds {rows} rows where the manifest records {entry['rows']}: it was replaced")
@@ -71,6 +73,9 @@ def dataset_info(path: str | os.PathLike, verify: bool = False) -> dict:
         facts["bytes_in"] = manifest.counts.get("bytes_in")
     elif manifest.kind == "samples":
         facts.update(_samples_counts(files, manifest.config.get("interest") == "single"))
+    elif manifest.kind == "synth":
+        facts["holds"] = "WOMD Scenario TFRecords of generated traffic (occsim synth), for occsim convert"
+        facts["scenarios"], facts["tracks"] = manifest.counts["scenarios"], manifest.counts["tracks"]
     facts["config"] = manifest.config
     facts["inputs"] = manifest.inputs
     return facts
@@ -79,7 +84,8 @@ def dataset_info(path: str | os.PathLike, verify: bool = False) -> dict:
 def _checked(manifest: Manifest, verify: bool) -> str:
     unrecorded = sum("sha256" not in e for e in manifest.shards)
     if not verify:
-        return "shard sizes and rows (--verify checks every sha256)"
+        what = "sizes" if manifest.kind == "synth" else "sizes and rows"
+        return f"shard {what} (--verify checks every sha256)"
     if unrecorded:
         return f"sizes and rows; {unrecorded} shards have no sha256 to check (made before occsim recorded them)"
     return "sha256 of every shard"
