@@ -245,6 +245,18 @@ def test_bad_input_exits_non_zero_from_the_command_line(tmp_path, case):
     assert "Traceback" not in run.stderr
 
 
+@pytest.mark.parametrize(
+    "value, message", [(float("nan"), "a track position is NaN;"), (3e6, "a track position lies 3000000 m from")]
+)
+def test_a_position_that_cannot_be_stored_is_named_for_what_it_is(tmp_path, value, message):
+    bad = small_scenario(1)
+    bad.tracks[2].states[5].center_x = value
+    path = write_scenarios(tmp_path / "in.tfrecord", [small_scenario(0), bad])
+    run = run_cli("convert", path, "--out", tmp_path / "out")
+    assert run.returncode != 0 and "Traceback" not in run.stderr, run.stderr
+    assert f"{path.name}, record 1" in run.stderr and message in run.stderr, run.stderr
+
+
 def test_missing_path_is_refused(tmp_path):
     run = run_cli("convert", tmp_path / "nope.tfrecord", "--out", tmp_path / "o")
     assert run.returncode == 1 and "no such file or folder" in run.stderr

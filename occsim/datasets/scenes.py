@@ -269,10 +269,9 @@ def check_positions(scene: Scene) -> None:
     ):
         # the largest magnitude is NaN when any value is, and then the comparison fails too
         if values.size and not np.abs(values).max() < _MAX_M:
-            worst = np.nanmax(np.abs(values)) if not np.isnan(values).all() else float("nan")
+            where = "is NaN" if np.isnan(values).any() else f"lies {np.abs(values).max():.0f} m from the origin"
             raise PositionRangeError(
-                f"{name} lies {worst:.0f} m from the origin (or is not a number); occsim stores positions "
-                f"in millimetres within {_MAX_M:.0f} m"
+                f"{name} {where}; occsim stores positions as millimetres within {_MAX_M:.0f} m of the origin"
             )
 
 
