@@ -551,3 +551,21 @@ def test_info_on_a_synth_folder_says_what_it_holds_and_verify_finds_damage(tmp_p
     data[100] ^= 1
     shard.write_bytes(bytes(data))
     refused(cli("info", folder, "--verify"), str(shard), "damaged")
+
+
+@pytest.mark.slow
+def test_a_damaged_checkpoint_is_named_by_eval_and_passed_over_by_resume(scenes, tmp_path):
+    pytest.importorskip("tensorflow")
+    samples, run = tmp_path / "samples", tmp_path / "run"
+    occlude(scenes, samples, OccludeConfig(prob=0.0), workers=1, progress=False)
+    base = ["train", samples, "--out", run, "--config", "tiny", "--batch-size", 2, "--grad-accumulation", 1]
+    assert cli(*base, "--steps", 2).returncode == 0
+    assert cli(*base, "--steps", 4, "--resume").returncode == 0
+    newest = run / "checkpoints" / "ckpt-00000004.npz"
+    newest.write_bytes(newest.read_bytes()[:1000])  # cut short
+    refused(cli("eval", run, samples), str(newest), "damaged")
+    resumed = cli(*base, "--steps", 6, "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"{newest} is damaged" in resumed.stdout and "resumed from an older checkpoint" in resumed.stdout
+    assert "6 steps, 8 samples this run" in resumed.stdout  # steps 3 to 6, from step 2's checkpoint
+    assert cli("eval", run, samples, "--out", tmp_path / "eval").returncode == 0

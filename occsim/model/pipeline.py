@@ -16,7 +16,7 @@ import collections
 import json
 import math
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -96,13 +96,16 @@ class TrainSummary:
     samples: int
     samples_per_second: float
     loss: dict
+    passed_over: list[str] = field(default_factory=list)
+    """Why each checkpoint that a resume passed over was (damaged), newest first."""
 
     def describe(self) -> str:
         if self.variant == Variant.prior:
             return f"wrote {self.out}: the occupancy prior, fitted on {self.samples} samples"
         loss = ", ".join(f"{k} {v:.3f}" for k, v in self.loss.items())
+        passed = "".join(f"{reason}: passed over, resumed from an older checkpoint\n" for reason in self.passed_over)
         return (
-            f"wrote {self.out}: {self.steps} steps, {self.samples} samples this run "
+            f"{passed}wrote {self.out}: {self.steps} steps, {self.samples} samples this run "
             f"({self.samples_per_second:.1f} samples/s){'; loss ' + loss if loss else ''}"
         )
 
@@ -193,10 +196,13 @@ def train_on_samples(
                 progress,
                 held_out if validation is not None else None,
             )
+            passed_over = [_named(reason, work.path, out) for reason in result.passed_over]
     finally:
         if isinstance(examples, SceneDraws):
             examples.close()
-    return TrainSummary(out, variant, result.steps, result.samples, result.samples_per_second, result.loss)
+    return TrainSummary(
+        out, variant, result.steps, result.samples, result.samples_per_second, result.loss, passed_over
+    )
 
 
 class _Stream:
@@ -251,8 +257,8 @@ def _claim_run(out: str, local: Path, samples: str | Path, info: dict, resume: b
     (local / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
 
 
-def _named(exc: Exception, local: str | Path, place: str) -> str:
-    """The message of an error about a local copy of ``place``, naming ``place`` instead."""
+def _named(exc: Exception | str, local: str | Path, place: str) -> str:
+    """The message of an error (or a note) about a local copy of ``place``, naming ``place`` instead."""
     return str(exc).replace(str(local), place)
 
 
@@ -461,7 +467,7 @@ def _outputs(run: str, variant: str, examples: Iterable[tuple[Sample, dict]], ba
     with storage.local_copy(run, (CONFIG_FILE, CHECKPOINT_DIR, VALIDATION_FILE)) as local:
         try:
             model = load_run(local)
-        except FileNotFoundError as exc:
+        except (FileNotFoundError, ValueError) as exc:  # no checkpoint, a damaged one, another configuration
             raise OccsimError(_named(exc, local, run)) from None
     yield from predict(model, (example for _, example in examples), batch_size)
 

@@ -18,6 +18,7 @@ import json
 import math
 import os
 import time
+import zipfile
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,6 +100,8 @@ class TrainResult:
     """Examples of the steps that ``seconds`` covers."""
     loss: dict[str, float] = field(default_factory=dict)
     """Mean loss parts of the last logging interval."""
+    passed_over: list[str] = field(default_factory=list)
+    """Why each newer checkpoint than the one a resume started from was passed over (damaged)."""
 
     @property
     def samples_per_second(self) -> float:
@@ -135,15 +138,19 @@ def _checkpoint_path(out_dir: Path, step: int) -> Path:
     return Path(out_dir) / CHECKPOINT_DIR / f"ckpt-{step:08d}.npz"
 
 
-def _assign(variables: list, data, prefix: str, path: Path) -> None:
-    names = [name for name in data.files if name.startswith(prefix + "/")]
+class DamagedCheckpoint(ValueError):
+    """A checkpoint file that does not read whole: cut short, or its bytes changed."""
+
+
+def _assign(variables: list, arrays: dict[str, np.ndarray], prefix: str, path: Path) -> None:
+    names = [name for name in arrays if name.startswith(prefix + "/")]
     if len(names) != len(variables):
         raise ValueError(
             f"{path}: holds {len(names)} {prefix} variables, the model has {len(variables)}; "
             "it was written by a different configuration"
         )
     for i, variable in enumerate(variables):
-        value = data[f"{prefix}/{i}"]
+        value = arrays[f"{prefix}/{i}"]
         if tuple(value.shape) != tuple(variable.shape):
             raise ValueError(
                 f"{path}: {prefix} variable {i} ({variable.path}) has shape {value.shape}, the model expects "
@@ -152,14 +159,43 @@ def _assign(variables: list, data, prefix: str, path: Path) -> None:
         variable.assign(value)
 
 
+def _read_checkpoint(path: Path) -> dict[str, np.ndarray]:
+    """Every array of a checkpoint file, each read whole, so that damage anywhere in it shows here."""
+    try:
+        with np.load(path) as data:
+            arrays = {name: data[name] for name in data.files}
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+        raise DamagedCheckpoint(f"{path} is damaged ({exc})") from None
+    if "step" not in arrays:
+        raise DamagedCheckpoint(f"{path} is damaged (it records no step)")
+    return arrays
+
+
 def load_checkpoint(path: str | Path, model: SceneInformer, optimizer=None) -> int:
-    """Restore ``model`` (and ``optimizer``, if given and built) from a checkpoint; returns its step."""
+    """Restore ``model`` (and ``optimizer``, if given and built) from a checkpoint; returns its step.
+
+    Raises:
+        DamagedCheckpoint: the file does not read whole.
+        ValueError: it was written by a model of another configuration.
+    """
     path = Path(path)
-    with np.load(path) as data:
-        _assign(model.variables, data, "model", path)
-        if optimizer is not None:
-            _assign(optimizer.variables, data, "optimizer", path)
-        return int(data["step"])
+    arrays = _read_checkpoint(path)
+    _assign(model.variables, arrays, "model", path)
+    if optimizer is not None:
+        _assign(optimizer.variables, arrays, "optimizer", path)
+    return int(arrays["step"])
+
+
+def _resume(found: list[Path], model: SceneInformer, optimizer) -> tuple[int, list[str]]:
+    """Restore the newest of ``found`` (oldest first) that reads whole: its step (0 if none), and why each
+    newer one was passed over."""
+    passed_over = []
+    for checkpoint in reversed(found):
+        try:
+            return load_checkpoint(checkpoint, model, optimizer), passed_over
+        except DamagedCheckpoint as exc:
+            passed_over.append(str(exc))
+    return 0, passed_over
 
 
 def _read_config(out_dir: Path) -> tuple[ModelConfig, TrainConfig]:
@@ -223,8 +259,9 @@ class _Validation:
         tmp.replace(path)
 
 
-def _start_run(out_dir: Path, model_config: ModelConfig, train_config: TrainConfig, resume: bool) -> Path | None:
-    """Check the run directory and write its config; the checkpoint to resume from, if any."""
+def _start_run(out_dir: Path, model_config: ModelConfig, train_config: TrainConfig, resume: bool) -> list[Path]:
+    """Check the run directory and write its config; the checkpoints to resume from, oldest first (none
+    unless ``resume``)."""
     found = checkpoints(out_dir)
     if (out_dir / CONFIG_FILE).exists():
         if not resume and found:
@@ -247,7 +284,7 @@ def _start_run(out_dir: Path, model_config: ModelConfig, train_config: TrainConf
     out_dir.mkdir(parents=True, exist_ok=True)
     config = {"model": model_config.to_dict(), "train": train_config.to_dict()}
     (out_dir / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
-    return found[-1] if resume and found else None
+    return found if resume else []
 
 
 class _Meter:
@@ -422,15 +459,15 @@ def train(
     if steps is None and epochs is None:
         epochs = 1
     out_dir = Path(out_dir)
-    resume_from = _start_run(out_dir, model_config, train_config, resume)
+    resumable = _start_run(out_dir, model_config, train_config, resume)
 
     keras.utils.set_random_seed(train_config.seed)
     model = build_model(model_config, mixed_precision=train_config.mixed_precision)
     optimizer = make_optimizer(train_config)
     optimizer.build(model.trainable_variables)
-    step = load_checkpoint(resume_from, model, optimizer) if resume_from else 0
+    step, passed_over = _resume(resumable, model, optimizer)
     if steps is not None and step >= steps:
-        return TrainResult(model, step, 0, 0.0, 0)
+        return TrainResult(model, step, 0, 0.0, 0, passed_over=passed_over)
     logged: dict[str, float] = {}
 
     accumulation = train_config.grad_accumulation
@@ -461,7 +498,7 @@ def train(
 
     micro_step = make_train_step(model, optimizer, train_config, dataset.element_spec)
     validate = _validator(model, train_config, validation, dataset.element_spec)
-    validated = _Validation.read(out_dir) if resume_from else _Validation()
+    validated = _Validation.read(out_dir) if step else _Validation()
     writer = tf.summary.create_file_writer(str(out_dir / LOG_DIR))
     bar = tqdm(total=steps, initial=step, disable=not progress, unit="step", dynamic_ncols=True)
     interval = _Meter()
@@ -508,7 +545,9 @@ def train(
         logged = interval.means()
     _save_checkpoint(out_dir, step, model, optimizer, train_config.keep_checkpoints, validated.best_step)
     first_time, first_samples = first_step_done or last_step_done
-    return TrainResult(model, step, samples, last_step_done[0] - first_time, last_step_done[1] - first_samples, logged)
+    return TrainResult(
+        model, step, samples, last_step_done[0] - first_time, last_step_done[1] - first_samples, logged, passed_over
+    )
 
 
 def _validator(
