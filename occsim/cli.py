@@ -103,12 +103,19 @@ def _fail(message: str, code: int = 1) -> None:
 
 def _run(fn, *args, **kwargs):
     """Call a library function; report a user error in one line instead of a traceback."""
+    from concurrent.futures.process import BrokenProcessPool
+
     from occsim.errors import OccsimError
 
     try:
         return fn(*args, **kwargs)
     except OccsimError as exc:
         _fail(str(exc))
+    except BrokenProcessPool:
+        _fail(
+            "a worker process ended before its work did (killed, or out of memory); finished shards are kept, "
+            "and the same command with --resume continues"
+        )
     except OSError as exc:  # the machine's refusal (permissions, a full disk), not occsim's bug
         where = f"{exc.filename}: " if exc.filename else ""
         _fail(f"{where}{exc.strerror or exc}")

@@ -436,6 +436,36 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
             run.kill()
 
 
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux's /proc to find the workers")
+@pytest.mark.slow
+def test_a_killed_worker_is_one_line_and_resume_finishes(tmp_path):
+    synthesize(tmp_path / "womd", 400, shards=2, seed=1, workers=2, progress=False)
+    args = ["convert", tmp_path / "womd", "--out", tmp_path / "scenes", "-w", 2, "--shard-size", 20]
+    run = subprocess.Popen([*OCCSIM, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        workers: list[int] = []
+        while len(workers) < 2 and time.monotonic() < deadline and run.poll() is None:
+            time.sleep(0.1)
+            workers = children(run.pid)
+        if len(workers) < 2:
+            pytest.skip("the run ended before its workers could be seen")
+        os.kill(workers[-1], signal.SIGKILL)
+        _, stderr = run.communicate(timeout=120)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    if run.returncode == 0:
+        pytest.skip("the killed process was not one of the pool's workers")
+    assert "Traceback" not in stderr, stderr
+    assert [line for line in stderr.splitlines() if line.startswith("error: ")] == [
+        "error: a worker process ended before its work did (killed, or out of memory); finished shards are kept, "
+        "and the same command with --resume continues"
+    ], stderr
+    assert cli(*args, "--resume").returncode == 0
+    assert json.loads((tmp_path / "scenes" / "manifest.json").read_text())["counts"]["scenarios"] == 400
+
+
 # 11. runs that make nothing exit non-zero
 
 
