@@ -353,6 +353,19 @@ def test_padding_never_changes_the_outputs():
             )
 
 
+def test_mixed_precision_gives_the_float32_models_outputs_to_float16s_precision():
+    """As benchmarks/gpu.sh trains the model: float16 compute, with the same float32 variables."""
+    full, half = build_model(TINY), build_model(TINY, mixed_precision=True)
+    for mine, theirs in zip(half.variables, full.variables, strict=True):
+        mine.assign(theirs)
+    batch = _inputs([synthetic_example(0), synthetic_example(1)])
+    expected, found = full(batch), half(batch)
+    for name in expected:
+        np.testing.assert_allclose(
+            np.asarray(found[name], np.float32), np.asarray(expected[name]), rtol=0.05, atol=0.05, err_msg=name
+        )
+
+
 def test_empty_scenes_give_finite_outputs_loss_and_gradients():
     model = build_model(TINY)
     batch = _inputs([empty_example(), synthetic_example(2)])

@@ -93,6 +93,7 @@ class Attention(layers.Layer):
                 initializer=keras.initializers.Constant(np.log(np.expm1(rates))),
                 name="raw_rate",
                 dtype="float32",
+                autocast=False,  # the distance term is float32, as the scores are
             )
 
     def _split(self, x):
@@ -142,12 +143,14 @@ MOTION_SCALE = (1.0, 1.0, 10.0, 10.0, 1.0)
 
 
 class Places:
-    """Where the queries ``(B, T, 2)`` and the keys ``(B, S, 2)`` of an attention lie (metres, ego frame),
-    their distances ``(B, T, S)``, and what each key is doing there, ``motion (B, S, 5)``: its direction
+    """Where the queries ``(B, T, 2)`` and the keys ``(B, S, 2)`` of an attention lie (metres, ego frame,
+    float32), their distances ``(B, T, S)``, and what each key is doing there, ``motion (B, S, 5)``: its direction
     (cos, sin), velocity (m/s), and the time since it was last observed (s), zeros where it has none."""
 
     def __init__(self, queries, keys, motion):
-        self.queries, self.keys, self.motion = queries, keys, motion
+        # float32 under mixed precision too: float16 keeps a position at 60 m only to 3 cm
+        self.queries, self.keys, self.motion = (ops.cast(x, "float32") for x in (queries, keys, motion))
+        queries, keys = self.queries, self.keys
         offset = keys[:, None, :, :] - queries[:, :, None, :]
         self.distance = ops.sqrt(ops.sum(offset * offset, axis=-1) + 1e-6)
 
