@@ -7,6 +7,7 @@ processes at once, a killed parent) use real processes and a real tmpfs.
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import hashlib
 import json
@@ -16,6 +17,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -407,38 +409,10 @@ def alive(pid: int) -> bool:
     return state != "Z"
 
 
-@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux's /proc to find the workers")
-@pytest.mark.slow
-def test_workers_end_when_their_parent_is_killed(tmp_path):
-    synthesize(tmp_path / "womd", 400, shards=2, seed=1, workers=2, progress=False)
-    args = ["convert", tmp_path / "womd", "--out", tmp_path / "scenes", "-w", 2, "--shard-size", 20]
-    run = subprocess.Popen(
-        [*OCCSIM, *map(str, args)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        deadline = time.monotonic() + 60
-        workers: list[int] = []
-        while len(workers) < 2 and time.monotonic() < deadline and run.poll() is None:
-            time.sleep(0.1)
-            workers = children(run.pid)
-        if len(workers) < 2:
-            pytest.skip("the run ended before its workers could be seen")
-        os.kill(run.pid, signal.SIGKILL)
-        run.wait()
-        deadline = time.monotonic() + 10
-        while any(alive(w) for w in workers) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not [w for w in workers if alive(w)]
-    finally:
-        if run.poll() is None:
-            run.kill()
-
-
-@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux's /proc to find the workers")
-@pytest.mark.slow
-def test_a_killed_worker_is_one_line_and_resume_finishes(tmp_path):
+@contextlib.contextmanager
+def converting_with_two_workers(tmp_path: Path) -> Iterator[tuple[subprocess.Popen, list[int], list]]:
+    """A convert of 400 generated scenarios with two workers, run as a shell would (its output piped), its
+    worker processes once both are seen, and its arguments; killed if it still runs at the end."""
     synthesize(tmp_path / "womd", 400, shards=2, seed=1, workers=2, progress=False)
     args = ["convert", tmp_path / "womd", "--out", tmp_path / "scenes", "-w", 2, "--shard-size", 20]
     run = subprocess.Popen([*OCCSIM, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -450,11 +424,30 @@ def test_a_killed_worker_is_one_line_and_resume_finishes(tmp_path):
             workers = children(run.pid)
         if len(workers) < 2:
             pytest.skip("the run ended before its workers could be seen")
-        os.kill(workers[-1], signal.SIGKILL)
-        _, stderr = run.communicate(timeout=120)
+        yield run, workers, args
     finally:
         if run.poll() is None:
             run.kill()
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux's /proc to find the workers")
+@pytest.mark.slow
+def test_workers_end_when_their_parent_is_killed(tmp_path):
+    with converting_with_two_workers(tmp_path) as (run, workers, _):
+        os.kill(run.pid, signal.SIGKILL)
+        run.wait()
+        deadline = time.monotonic() + 10
+        while any(alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [w for w in workers if alive(w)]
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux's /proc to find the workers")
+@pytest.mark.slow
+def test_a_killed_worker_is_one_line_and_resume_finishes(tmp_path):
+    with converting_with_two_workers(tmp_path) as (run, workers, args):
+        os.kill(workers[-1], signal.SIGKILL)
+        _, stderr = run.communicate(timeout=120)
     if run.returncode == 0:
         pytest.skip("the killed process was not one of the pool's workers")
     assert "Traceback" not in stderr, stderr
