@@ -169,6 +169,7 @@ def train_on_samples(
         raise OccsimError(f"{out} is a file; --out takes a folder for the run")
     examples, info = _training_examples(samples, variant, occupancy_pos_weight, draw, draw_workers, train_options)
     info = {"variant": variant, "samples": storage.absolute(samples), "config": config, **info}
+    held_out = None
     if validation is not None:
         info["validation"] = storage.absolute(validation)
         held_out = _Stream(_samples(validation))
@@ -194,7 +195,7 @@ def train_on_samples(
                 epochs,
                 resume,
                 progress,
-                held_out if validation is not None else None,
+                held_out,
             )
             passed_over = [_named(reason, work.path, out) for reason in result.passed_over]
     finally:

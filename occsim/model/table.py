@@ -213,7 +213,11 @@ def build_table(
     # an option given at its default is recorded as not given, so that the command line (which passes
     # every option) resumes a table built from Python with fewer
     defaults = TrainConfig()
-    train_options = {key: value for key, value in train_options.items() if getattr(defaults, key) != value}
+    train_options = {
+        key: value
+        for key, value in train_options.items()
+        if not hasattr(defaults, key) or getattr(defaults, key) != value  # an unknown one: refused by training
+    }
     if stop_share:
         train_options = {"validate_every": RUNS.stop_every, **train_options}
     options = {
